@@ -1,0 +1,418 @@
+//! Camera models: pinhole and COLMAP's `SIMPLE_RADIAL` (f, cx, cy, k1), behind one small enum.
+//!
+//! Pixel convention (COLMAP's): the centre of the top-left pixel is at (0.5, 0.5); a pixel (col, row) covers
+//! [col, col + 1) x [row, row + 1). A principal point at (width / 2, height / 2) is the image centre.
+//! `img_from_cam` maps normalised camera coordinates (x/z, y/z) to pixels; `cam_from_img` inverts it.
+
+use nalgebra::{Matrix3, Point2, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// A pinhole camera: focal lengths and principal point in pixels, and the image size it applies to.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PinholeCamera {
+    /// Image width in pixels.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Focal length along x, pixels.
+    pub fx: f64,
+    /// Focal length along y, pixels.
+    pub fy: f64,
+    /// Principal point x, pixels.
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+}
+
+/// COLMAP's `SIMPLE_RADIAL`: one focal length, principal point and one radial coefficient k1,
+/// `distorted = undistorted * (1 + k1 r^2)` in normalised coordinates.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SimpleRadialCamera {
+    /// Image width in pixels.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Focal length, pixels.
+    pub f: f64,
+    /// Principal point x, pixels.
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+    /// Radial distortion coefficient (dimensionless).
+    pub k1: f64,
+}
+
+/// A camera model. Only two are supported; the enum keeps the set closed and matchable.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "model", rename_all = "snake_case")]
+pub enum Camera {
+    /// [`PinholeCamera`] (COLMAP `PINHOLE`).
+    Pinhole(PinholeCamera),
+    /// [`SimpleRadialCamera`] (COLMAP `SIMPLE_RADIAL`).
+    SimpleRadial(SimpleRadialCamera),
+}
+
+/// COLMAP's focal-length prior for an unknown camera: `1.2 * max(width, height)`.
+pub fn default_focal_length_px(width: u32, height: u32) -> f64 {
+    1.2 * f64::from(width.max(height))
+}
+
+impl PinholeCamera {
+    /// A pinhole camera with equal focal lengths and the principal point at the image centre.
+    pub fn centered(width: u32, height: u32, focal_px: f64) -> Self {
+        Self {
+            width,
+            height,
+            fx: focal_px,
+            fy: focal_px,
+            cx: f64::from(width) / 2.0,
+            cy: f64::from(height) / 2.0,
+        }
+    }
+
+    /// The 3x3 calibration matrix K.
+    pub fn k_matrix(&self) -> Matrix3<f64> {
+        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
+    }
+}
+
+impl Camera {
+    /// Checks that sizes are non-zero, focal lengths positive and every value finite.
+    ///
+    /// # Errors
+    /// [`Error::Invalid`] naming the bad value.
+    pub fn validate(&self) -> Result<()> {
+        let (w, h) = self.size();
+        if w == 0 || h == 0 {
+            return Err(Error::invalid("camera", format!("image size {w}x{h}")));
+        }
+        let params = self.params();
+        if params.iter().any(|p| !p.is_finite()) {
+            return Err(Error::invalid(
+                "camera",
+                format!("non-finite parameter in {params:?}"),
+            ));
+        }
+        let (fx, fy) = self.focal_lengths();
+        if fx <= 0.0 || fy <= 0.0 {
+            return Err(Error::invalid(
+                "camera",
+                format!("focal length must be positive, got fx={fx}, fy={fy}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Image size (width, height) in pixels.
+    pub fn size(&self) -> (u32, u32) {
+        match self {
+            Camera::Pinhole(c) => (c.width, c.height),
+            Camera::SimpleRadial(c) => (c.width, c.height),
+        }
+    }
+
+    /// Focal lengths (fx, fy) in pixels.
+    pub fn focal_lengths(&self) -> (f64, f64) {
+        match self {
+            Camera::Pinhole(c) => (c.fx, c.fy),
+            Camera::SimpleRadial(c) => (c.f, c.f),
+        }
+    }
+
+    /// Principal point (cx, cy) in pixels.
+    pub fn principal_point(&self) -> (f64, f64) {
+        match self {
+            Camera::Pinhole(c) => (c.cx, c.cy),
+            Camera::SimpleRadial(c) => (c.cx, c.cy),
+        }
+    }
+
+    /// The calibration matrix K, ignoring distortion.
+    pub fn k_matrix(&self) -> Matrix3<f64> {
+        let (fx, fy) = self.focal_lengths();
+        let (cx, cy) = self.principal_point();
+        Matrix3::new(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0)
+    }
+
+    /// COLMAP model name as written in `cameras.txt`.
+    pub fn model_name(&self) -> &'static str {
+        match self {
+            Camera::Pinhole(_) => "PINHOLE",
+            Camera::SimpleRadial(_) => "SIMPLE_RADIAL",
+        }
+    }
+
+    /// Parameters in COLMAP's order for this model.
+    pub fn params(&self) -> Vec<f64> {
+        match self {
+            Camera::Pinhole(c) => vec![c.fx, c.fy, c.cx, c.cy],
+            Camera::SimpleRadial(c) => vec![c.f, c.cx, c.cy, c.k1],
+        }
+    }
+
+    /// Builds a camera from a COLMAP model name and its parameters. `SIMPLE_PINHOLE` (f, cx, cy) becomes a
+    /// pinhole camera with fx = fy.
+    ///
+    /// # Errors
+    /// [`Error::Invalid`] for an unknown model or the wrong number of parameters.
+    pub fn from_colmap(model: &str, width: u32, height: u32, params: &[f64]) -> Result<Self> {
+        let want = match model {
+            "SIMPLE_PINHOLE" => 3,
+            "PINHOLE" | "SIMPLE_RADIAL" => 4,
+            other => {
+                return Err(Error::invalid(
+                    "camera model",
+                    format!("{other} (supported: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL)"),
+                ))
+            }
+        };
+        if params.len() != want {
+            return Err(Error::invalid(
+                "camera parameters",
+                format!("{model} takes {want} parameters, got {}", params.len()),
+            ));
+        }
+        let camera = match model {
+            "SIMPLE_PINHOLE" => Camera::Pinhole(PinholeCamera {
+                width,
+                height,
+                fx: params[0],
+                fy: params[0],
+                cx: params[1],
+                cy: params[2],
+            }),
+            "PINHOLE" => Camera::Pinhole(PinholeCamera {
+                width,
+                height,
+                fx: params[0],
+                fy: params[1],
+                cx: params[2],
+                cy: params[3],
+            }),
+            _ => Camera::SimpleRadial(SimpleRadialCamera {
+                width,
+                height,
+                f: params[0],
+                cx: params[1],
+                cy: params[2],
+                k1: params[3],
+            }),
+        };
+        camera.validate()?;
+        Ok(camera)
+    }
+
+    /// Normalised camera coordinates (x/z, y/z) to pixel coordinates, applying distortion.
+    pub fn img_from_cam(&self, normalized: Vector2<f64>) -> Point2<f64> {
+        match self {
+            Camera::Pinhole(c) => Point2::new(c.fx * normalized.x + c.cx, c.fy * normalized.y + c.cy),
+            Camera::SimpleRadial(c) => {
+                let r2 = normalized.norm_squared();
+                let d = normalized * (1.0 + c.k1 * r2);
+                Point2::new(c.f * d.x + c.cx, c.f * d.y + c.cy)
+            }
+        }
+    }
+
+    /// Pixel coordinates to normalised, undistorted camera coordinates (the inverse of
+    /// [`Camera::img_from_cam`]; distortion is removed by Newton iteration).
+    pub fn cam_from_img(&self, pixel: Point2<f64>) -> Vector2<f64> {
+        match self {
+            Camera::Pinhole(c) => Vector2::new((pixel.x - c.cx) / c.fx, (pixel.y - c.cy) / c.fy),
+            Camera::SimpleRadial(c) => {
+                let distorted = Vector2::new((pixel.x - c.cx) / c.f, (pixel.y - c.cy) / c.f);
+                undistort_simple_radial(distorted, c.k1)
+            }
+        }
+    }
+
+    /// Projects a point in camera coordinates to pixels; `None` behind (or on) the camera plane.
+    pub fn project(&self, point_in_cam: &Vector3<f64>) -> Option<Point2<f64>> {
+        if point_in_cam.z <= f64::EPSILON {
+            return None;
+        }
+        Some(self.img_from_cam(Vector2::new(
+            point_in_cam.x / point_in_cam.z,
+            point_in_cam.y / point_in_cam.z,
+        )))
+    }
+
+    /// The viewing ray through a pixel, as a camera-frame direction with z = 1.
+    pub fn ray_in_cam(&self, pixel: Point2<f64>) -> Vector3<f64> {
+        let n = self.cam_from_img(pixel);
+        Vector3::new(n.x, n.y, 1.0)
+    }
+
+    /// Removes distortion from a pixel: the pixel where an ideal pinhole camera with the same K would see it.
+    pub fn undistort_pixel(&self, pixel: Point2<f64>) -> Point2<f64> {
+        let n = self.cam_from_img(pixel);
+        let (fx, fy) = self.focal_lengths();
+        let (cx, cy) = self.principal_point();
+        Point2::new(fx * n.x + cx, fy * n.y + cy)
+    }
+
+    /// Whether a pixel lies inside the image.
+    pub fn contains(&self, pixel: &Point2<f64>) -> bool {
+        let (w, h) = self.size();
+        pixel.x >= 0.0 && pixel.y >= 0.0 && pixel.x < f64::from(w) && pixel.y < f64::from(h)
+    }
+
+    /// The same camera for an image resized to `width` x `height` (focal lengths and principal point scale
+    /// with the image; distortion coefficients, being in normalised units, do not).
+    pub fn scaled_to(&self, width: u32, height: u32) -> Camera {
+        let (w0, h0) = self.size();
+        let sx = f64::from(width) / f64::from(w0.max(1));
+        let sy = f64::from(height) / f64::from(h0.max(1));
+        match self {
+            Camera::Pinhole(c) => Camera::Pinhole(PinholeCamera {
+                width,
+                height,
+                fx: c.fx * sx,
+                fy: c.fy * sy,
+                cx: c.cx * sx,
+                cy: c.cy * sy,
+            }),
+            Camera::SimpleRadial(c) => Camera::SimpleRadial(SimpleRadialCamera {
+                width,
+                height,
+                f: c.f * (sx + sy) / 2.0,
+                cx: c.cx * sx,
+                cy: c.cy * sy,
+                k1: c.k1,
+            }),
+        }
+    }
+
+    /// The pinhole part of the model (distortion dropped).
+    pub fn pinhole(&self) -> PinholeCamera {
+        let (width, height) = self.size();
+        let (fx, fy) = self.focal_lengths();
+        let (cx, cy) = self.principal_point();
+        PinholeCamera {
+            width,
+            height,
+            fx,
+            fy,
+            cx,
+            cy,
+        }
+    }
+}
+
+impl From<PinholeCamera> for Camera {
+    fn from(c: PinholeCamera) -> Self {
+        Camera::Pinhole(c)
+    }
+}
+
+impl From<SimpleRadialCamera> for Camera {
+    fn from(c: SimpleRadialCamera) -> Self {
+        Camera::SimpleRadial(c)
+    }
+}
+
+/// Inverts `d = u (1 + k1 |u|^2)` for u. Solves the scalar radius equation `r (1 + k1 r^2) = |d|` by Newton
+/// steps, which converges in a few iterations for physically plausible k1.
+fn undistort_simple_radial(distorted: Vector2<f64>, k1: f64) -> Vector2<f64> {
+    let rd = distorted.norm();
+    if rd < 1e-12 || k1 == 0.0 {
+        return distorted;
+    }
+    let mut r = rd;
+    for _ in 0..20 {
+        let f = r * (1.0 + k1 * r * r) - rd;
+        let df = 1.0 + 3.0 * k1 * r * r;
+        if df.abs() < 1e-12 {
+            break;
+        }
+        let step = f / df;
+        r -= step;
+        if step.abs() < 1e-14 {
+            break;
+        }
+    }
+    distorted * (r / rd)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+    use proptest::prelude::*;
+
+    fn radial() -> Camera {
+        Camera::SimpleRadial(SimpleRadialCamera {
+            width: 640,
+            height: 480,
+            f: 500.0,
+            cx: 321.0,
+            cy: 239.0,
+            k1: -0.08,
+        })
+    }
+
+    #[test]
+    fn pinhole_projects_principal_ray_to_principal_point() {
+        let cam = Camera::Pinhole(PinholeCamera::centered(640, 480, 525.0));
+        let p = cam.project(&Vector3::new(0.0, 0.0, 2.0)).unwrap();
+        assert_relative_eq!(p.x, 320.0);
+        assert_relative_eq!(p.y, 240.0);
+        assert!(cam.project(&Vector3::new(0.0, 0.0, -1.0)).is_none());
+    }
+
+    #[test]
+    fn scaling_halves_focal_and_principal_point() {
+        let cam = Camera::Pinhole(PinholeCamera::centered(640, 480, 500.0));
+        let half = cam.scaled_to(320, 240);
+        assert_relative_eq!(half.focal_lengths().0, 250.0);
+        assert_relative_eq!(half.principal_point().1, 120.0);
+        // A point's pixel position scales with the image.
+        let x = Vector3::new(0.3, -0.2, 1.7);
+        let p = cam.project(&x).unwrap();
+        let q = half.project(&x).unwrap();
+        assert_relative_eq!(q.x, p.x / 2.0, epsilon = 1e-9);
+        assert_relative_eq!(q.y, p.y / 2.0, epsilon = 1e-9);
+    }
+
+    #[test]
+    fn validation_rejects_bad_focal_and_size() {
+        assert!(Camera::from_colmap("PINHOLE", 640, 480, &[-1.0, 500.0, 320.0, 240.0]).is_err());
+        assert!(Camera::from_colmap("PINHOLE", 0, 480, &[500.0, 500.0, 320.0, 240.0]).is_err());
+        assert!(Camera::from_colmap("PINHOLE", 640, 480, &[f64::NAN, 1.0, 1.0, 1.0]).is_err());
+        assert!(Camera::from_colmap("OPENCV", 640, 480, &[1.0; 8]).is_err());
+        assert!(Camera::from_colmap("SIMPLE_RADIAL", 640, 480, &[500.0, 320.0]).is_err());
+        let c = Camera::from_colmap("SIMPLE_PINHOLE", 640, 480, &[500.0, 320.0, 240.0]).unwrap();
+        assert_eq!(c.focal_lengths(), (500.0, 500.0));
+    }
+
+    #[test]
+    fn undistortion_moves_pixels_toward_the_centre_for_barrel_distortion() {
+        let cam = radial();
+        let corner = Point2::new(10.0, 10.0);
+        let u = cam.undistort_pixel(corner);
+        // k1 < 0 (barrel): the ideal position lies further from the centre.
+        assert!((u.x - 321.0).abs() > (corner.x - 321.0).abs());
+    }
+
+    proptest! {
+        #[test]
+        fn project_unproject_round_trip(x in -1.0f64..1.0, y in -0.8f64..0.8, z in 0.5f64..20.0) {
+            for cam in [Camera::Pinhole(PinholeCamera { width: 640, height: 480, fx: 520.0, fy: 515.0, cx: 318.0, cy: 242.0 }), radial()] {
+                let p_cam = Vector3::new(x * z, y * z, z);
+                let pixel = cam.project(&p_cam).unwrap();
+                let ray = cam.ray_in_cam(pixel);
+                prop_assert!((ray * z - p_cam).norm() < 1e-8 * z.max(1.0));
+            }
+        }
+
+        #[test]
+        fn distortion_round_trip(px in 0.0f64..640.0, py in 0.0f64..480.0) {
+            let cam = radial();
+            let pixel = Point2::new(px, py);
+            let back = cam.img_from_cam(cam.cam_from_img(pixel));
+            prop_assert!((back - pixel).norm() < 1e-8);
+        }
+    }
+}

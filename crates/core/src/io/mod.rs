@@ -1,0 +1,9 @@
+//! File I/O: atomic writes, the COLMAP text model, NumPy `.npy` arrays and depth-map previews.
+//! Readers of untrusted files return errors naming the file; they never panic.
+
+mod atomic;
+pub mod colmap;
+pub mod depth_png;
+pub mod npy;
+
+pub use atomic::{write_atomic, write_atomic_with};
