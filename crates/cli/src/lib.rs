@@ -1,1 +1,12 @@
-//! x
+//! `sfm`: structure from motion with learned refinement. This crate composes the stage crates
+//! (sfm-features, sfm-init, sfm-deepsfm, sfm-fusion over sfm-core) and holds the `sfm` command's logic;
+//! `main.rs` only parses arguments and maps errors to exit codes.
+#![deny(missing_docs)]
+
+pub mod args;
+pub mod error;
+pub mod run;
+pub mod synth;
+
+pub use error::{Error, Result};
+pub use sfm_core as core;

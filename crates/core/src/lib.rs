@@ -24,6 +24,9 @@ pub mod keypoint;
 pub mod matches;
 pub mod reconstruction;
 pub mod rigid3;
+pub mod rng;
+#[cfg(feature = "synthetic")]
+pub mod synthetic;
 
 pub use camera::{default_focal_length_px, Camera, PinholeCamera, SimpleRadialCamera};
 pub use depth_map::DepthMap;
