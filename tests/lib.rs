@@ -1,1 +1,1 @@
-//! x
+//! Shared helpers of the integration tests (the tests themselves are in `integration/`).

@@ -1,1 +1,3 @@
+//! Integration tests: whole stages through the `sfm` library, on synthetic scenes.
 
+mod synth;

@@ -23,7 +23,11 @@ impl Error {
     /// 1 anything else.
     pub fn exit_code(&self) -> i32 {
         match self {
-            Error::Core(sfm_core::Error::Invalid { .. } | sfm_core::Error::Format { .. } | sfm_core::Error::Image { .. }) => 2,
+            Error::Core(
+                sfm_core::Error::Invalid { .. }
+                | sfm_core::Error::Format { .. }
+                | sfm_core::Error::Image { .. },
+            ) => 2,
             Error::Output { .. } => 2,
             Error::Core(_) => 1,
         }

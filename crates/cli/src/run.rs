@@ -12,7 +12,9 @@ use sfm_core::synthetic::SceneOptions;
 pub fn run(cli: Cli) -> Result<()> {
     if let Some(n) = cli.threads {
         // Fails only if a pool was already built (e.g. twice in one process); the first one stays.
-        let _ = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global();
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build_global();
     }
     match cli.command {
         Command::Synth(a) => {

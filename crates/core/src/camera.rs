@@ -207,7 +207,9 @@ impl Camera {
     /// Normalised camera coordinates (x/z, y/z) to pixel coordinates, applying distortion.
     pub fn img_from_cam(&self, normalized: Vector2<f64>) -> Point2<f64> {
         match self {
-            Camera::Pinhole(c) => Point2::new(c.fx * normalized.x + c.cx, c.fy * normalized.y + c.cy),
+            Camera::Pinhole(c) => {
+                Point2::new(c.fx * normalized.x + c.cx, c.fy * normalized.y + c.cy)
+            }
             Camera::SimpleRadial(c) => {
                 let r2 = normalized.norm_squared();
                 let d = normalized * (1.0 + c.k1 * r2);

@@ -35,7 +35,11 @@ impl DepthMap {
         if depth.len() != width as usize * height as usize {
             return Err(Error::invalid(
                 "depth map",
-                format!("{width}x{height} needs {} values, got {}", width * height, depth.len()),
+                format!(
+                    "{width}x{height} needs {} values, got {}",
+                    width * height,
+                    depth.len()
+                ),
             ));
         }
         Ok(Self {
@@ -60,7 +64,10 @@ impl DepthMap {
 
     /// Number of valid pixels.
     pub fn valid_count(&self) -> usize {
-        self.depth.iter().filter(|&&d| Self::is_valid_value(d)).count()
+        self.depth
+            .iter()
+            .filter(|&&d| Self::is_valid_value(d))
+            .count()
     }
 
     /// (min, max) of the valid depths, `None` if there are none.
@@ -84,13 +91,20 @@ impl DepthMap {
     }
 
     /// Every valid pixel back-projected to world coordinates, with its pixel index `y * width + x`.
-    pub fn points_in_world(&self, camera: &Camera, cam_from_world: &Rigid3) -> Vec<(usize, Vector3<f64>)> {
+    pub fn points_in_world(
+        &self,
+        camera: &Camera,
+        cam_from_world: &Rigid3,
+    ) -> Vec<(usize, Vector3<f64>)> {
         let world_from_cam = cam_from_world.inverse();
         let mut out = Vec::with_capacity(self.valid_count());
         for y in 0..self.height {
             for x in 0..self.width {
                 if let Some(p) = self.point_in_cam(x, y, camera) {
-                    out.push(((y * self.width + x) as usize, world_from_cam.transform_vector_point(&p)));
+                    out.push((
+                        (y * self.width + x) as usize,
+                        world_from_cam.transform_vector_point(&p),
+                    ));
                 }
             }
         }
@@ -110,11 +124,13 @@ impl DepthMap {
     pub fn resized_nearest(&self, width: u32, height: u32) -> DepthMap {
         let mut out = DepthMap::invalid(width, height);
         for y in 0..height {
-            let sy = ((u64::from(y) * 2 + 1) * u64::from(self.height) / (2 * u64::from(height))) as u32;
+            let sy =
+                ((u64::from(y) * 2 + 1) * u64::from(self.height) / (2 * u64::from(height))) as u32;
             for x in 0..width {
-                let sx = ((u64::from(x) * 2 + 1) * u64::from(self.width) / (2 * u64::from(width))) as u32;
-                out.depth[(y * width + x) as usize] =
-                    self.depth[(sy.min(self.height - 1) * self.width + sx.min(self.width - 1)) as usize];
+                let sx = ((u64::from(x) * 2 + 1) * u64::from(self.width) / (2 * u64::from(width)))
+                    as u32;
+                out.depth[(y * width + x) as usize] = self.depth
+                    [(sy.min(self.height - 1) * self.width + sx.min(self.width - 1)) as usize];
             }
         }
         out

@@ -3,7 +3,9 @@
 
 use std::path::Path;
 
-use image::{imageops::FilterType, DynamicImage, ImageBuffer, ImageDecoder, ImageReader, Luma, Rgb};
+use image::{
+    imageops::FilterType, DynamicImage, ImageBuffer, ImageDecoder, ImageReader, Luma, Rgb,
+};
 
 use crate::error::{Error, Result};
 
@@ -43,7 +45,10 @@ impl ImageF32 {
         if data.len() != want {
             return Err(Error::invalid(
                 "image buffer",
-                format!("{width}x{height}x{channels} needs {want} values, got {}", data.len()),
+                format!(
+                    "{width}x{height}x{channels} needs {want} values, got {}",
+                    data.len()
+                ),
             ));
         }
         Ok(Self {
@@ -135,10 +140,12 @@ impl ImageF32 {
         }
         let (w, h) = (self.width, self.height);
         let data = match self.channels {
-            1 => ImageBuffer::<Luma<f32>, Vec<f32>>::from_raw(w, h, self.data.clone())
-                .map(|b| image::imageops::resize(&b, width, height, FilterType::Triangle).into_raw()),
-            3 => ImageBuffer::<Rgb<f32>, Vec<f32>>::from_raw(w, h, self.data.clone())
-                .map(|b| image::imageops::resize(&b, width, height, FilterType::Triangle).into_raw()),
+            1 => ImageBuffer::<Luma<f32>, Vec<f32>>::from_raw(w, h, self.data.clone()).map(|b| {
+                image::imageops::resize(&b, width, height, FilterType::Triangle).into_raw()
+            }),
+            3 => ImageBuffer::<Rgb<f32>, Vec<f32>>::from_raw(w, h, self.data.clone()).map(|b| {
+                image::imageops::resize(&b, width, height, FilterType::Triangle).into_raw()
+            }),
             _ => None,
         };
         match data {
@@ -159,8 +166,11 @@ impl ImageF32 {
             let plane: Vec<f32> = (0..(self.width * self.height) as usize)
                 .map(|i| self.data[i * self.channels as usize + c as usize])
                 .collect();
-            if let Some(buf) = ImageBuffer::<Luma<f32>, Vec<f32>>::from_raw(self.width, self.height, plane) {
-                let r = image::imageops::resize(&buf, width, height, FilterType::Triangle).into_raw();
+            if let Some(buf) =
+                ImageBuffer::<Luma<f32>, Vec<f32>>::from_raw(self.width, self.height, plane)
+            {
+                let r =
+                    image::imageops::resize(&buf, width, height, FilterType::Triangle).into_raw();
                 for (i, v) in r.into_iter().enumerate() {
                     out.data[i * self.channels as usize + c as usize] = v;
                 }
@@ -218,11 +228,14 @@ pub fn load_rgb_f32(path: &Path) -> Result<ImageF32> {
 /// [`Error::Image`] if encoding fails.
 pub fn encode_png(img: &RgbImage8, path_for_errors: &Path) -> Result<Vec<u8>> {
     let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-        .map_err(|source| Error::Image {
-            path: path_for_errors.to_path_buf(),
-            source,
-        })?;
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .map_err(|source| Error::Image {
+        path: path_for_errors.to_path_buf(),
+        source,
+    })?;
     Ok(bytes)
 }
 

@@ -35,7 +35,10 @@ impl Descriptors {
         if dim == 0 || data.len() % dim != 0 {
             return Err(Error::invalid(
                 "descriptors",
-                format!("{} bytes is not a whole number of {dim}-byte rows", data.len()),
+                format!(
+                    "{} bytes is not a whole number of {dim}-byte rows",
+                    data.len()
+                ),
             ));
         }
         Ok(Self { dim, data })

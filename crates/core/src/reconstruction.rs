@@ -80,7 +80,10 @@ impl Reconstruction {
 
     /// The view with the given image name.
     pub fn view_by_name(&self, name: &str) -> Option<(ViewId, &View)> {
-        self.views.iter().find(|(_, v)| v.name == name).map(|(&id, v)| (id, v))
+        self.views
+            .iter()
+            .find(|(_, v)| v.name == name)
+            .map(|(&id, v)| (id, v))
     }
 
     /// Root-mean-square reprojection error over all track elements of registered views, pixels
@@ -90,7 +93,9 @@ impl Reconstruction {
         let mut n = 0usize;
         for point in self.points.values() {
             for el in &point.track {
-                let Some(view) = self.views.get(&el.view_id) else { continue };
+                let Some(view) = self.views.get(&el.view_id) else {
+                    continue;
+                };
                 let (Some(pose), Some(camera), Some(obs)) = (
                     view.cam_from_world,
                     self.cameras.get(&view.camera_id),
@@ -142,7 +147,9 @@ mod tests {
             Vector3::new(0.2, 0.0, 3.0),
         );
         let p = Vector3::new(0.1, -0.2, 0.5);
-        let px = r.cameras[&1].project(&pose.transform_vector_point(&p)).unwrap();
+        let px = r.cameras[&1]
+            .project(&pose.transform_vector_point(&p))
+            .unwrap();
         r.views.insert(
             1,
             View {

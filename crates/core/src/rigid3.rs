@@ -97,8 +97,12 @@ impl Rigid3 {
     /// non-orthogonal input is accepted.
     pub fn from_matrix3x4(m: &Matrix3x4<f64>) -> Self {
         let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-        let rotation =
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity()));
+        let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_eps(
+            &r,
+            1e-12,
+            100,
+            Rotation3::identity(),
+        ));
         Self {
             rotation,
             translation: m.fixed_view::<3, 1>(0, 3).into_owned(),
@@ -286,7 +290,11 @@ mod tests {
         );
         assert_relative_eq!(a.rotation_angle_deg_to(&b), 10.0, epsilon = 1e-9);
         let c = Rigid3::new(UnitQuaternion::identity(), Vector3::new(1.0, 0.0, 0.0));
-        assert_relative_eq!(b.translation_direction_angle_deg_to(&c), 90.0, epsilon = 1e-9);
+        assert_relative_eq!(
+            b.translation_direction_angle_deg_to(&c),
+            90.0,
+            epsilon = 1e-9
+        );
         assert_relative_eq!(
             angle_between_deg(&Vector3::new(1.0, 0.0, 0.0), &Vector3::new(1.0, 1e-7, 0.0)),
             1e-7f64.to_degrees(),

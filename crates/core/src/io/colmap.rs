@@ -19,8 +19,14 @@ use crate::rigid3::Rigid3;
 /// [`Error::Io`] naming the file that could not be written.
 pub fn write_text_model(reconstruction: &Reconstruction, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    super::write_atomic(&dir.join("cameras.txt"), cameras_text(reconstruction).as_bytes())?;
-    super::write_atomic(&dir.join("images.txt"), images_text(reconstruction).as_bytes())?;
+    super::write_atomic(
+        &dir.join("cameras.txt"),
+        cameras_text(reconstruction).as_bytes(),
+    )?;
+    super::write_atomic(
+        &dir.join("images.txt"),
+        images_text(reconstruction).as_bytes(),
+    )?;
     let path = dir.join("points3D.txt");
     super::write_atomic_with(&path, |w| write_points(reconstruction, w))
 }
@@ -43,7 +49,10 @@ fn cameras_text(r: &Reconstruction) -> String {
 
 fn images_text(r: &Reconstruction) -> String {
     let registered: Vec<_> = r.registered_views().collect();
-    let obs: usize = registered.iter().map(|(_, v, _)| v.observations.len()).sum();
+    let obs: usize = registered
+        .iter()
+        .map(|(_, v, _)| v.observations.len())
+        .sum();
     let mean = if registered.is_empty() {
         0.0
     } else {
@@ -95,8 +104,15 @@ fn write_points(r: &Reconstruction, w: &mut impl Write) -> std::io::Result<()> {
         track_sum as f64 / r.points.len() as f64
     };
     writeln!(w, "# 3D point list with one line of data per point:")?;
-    writeln!(w, "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)")?;
-    writeln!(w, "# Number of points: {}, mean track length: {mean}", r.points.len())?;
+    writeln!(
+        w,
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"
+    )?;
+    writeln!(
+        w,
+        "# Number of points: {}, mean track length: {mean}",
+        r.points.len()
+    )?;
     for (id, p) in &r.points {
         write!(
             w,
@@ -214,7 +230,9 @@ pub fn read_text_model(dir: &Path) -> Result<Reconstruction> {
         let bad = |why: &str| Error::format(&points_path, format!("line {line_no}: {why}"));
         let tok: Vec<&str> = line.split_whitespace().collect();
         if tok.len() < 8 || (tok.len() - 8) % 2 != 0 {
-            return Err(bad("expected POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)..."));
+            return Err(bad(
+                "expected POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)...",
+            ));
         }
         let id: u64 = tok[0].parse().map_err(|_| bad("bad POINT3D_ID"))?;
         let xyz = tok[1..4]
@@ -376,7 +394,10 @@ mod tests {
         assert_eq!(back.points, r.points);
         for (id, v) in &r.views {
             let b = &back.views[id];
-            assert_eq!((&b.name, b.camera_id, &b.observations), (&v.name, v.camera_id, &v.observations));
+            assert_eq!(
+                (&b.name, b.camera_id, &b.observations),
+                (&v.name, v.camera_id, &v.observations)
+            );
             let (p, q) = (b.cam_from_world.unwrap(), v.cam_from_world.unwrap());
             assert!(p.rotation.angle_to(&q.rotation) < 1e-12);
             assert!((p.translation - q.translation).norm() < 1e-12);
@@ -388,26 +409,50 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         write_text_model(&sample(), dir.path()).unwrap();
         let images = std::fs::read_to_string(dir.path().join("images.txt")).unwrap();
-        std::fs::write(dir.path().join("images.txt"), images.replace(" 1 img_1.png", " 9 img_1.png")).unwrap();
+        std::fs::write(
+            dir.path().join("images.txt"),
+            images.replace(" 1 img_1.png", " 9 img_1.png"),
+        )
+        .unwrap();
         let err = read_text_model(dir.path()).unwrap_err().to_string();
-        assert!(err.contains("images.txt") && err.contains("line 5") && err.contains("camera 9"), "{err}");
+        assert!(
+            err.contains("images.txt") && err.contains("line 5") && err.contains("camera 9"),
+            "{err}"
+        );
 
-        std::fs::write(dir.path().join("cameras.txt"), "1 PINHOLE 640 480 500 nan 1\n").unwrap();
+        std::fs::write(
+            dir.path().join("cameras.txt"),
+            "1 PINHOLE 640 480 500 nan 1\n",
+        )
+        .unwrap();
         let err = read_text_model(dir.path()).unwrap_err().to_string();
-        assert!(err.contains("cameras.txt") && err.contains("line 1"), "{err}");
+        assert!(
+            err.contains("cameras.txt") && err.contains("line 1"),
+            "{err}"
+        );
         std::fs::remove_file(dir.path().join("cameras.txt")).unwrap();
-        assert!(read_text_model(dir.path()).unwrap_err().to_string().contains("cameras.txt"));
+        assert!(read_text_model(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("cameras.txt"));
     }
 
     #[test]
     fn garbage_never_panics() {
         let dir = tempfile::tempdir().unwrap();
-        let junk: &[&[u8]] = &[b"", b"\xff\xfe\x00", b"1 2 3 4 5 6 7 8 9 10 11 12 13", b"1 PINHOLE", b"#\n\n\n"];
+        let junk: &[&[u8]] = &[
+            b"",
+            b"\xff\xfe\x00",
+            b"1 2 3 4 5 6 7 8 9 10 11 12 13",
+            b"1 PINHOLE",
+            b"#\n\n\n",
+        ];
         for (i, a) in junk.iter().enumerate() {
             for b in junk {
                 std::fs::write(dir.path().join("cameras.txt"), a).unwrap();
                 std::fs::write(dir.path().join("images.txt"), b).unwrap();
-                std::fs::write(dir.path().join("points3D.txt"), junk[(i + 1) % junk.len()]).unwrap();
+                std::fs::write(dir.path().join("points3D.txt"), junk[(i + 1) % junk.len()])
+                    .unwrap();
                 let _ = read_text_model(dir.path());
             }
         }

@@ -14,9 +14,30 @@ const LEGEND_HEIGHT: u32 = 22;
 pub fn turbo(t: f32) -> [u8; 3] {
     let x = t.clamp(0.0, 1.0);
     let poly = |c: [f32; 6]| c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * (c[4] + x * c[5]))));
-    let r = poly([0.135_721_38, 4.615_392_6, -42.660_322, 132.131_08, -152.942_39, 59.286_38]);
-    let g = poly([0.091_402_61, 2.194_188_4, 4.842_966_6, -14.185_033, 4.277_298_7, 2.829_566]);
-    let b = poly([0.106_673_3, 12.641_946, -60.582_05, 110.362_77, -89.903_11, 27.348_25]);
+    let r = poly([
+        0.135_721_38,
+        4.615_392_6,
+        -42.660_32,
+        132.131_08,
+        -152.942_39,
+        59.286_38,
+    ]);
+    let g = poly([
+        0.091_402_61,
+        2.194_188_4,
+        4.842_966_6,
+        -14.185_033,
+        4.277_299,
+        2.829_566,
+    ]);
+    let b = poly([
+        0.106_673_3,
+        12.641_946,
+        -60.582_05,
+        110.362_77,
+        -89.903_11,
+        27.348_25,
+    ]);
     [r, g, b].map(|v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
 }
 
@@ -110,7 +131,10 @@ fn draw_text(img: &mut RgbImage8, x0: u32, y0: u32, s: &str, color: [u8; 3]) {
                 }
                 for dy in 0..GLYPH_SCALE {
                     for dx in 0..GLYPH_SCALE {
-                        let (px, py) = (gx + rx * GLYPH_SCALE + dx, y0 + ry as u32 * GLYPH_SCALE + dy);
+                        let (px, py) = (
+                            gx + rx * GLYPH_SCALE + dx,
+                            y0 + ry as u32 * GLYPH_SCALE + dy,
+                        );
                         if px < img.width() && py < img.height() {
                             img.put_pixel(px, py, image::Rgb(color));
                         }

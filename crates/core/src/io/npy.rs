@@ -44,7 +44,11 @@ pub fn write_npy_f32(path: &Path, rows: usize, cols: usize, data: &[f32]) -> Res
     if data.len() != rows * cols {
         return Err(Error::invalid(
             "npy array",
-            format!("{rows}x{cols} needs {} values, got {}", rows * cols, data.len()),
+            format!(
+                "{rows}x{cols} needs {} values, got {}",
+                rows * cols,
+                data.len()
+            ),
         ));
     }
     super::write_atomic(path, &encode_npy_f32(rows, cols, data))
@@ -182,7 +186,9 @@ mod tests {
     fn reads_files_written_by_numpy() {
         let want = [0.0, 1.5, -2.0, 3.25, 1e-3, 7.0];
         for name in ["numpy_f4_2x3.npy", "numpy_f8_fortran_2x3.npy"] {
-            let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name);
+            let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("tests/fixtures")
+                .join(name);
             let a = read_npy_f32(&p).unwrap();
             assert_eq!((a.rows, a.cols), (2, 3), "{name}");
             for (x, y) in a.data.iter().zip(want) {
@@ -194,7 +200,9 @@ mod tests {
     #[test]
     fn bad_files_give_reasons_not_panics() {
         let good = encode_npy_f32(2, 2, &[1.0, 2.0, 3.0, 4.0]);
-        assert!(decode_npy_f32(&good[..good.len() - 1]).unwrap_err().contains("truncated"));
+        assert!(decode_npy_f32(&good[..good.len() - 1])
+            .unwrap_err()
+            .contains("truncated"));
         assert!(decode_npy_f32(b"hello").is_err());
         for cut in 0..good.len() {
             let _ = decode_npy_f32(&good[..cut]);
@@ -205,7 +213,10 @@ mod tests {
         let pos = good.windows(6).position(|w| w == b"(2, 2)").unwrap();
         let mut three_d = good.clone();
         three_d[pos..pos + 6].copy_from_slice(b"(2,2,)");
-        assert!(decode_npy_f32(&three_d).is_ok(), "a trailing comma is still 2-D");
+        assert!(
+            decode_npy_f32(&three_d).is_ok(),
+            "a trailing comma is still 2-D"
+        );
         three_d[pos..pos + 6].copy_from_slice(b"(2,2,1");
         assert!(decode_npy_f32(&three_d).is_err());
         three_d[pos..pos + 6].copy_from_slice(b"(4,)  ");

@@ -49,7 +49,11 @@ pub fn orbit(
     n: usize,
 ) -> Vec<Rigid3> {
     let full = (arc_deg - 360.0).abs() < 1e-9;
-    let denom = if full { n as f64 } else { (n.max(2) - 1) as f64 };
+    let denom = if full {
+        n as f64
+    } else {
+        (n.max(2) - 1) as f64
+    };
     (0..n)
         .map(|i| {
             let a = (arc_deg * i as f64 / denom).to_radians();
@@ -71,10 +75,17 @@ pub fn walk(
     rng: &mut Rng,
 ) -> Vec<Rigid3> {
     let dir = end - start;
-    let side = dir.cross(&Vector3::z()).try_normalize(1e-12).unwrap_or(Vector3::x());
+    let side = dir
+        .cross(&Vector3::z())
+        .try_normalize(1e-12)
+        .unwrap_or(Vector3::x());
     (0..n)
         .map(|i| {
-            let t = if n > 1 { i as f64 / (n - 1) as f64 } else { 0.0 };
+            let t = if n > 1 {
+                i as f64 / (n - 1) as f64
+            } else {
+                0.0
+            };
             let sway = 0.06 * (t * std::f64::consts::TAU * 1.5).sin();
             let bob = 0.03 * (t * std::f64::consts::TAU * 3.0).sin();
             let eye = start + dir * t + side * sway + Vector3::new(0.0, 0.0, bob);

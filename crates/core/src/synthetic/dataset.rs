@@ -49,7 +49,10 @@ pub fn write_dataset(scene: &SyntheticScene, dir: &Path) -> Result<()> {
         .try_for_each(|i| -> Result<()> {
             let view = scene.render(i)?;
             let name = &scene.names[i];
-            save_png(&view.image.to_rgb8(), &dir.join("images").join(format!("{name}.png")))?;
+            save_png(
+                &view.image.to_rgb8(),
+                &dir.join("images").join(format!("{name}.png")),
+            )?;
             let d = &view.depth;
             npy::write_npy_f32(
                 &dir.join("depth").join(format!("{name}.npy")),

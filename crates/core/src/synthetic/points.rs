@@ -64,21 +64,34 @@ pub fn generate_point_scene(options: &PointSceneOptions) -> PointScene {
     let mut gt = Reconstruction::default();
     gt.cameras.insert(1, camera);
     let positions: Vec<Vector3<f64>> = (0..options.num_points)
-        .map(|_| Vector3::new(rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)))
+        .map(|_| {
+            Vector3::new(
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+            )
+        })
         .collect();
     let n = options.num_views;
     let mut keypoints = Vec::with_capacity(n);
     // For each view: point index -> keypoint index.
     let mut kp_of_point: Vec<Vec<Option<u32>>> = Vec::with_capacity(n);
     for v in 0..n {
-        let t = if n > 1 { v as f64 / (n - 1) as f64 - 0.5 } else { 0.0 };
+        let t = if n > 1 {
+            v as f64 / (n - 1) as f64 - 0.5
+        } else {
+            0.0
+        };
         let a = (options.arc_deg * t).to_radians();
         let eye = Vector3::new(5.0 * a.sin(), -5.0 * a.cos(), rng.range(-0.5, 0.5));
         let pose = jitter(&look_at(eye, Vector3::zeros(), Vector3::z()), 2.0, &mut rng);
         let mut obs: Vec<(usize, Point2<f64>)> = Vec::new();
         for (pi, p) in positions.iter().enumerate() {
             if let Some(px) = camera.project(&pose.transform_vector_point(p)) {
-                let noisy = Point2::new(px.x + options.noise_px * rng.normal(), px.y + options.noise_px * rng.normal());
+                let noisy = Point2::new(
+                    px.x + options.noise_px * rng.normal(),
+                    px.y + options.noise_px * rng.normal(),
+                );
                 if camera.contains(&noisy) {
                     obs.push((pi, noisy));
                 }
@@ -152,9 +165,10 @@ pub fn generate_point_scene(options: &PointSceneOptions) -> PointScene {
             while added < n_out && tries < n_out * 20 {
                 tries += 1;
                 let (i, j) = (rng.below(na) as u32, rng.below(nb) as u32);
-                let true_match = positions.iter().enumerate().any(|(pi, _)| {
-                    kp_of_point[a][pi] == Some(i) && kp_of_point[b][pi] == Some(j)
-                });
+                let true_match = positions
+                    .iter()
+                    .enumerate()
+                    .any(|(pi, _)| kp_of_point[a][pi] == Some(i) && kp_of_point[b][pi] == Some(j));
                 if !true_match {
                     m.push((Match { idx1: i, idx2: j }, false));
                     added += 1;

@@ -29,7 +29,12 @@ pub enum SceneKind {
 
 impl SceneKind {
     /// All presets.
-    pub const ALL: [SceneKind; 4] = [SceneKind::Room, SceneKind::Orbit, SceneKind::Facade, SceneKind::Terrain];
+    pub const ALL: [SceneKind; 4] = [
+        SceneKind::Room,
+        SceneKind::Orbit,
+        SceneKind::Facade,
+        SceneKind::Terrain,
+    ];
 
     /// The preset's name as used on the command line.
     pub fn name(self) -> &'static str {
@@ -49,7 +54,12 @@ impl SceneKind {
         SceneKind::ALL
             .into_iter()
             .find(|k| k.name() == name)
-            .ok_or_else(|| Error::invalid("scene", format!("{name} (known: room, orbit, facade, terrain)")))
+            .ok_or_else(|| {
+                Error::invalid(
+                    "scene",
+                    format!("{name} (known: room, orbit, facade, terrain)"),
+                )
+            })
     }
 }
 
@@ -113,7 +123,10 @@ impl SyntheticScene {
         if options.views == 0 || options.width == 0 || options.height == 0 {
             return Err(Error::invalid(
                 "synthetic scene",
-                format!("{} views of {}x{}", options.views, options.width, options.height),
+                format!(
+                    "{} views of {}x{}",
+                    options.views, options.width, options.height
+                ),
             ));
         }
         let focal = options
@@ -137,7 +150,9 @@ impl SyntheticScene {
         cam_from_world: Vec<Rigid3>,
         options: &SceneOptions,
     ) -> SyntheticScene {
-        let names = (0..cam_from_world.len()).map(|i| format!("frame_{i:04}")).collect();
+        let names = (0..cam_from_world.len())
+            .map(|i| format!("frame_{i:04}"))
+            .collect();
         SyntheticScene {
             scene,
             camera,
@@ -152,10 +167,12 @@ impl SyntheticScene {
     /// # Errors
     /// As [`render_view`]; [`Error::Invalid`] for an out-of-range index.
     pub fn render(&self, i: usize) -> Result<RenderedView> {
-        let pose = self
-            .cam_from_world
-            .get(i)
-            .ok_or_else(|| Error::invalid("view index", format!("{i} of {}", self.cam_from_world.len())))?;
+        let pose = self.cam_from_world.get(i).ok_or_else(|| {
+            Error::invalid(
+                "view index",
+                format!("{i} of {}", self.cam_from_world.len()),
+            )
+        })?;
         let mut rng = Rng::derive(self.options.seed, 1_000_003 + i as u64);
         let j = self.options.exposure_jitter;
         let render = RenderOptions {
@@ -198,25 +215,119 @@ fn room(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> {
         ..Scene::default()
     };
     let (hx, hy, hz) = (3.0, 2.5, 2.8);
-    let wall = tex(&mut s, TextureKind::Marble { vein: jittered_color([0.55, 0.5, 0.45], rng, 0.1), base: jittered_color([0.85, 0.82, 0.76], rng, 0.05) }, rng)?;
-    let bricks = tex(&mut s, TextureKind::Bricks { brick: jittered_color([0.62, 0.3, 0.22], rng, 0.08), mortar: [0.78, 0.76, 0.72] }, rng)?;
-    let floor = tex(&mut s, TextureKind::Stripes { a: [0.45, 0.3, 0.18], b: [0.6, 0.42, 0.26], count: 16 }, rng)?;
-    let ceiling = tex(&mut s, TextureKind::LowTexture { color: [0.92, 0.92, 0.9], amplitude: 0.02 }, rng)?;
-    let wood = tex(&mut s, TextureKind::Noise { a: [0.35, 0.2, 0.1], b: [0.7, 0.5, 0.3], frequency: 8.0 }, rng)?;
-    let cloth = tex(&mut s, TextureKind::Noise { a: jittered_color([0.2, 0.3, 0.5], rng, 0.1), b: [0.8, 0.8, 0.7], frequency: 16.0 }, rng)?;
-    let stripes = tex(&mut s, TextureKind::Stripes { a: [0.8, 0.2, 0.2], b: [0.9, 0.9, 0.85], count: 6 }, rng)?;
+    let wall = tex(
+        &mut s,
+        TextureKind::Marble {
+            vein: jittered_color([0.55, 0.5, 0.45], rng, 0.1),
+            base: jittered_color([0.85, 0.82, 0.76], rng, 0.05),
+        },
+        rng,
+    )?;
+    let bricks = tex(
+        &mut s,
+        TextureKind::Bricks {
+            brick: jittered_color([0.62, 0.3, 0.22], rng, 0.08),
+            mortar: [0.78, 0.76, 0.72],
+        },
+        rng,
+    )?;
+    let floor = tex(
+        &mut s,
+        TextureKind::Stripes {
+            a: [0.45, 0.3, 0.18],
+            b: [0.6, 0.42, 0.26],
+            count: 16,
+        },
+        rng,
+    )?;
+    let ceiling = tex(
+        &mut s,
+        TextureKind::LowTexture {
+            color: [0.92, 0.92, 0.9],
+            amplitude: 0.02,
+        },
+        rng,
+    )?;
+    let wood = tex(
+        &mut s,
+        TextureKind::Noise {
+            a: [0.35, 0.2, 0.1],
+            b: [0.7, 0.5, 0.3],
+            frequency: 8.0,
+        },
+        rng,
+    )?;
+    let cloth = tex(
+        &mut s,
+        TextureKind::Noise {
+            a: jittered_color([0.2, 0.3, 0.5], rng, 0.1),
+            b: [0.8, 0.8, 0.7],
+            frequency: 16.0,
+        },
+        rng,
+    )?;
+    let stripes = tex(
+        &mut s,
+        TextureKind::Stripes {
+            a: [0.8, 0.2, 0.2],
+            b: [0.9, 0.9, 0.85],
+            count: 6,
+        },
+        rng,
+    )?;
     let gravel = photo(&mut s, Photo::Gravel)?;
 
     // Shell: floor, ceiling, four walls (normals inward).
-    s.meshes.push(Mesh::quad(Vector3::new(-hx, -hy, 0.0), Vector3::new(2.0 * hx, 0.0, 0.0), Vector3::new(0.0, 2.0 * hy, 0.0), 1.0, floor));
-    s.meshes.push(Mesh::quad(Vector3::new(-hx, hy, hz), Vector3::new(2.0 * hx, 0.0, 0.0), Vector3::new(0.0, -2.0 * hy, 0.0), 2.0, ceiling));
-    s.meshes.push(Mesh::quad(Vector3::new(-hx, hy, 0.0), Vector3::new(2.0 * hx, 0.0, 0.0), Vector3::new(0.0, 0.0, hz), 1.2, bricks)); // far wall (+y)
-    s.meshes.push(Mesh::quad(Vector3::new(hx, -hy, 0.0), Vector3::new(-2.0 * hx, 0.0, 0.0), Vector3::new(0.0, 0.0, hz), 1.5, wall)); // near wall (-y)
-    s.meshes.push(Mesh::quad(Vector3::new(-hx, -hy, 0.0), Vector3::new(0.0, 2.0 * hy, 0.0), Vector3::new(0.0, 0.0, hz), 1.5, wall)); // left (-x)
-    s.meshes.push(Mesh::quad(Vector3::new(hx, hy, 0.0), Vector3::new(0.0, -2.0 * hy, 0.0), Vector3::new(0.0, 0.0, hz), 1.2, bricks)); // right (+x)
+    s.meshes.push(Mesh::quad(
+        Vector3::new(-hx, -hy, 0.0),
+        Vector3::new(2.0 * hx, 0.0, 0.0),
+        Vector3::new(0.0, 2.0 * hy, 0.0),
+        1.0,
+        floor,
+    ));
+    s.meshes.push(Mesh::quad(
+        Vector3::new(-hx, hy, hz),
+        Vector3::new(2.0 * hx, 0.0, 0.0),
+        Vector3::new(0.0, -2.0 * hy, 0.0),
+        2.0,
+        ceiling,
+    ));
+    s.meshes.push(Mesh::quad(
+        Vector3::new(-hx, hy, 0.0),
+        Vector3::new(2.0 * hx, 0.0, 0.0),
+        Vector3::new(0.0, 0.0, hz),
+        1.2,
+        bricks,
+    )); // far wall (+y)
+    s.meshes.push(Mesh::quad(
+        Vector3::new(hx, -hy, 0.0),
+        Vector3::new(-2.0 * hx, 0.0, 0.0),
+        Vector3::new(0.0, 0.0, hz),
+        1.5,
+        wall,
+    )); // near wall (-y)
+    s.meshes.push(Mesh::quad(
+        Vector3::new(-hx, -hy, 0.0),
+        Vector3::new(0.0, 2.0 * hy, 0.0),
+        Vector3::new(0.0, 0.0, hz),
+        1.5,
+        wall,
+    )); // left (-x)
+    s.meshes.push(Mesh::quad(
+        Vector3::new(hx, hy, 0.0),
+        Vector3::new(0.0, -2.0 * hy, 0.0),
+        Vector3::new(0.0, 0.0, hz),
+        1.2,
+        bricks,
+    )); // right (+x)
 
     // Posters: photographs hung 1 cm in front of the walls.
-    let posters = [Photo::Astronaut, Photo::Chelsea, Photo::Rocket, Photo::Coffee];
+    let posters = [
+        Photo::Astronaut,
+        Photo::Chelsea,
+        Photo::Rocket,
+        Photo::Coffee,
+    ];
     let mut xs = [-2.2, -0.9, 0.5, 1.8];
     for x in xs.iter_mut() {
         *x += rng.range(-0.15, 0.15);
@@ -225,22 +336,91 @@ fn room(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> {
         let t = photo(&mut s, p)?;
         let size = rng.range(0.7, 0.95);
         let z0 = rng.range(1.0, 1.4);
-        s.meshes.push(Mesh::quad(Vector3::new(x, hy - 0.01, z0), Vector3::new(size, 0.0, 0.0), Vector3::new(0.0, 0.0, size), size, t));
+        s.meshes.push(Mesh::quad(
+            Vector3::new(x, hy - 0.01, z0),
+            Vector3::new(size, 0.0, 0.0),
+            Vector3::new(0.0, 0.0, size),
+            size,
+            t,
+        ));
     }
     let side = photo(&mut s, Photo::Grass)?;
-    s.meshes.push(Mesh::quad(Vector3::new(-hx + 0.01, 0.2, 0.9), Vector3::new(0.0, 1.2, 0.0), Vector3::new(0.0, 0.0, 1.0), 1.0, side));
+    s.meshes.push(Mesh::quad(
+        Vector3::new(-hx + 0.01, 0.2, 0.9),
+        Vector3::new(0.0, 1.2, 0.0),
+        Vector3::new(0.0, 0.0, 1.0),
+        1.0,
+        side,
+    ));
 
     // Furniture: a table, a cabinet, boxes, a ball, a column.
     let tx = rng.range(-0.6, 0.6);
-    s.meshes.push(Mesh::cuboid(Vector3::new(tx, 1.0, 0.375), Vector3::new(0.7, 0.4, 0.375), rng.range(-0.2, 0.2), 0.8, wood, false));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(tx, 1.0, 0.375),
+        Vector3::new(0.7, 0.4, 0.375),
+        rng.range(-0.2, 0.2),
+        0.8,
+        wood,
+        false,
+    ));
     let coffee = photo(&mut s, Photo::Coffee)?;
-    s.meshes.push(Mesh::cuboid(Vector3::new(tx - 0.3, 1.0, 0.9), Vector3::new(0.15, 0.15, 0.15), rng.range(0.0, 1.0), 0.3, coffee, false));
-    s.meshes.push(Mesh::cuboid(Vector3::new(2.2, 1.8, 0.6), Vector3::new(0.5, 0.35, 0.6), 0.0, 0.7, cloth, false));
-    s.meshes.push(Mesh::cuboid(Vector3::new(-2.0, 1.5, 0.3), Vector3::new(0.3, 0.3, 0.3), rng.range(0.0, 1.5), 0.5, gravel, false));
-    let marble = tex(&mut s, TextureKind::Marble { vein: [0.2, 0.25, 0.3], base: [0.8, 0.82, 0.85] }, rng)?;
-    s.meshes.push(Mesh::sphere(Vector3::new(tx + 0.4, 1.0, 0.75 + 0.18), 0.18, 24, 2.0, marble).with_specular(0.3));
-    s.meshes.push(Mesh::cylinder(Vector3::new(1.2 + rng.range(-0.2, 0.2), 0.2, 0.0), 0.2, 1.1, 32, 0.6, stripes));
-    s.meshes.push(Mesh::sphere(Vector3::new(-1.0, 0.4, 0.25), 0.25, 24, 3.0, cloth));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(tx - 0.3, 1.0, 0.9),
+        Vector3::new(0.15, 0.15, 0.15),
+        rng.range(0.0, 1.0),
+        0.3,
+        coffee,
+        false,
+    ));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(2.2, 1.8, 0.6),
+        Vector3::new(0.5, 0.35, 0.6),
+        0.0,
+        0.7,
+        cloth,
+        false,
+    ));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(-2.0, 1.5, 0.3),
+        Vector3::new(0.3, 0.3, 0.3),
+        rng.range(0.0, 1.5),
+        0.5,
+        gravel,
+        false,
+    ));
+    let marble = tex(
+        &mut s,
+        TextureKind::Marble {
+            vein: [0.2, 0.25, 0.3],
+            base: [0.8, 0.82, 0.85],
+        },
+        rng,
+    )?;
+    s.meshes.push(
+        Mesh::sphere(
+            Vector3::new(tx + 0.4, 1.0, 0.75 + 0.18),
+            0.18,
+            24,
+            2.0,
+            marble,
+        )
+        .with_specular(0.3),
+    );
+    s.meshes.push(Mesh::cylinder(
+        Vector3::new(1.2 + rng.range(-0.2, 0.2), 0.2, 0.0),
+        0.2,
+        1.1,
+        32,
+        0.6,
+        stripes,
+    ));
+    s.meshes.push(Mesh::sphere(
+        Vector3::new(-1.0, 0.4, 0.25),
+        0.25,
+        24,
+        3.0,
+        cloth,
+    ));
 
     let start = Vector3::new(-1.6 + rng.range(-0.2, 0.2), -1.6, 1.5);
     let end = Vector3::new(1.6 + rng.range(-0.2, 0.2), -1.3, 1.45);
@@ -263,20 +443,93 @@ fn orbit_scene(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> 
         ..Scene::default()
     };
     let grass = photo(&mut s, Photo::Grass)?;
-    let hall = tex(&mut s, TextureKind::Bricks { brick: jittered_color([0.55, 0.5, 0.45], rng, 0.1), mortar: [0.3, 0.3, 0.3] }, rng)?;
-    let wood = tex(&mut s, TextureKind::Noise { a: [0.4, 0.25, 0.12], b: [0.75, 0.55, 0.35], frequency: 8.0 }, rng)?;
-    s.meshes.push(Mesh::quad(Vector3::new(-9.0, -9.0, 0.0), Vector3::new(18.0, 0.0, 0.0), Vector3::new(0.0, 18.0, 0.0), 1.5, grass));
+    let hall = tex(
+        &mut s,
+        TextureKind::Bricks {
+            brick: jittered_color([0.55, 0.5, 0.45], rng, 0.1),
+            mortar: [0.3, 0.3, 0.3],
+        },
+        rng,
+    )?;
+    let wood = tex(
+        &mut s,
+        TextureKind::Noise {
+            a: [0.4, 0.25, 0.12],
+            b: [0.75, 0.55, 0.35],
+            frequency: 8.0,
+        },
+        rng,
+    )?;
+    s.meshes.push(Mesh::quad(
+        Vector3::new(-9.0, -9.0, 0.0),
+        Vector3::new(18.0, 0.0, 0.0),
+        Vector3::new(0.0, 18.0, 0.0),
+        1.5,
+        grass,
+    ));
     // The hall's floor sits 1 cm below the grass so the two never fight in the z-buffer.
-    s.meshes.push(Mesh::cuboid(Vector3::new(0.0, 0.0, 2.99), Vector3::new(9.0, 9.0, 3.0), 0.0, 2.0, hall, true));
-    s.meshes.push(Mesh::cuboid(Vector3::new(0.0, 0.0, 0.35), Vector3::new(0.9, 0.9, 0.35), 0.0, 0.8, wood, false));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(0.0, 0.0, 2.99),
+        Vector3::new(9.0, 9.0, 3.0),
+        0.0,
+        2.0,
+        hall,
+        true,
+    ));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(0.0, 0.0, 0.35),
+        Vector3::new(0.9, 0.9, 0.35),
+        0.0,
+        0.8,
+        wood,
+        false,
+    ));
     let chelsea = photo(&mut s, Photo::Chelsea)?;
     let astronaut = photo(&mut s, Photo::Astronaut)?;
-    let marble = tex(&mut s, TextureKind::Marble { vein: [0.25, 0.2, 0.15], base: [0.85, 0.8, 0.75] }, rng)?;
-    let stripes = tex(&mut s, TextureKind::Stripes { a: [0.15, 0.35, 0.6], b: [0.9, 0.85, 0.6], count: 8 }, rng)?;
-    s.meshes.push(Mesh::cuboid(Vector3::new(-0.35, -0.3, 0.95), Vector3::new(0.25, 0.25, 0.25), rng.range(0.0, 1.5), 0.5, chelsea, false));
-    s.meshes.push(Mesh::cuboid(Vector3::new(0.4, 0.35, 0.85), Vector3::new(0.2, 0.3, 0.15), rng.range(0.0, 1.5), 0.5, astronaut, false));
-    s.meshes.push(Mesh::sphere(Vector3::new(0.35, -0.35, 0.95), 0.25, 32, 2.0, marble).with_specular(0.4));
-    s.meshes.push(Mesh::cylinder(Vector3::new(-0.4, 0.45, 0.7), 0.15, 0.6, 32, 0.4, stripes));
+    let marble = tex(
+        &mut s,
+        TextureKind::Marble {
+            vein: [0.25, 0.2, 0.15],
+            base: [0.85, 0.8, 0.75],
+        },
+        rng,
+    )?;
+    let stripes = tex(
+        &mut s,
+        TextureKind::Stripes {
+            a: [0.15, 0.35, 0.6],
+            b: [0.9, 0.85, 0.6],
+            count: 8,
+        },
+        rng,
+    )?;
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(-0.35, -0.3, 0.95),
+        Vector3::new(0.25, 0.25, 0.25),
+        rng.range(0.0, 1.5),
+        0.5,
+        chelsea,
+        false,
+    ));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(0.4, 0.35, 0.85),
+        Vector3::new(0.2, 0.3, 0.15),
+        rng.range(0.0, 1.5),
+        0.5,
+        astronaut,
+        false,
+    ));
+    s.meshes.push(
+        Mesh::sphere(Vector3::new(0.35, -0.35, 0.95), 0.25, 32, 2.0, marble).with_specular(0.4),
+    );
+    s.meshes.push(Mesh::cylinder(
+        Vector3::new(-0.4, 0.45, 0.7),
+        0.15,
+        0.6,
+        32,
+        0.4,
+        stripes,
+    ));
     let target = Vector3::new(0.0, 0.0, 0.75);
     let mut poses = orbit(Vector3::zeros(), target, 3.0, 1.7, o.orbit_arc_deg, o.views);
     for p in poses.iter_mut() {
@@ -294,11 +547,46 @@ fn facade(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> {
     };
     let bricks = photo(&mut s, Photo::Brick)?;
     let gravel = photo(&mut s, Photo::Gravel)?;
-    let frame = tex(&mut s, TextureKind::Noise { a: [0.85, 0.85, 0.82], b: [0.7, 0.7, 0.68], frequency: 16.0 }, rng)?;
-    let glass = tex(&mut s, TextureKind::Gradient { a: [0.15, 0.2, 0.3], b: [0.3, 0.38, 0.5] }, rng)?;
-    let door = tex(&mut s, TextureKind::Stripes { a: [0.35, 0.18, 0.1], b: [0.45, 0.25, 0.12], count: 10 }, rng)?;
-    s.meshes.push(Mesh::quad(Vector3::new(-6.0, 0.0, 0.0), Vector3::new(12.0, 0.0, 0.0), Vector3::new(0.0, 0.0, 7.0), 1.2, bricks));
-    s.meshes.push(Mesh::quad(Vector3::new(-8.0, -12.0, 0.0), Vector3::new(16.0, 0.0, 0.0), Vector3::new(0.0, 12.0, 0.0), 1.5, gravel));
+    let frame = tex(
+        &mut s,
+        TextureKind::Noise {
+            a: [0.85, 0.85, 0.82],
+            b: [0.7, 0.7, 0.68],
+            frequency: 16.0,
+        },
+        rng,
+    )?;
+    let glass = tex(
+        &mut s,
+        TextureKind::Gradient {
+            a: [0.15, 0.2, 0.3],
+            b: [0.3, 0.38, 0.5],
+        },
+        rng,
+    )?;
+    let door = tex(
+        &mut s,
+        TextureKind::Stripes {
+            a: [0.35, 0.18, 0.1],
+            b: [0.45, 0.25, 0.12],
+            count: 10,
+        },
+        rng,
+    )?;
+    s.meshes.push(Mesh::quad(
+        Vector3::new(-6.0, 0.0, 0.0),
+        Vector3::new(12.0, 0.0, 0.0),
+        Vector3::new(0.0, 0.0, 7.0),
+        1.2,
+        bricks,
+    ));
+    s.meshes.push(Mesh::quad(
+        Vector3::new(-8.0, -12.0, 0.0),
+        Vector3::new(16.0, 0.0, 0.0),
+        Vector3::new(0.0, 12.0, 0.0),
+        1.5,
+        gravel,
+    ));
     for floor in 0..2 {
         for k in 0..5 {
             let x = -4.8 + 2.4 * f64::from(k) + rng.range(-0.1, 0.1);
@@ -307,18 +595,84 @@ fn facade(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> {
                 continue;
             }
             // Frame (protruding 10 cm) with the glass 2 cm in front of the wall inside it.
-            s.meshes.push(Mesh::cuboid(Vector3::new(x, -0.05, z + 0.75), Vector3::new(0.7, 0.05, 0.08), 0.0, 0.5, frame, false));
-            s.meshes.push(Mesh::cuboid(Vector3::new(x, -0.05, z - 0.75), Vector3::new(0.7, 0.05, 0.08), 0.0, 0.5, frame, false));
-            s.meshes.push(Mesh::cuboid(Vector3::new(x - 0.62, -0.05, z), Vector3::new(0.08, 0.05, 0.67), 0.0, 0.5, frame, false));
-            s.meshes.push(Mesh::cuboid(Vector3::new(x + 0.62, -0.05, z), Vector3::new(0.08, 0.05, 0.67), 0.0, 0.5, frame, false));
-            s.meshes.push(Mesh::quad(Vector3::new(x - 0.54, -0.02, z - 0.67), Vector3::new(1.08, 0.0, 0.0), Vector3::new(0.0, 0.0, 1.34), 1.34, glass).with_specular(0.6));
+            s.meshes.push(Mesh::cuboid(
+                Vector3::new(x, -0.05, z + 0.75),
+                Vector3::new(0.7, 0.05, 0.08),
+                0.0,
+                0.5,
+                frame,
+                false,
+            ));
+            s.meshes.push(Mesh::cuboid(
+                Vector3::new(x, -0.05, z - 0.75),
+                Vector3::new(0.7, 0.05, 0.08),
+                0.0,
+                0.5,
+                frame,
+                false,
+            ));
+            s.meshes.push(Mesh::cuboid(
+                Vector3::new(x - 0.62, -0.05, z),
+                Vector3::new(0.08, 0.05, 0.67),
+                0.0,
+                0.5,
+                frame,
+                false,
+            ));
+            s.meshes.push(Mesh::cuboid(
+                Vector3::new(x + 0.62, -0.05, z),
+                Vector3::new(0.08, 0.05, 0.67),
+                0.0,
+                0.5,
+                frame,
+                false,
+            ));
+            s.meshes.push(
+                Mesh::quad(
+                    Vector3::new(x - 0.54, -0.02, z - 0.67),
+                    Vector3::new(1.08, 0.0, 0.0),
+                    Vector3::new(0.0, 0.0, 1.34),
+                    1.34,
+                    glass,
+                )
+                .with_specular(0.6),
+            );
         }
     }
-    s.meshes.push(Mesh::cuboid(Vector3::new(0.0, -0.06, 1.1), Vector3::new(0.6, 0.06, 1.1), 0.0, 2.2, door, false));
-    let wood = tex(&mut s, TextureKind::Noise { a: [0.3, 0.2, 0.1], b: [0.6, 0.45, 0.3], frequency: 16.0 }, rng)?;
-    s.meshes.push(Mesh::cuboid(Vector3::new(-2.5 + rng.range(-0.5, 0.5), -1.2, 0.25), Vector3::new(0.9, 0.25, 0.25), 0.0, 0.6, wood, false));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(0.0, -0.06, 1.1),
+        Vector3::new(0.6, 0.06, 1.1),
+        0.0,
+        2.2,
+        door,
+        false,
+    ));
+    let wood = tex(
+        &mut s,
+        TextureKind::Noise {
+            a: [0.3, 0.2, 0.1],
+            b: [0.6, 0.45, 0.3],
+            frequency: 16.0,
+        },
+        rng,
+    )?;
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(-2.5 + rng.range(-0.5, 0.5), -1.2, 0.25),
+        Vector3::new(0.9, 0.25, 0.25),
+        0.0,
+        0.6,
+        wood,
+        false,
+    ));
     let planter = photo(&mut s, Photo::Grass)?;
-    s.meshes.push(Mesh::cuboid(Vector3::new(2.8, -1.0, 0.35), Vector3::new(0.4, 0.4, 0.35), 0.3, 0.5, planter, false));
+    s.meshes.push(Mesh::cuboid(
+        Vector3::new(2.8, -1.0, 0.35),
+        Vector3::new(0.4, 0.4, 0.35),
+        0.3,
+        0.5,
+        planter,
+        false,
+    ));
     let poses = walk(
         Vector3::new(-3.0, -7.0, 1.7),
         Vector3::new(3.0, -7.0, 1.7),
@@ -338,23 +692,51 @@ fn terrain(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> {
         ..Scene::default()
     };
     let ground = photo(&mut s, Photo::Gravel)?;
-    let (a, b, c) = (rng.range(0.0, 6.0), rng.range(0.0, 6.0), rng.range(0.8, 1.6));
-    let height = move |x: f64, y: f64| c * ((0.25 * x + a).sin() * (0.3 * y + b).cos()) + 0.4 * (0.7 * x - 0.5 * y).sin();
-    s.meshes.push(Mesh::height_field((-20.0, 20.0), (-15.0, 15.0), 121, 2.0, ground, height));
+    let (a, b, c) = (
+        rng.range(0.0, 6.0),
+        rng.range(0.0, 6.0),
+        rng.range(0.8, 1.6),
+    );
+    let height = move |x: f64, y: f64| {
+        c * ((0.25 * x + a).sin() * (0.3 * y + b).cos()) + 0.4 * (0.7 * x - 0.5 * y).sin()
+    };
+    s.meshes.push(Mesh::height_field(
+        (-20.0, 20.0),
+        (-15.0, 15.0),
+        121,
+        2.0,
+        ground,
+        height,
+    ));
     let roofs = [Photo::Brick, Photo::Coffee, Photo::Rocket];
     for k in 0..6 {
         let t = photo(&mut s, roofs[k % roofs.len()])?;
         let (x, y) = (rng.range(-12.0, 12.0), rng.range(-6.0, 6.0));
         let z = height(x, y);
-        s.meshes.push(Mesh::cuboid(Vector3::new(x, y, z + 0.8), Vector3::new(1.2, 0.9, 1.2), rng.range(0.0, 3.0), 1.5, t, false));
+        s.meshes.push(Mesh::cuboid(
+            Vector3::new(x, y, z + 0.8),
+            Vector3::new(1.2, 0.9, 1.2),
+            rng.range(0.0, 3.0),
+            1.5,
+            t,
+            false,
+        ));
     }
     let n = o.views.max(1);
     let poses = (0..n)
         .map(|i| {
-            let t = if n > 1 { i as f64 / (n - 1) as f64 } else { 0.5 };
+            let t = if n > 1 {
+                i as f64 / (n - 1) as f64
+            } else {
+                0.5
+            };
             let x = -8.0 + 16.0 * t;
             let eye = Vector3::new(x, -9.0, 12.0);
-            jitter(&look_at(eye, Vector3::new(x, 2.0, 0.0), Vector3::z()), 0.5, rng)
+            jitter(
+                &look_at(eye, Vector3::new(x, 2.0, 0.0), Vector3::z()),
+                0.5,
+                rng,
+            )
         })
         .collect();
     Ok((s, poses))
@@ -367,12 +749,21 @@ mod tests {
     #[test]
     fn presets_build_and_every_view_sees_geometry() {
         for kind in SceneKind::ALL {
-            let o = SceneOptions { views: 3, width: 80, height: 60, ..Default::default() };
+            let o = SceneOptions {
+                views: 3,
+                width: 80,
+                height: 60,
+                ..Default::default()
+            };
             let sc = SyntheticScene::preset(kind, &o).unwrap();
             assert_eq!(sc.cam_from_world.len(), 3);
             for v in sc.render_all().unwrap() {
                 let frac = v.depth.valid_count() as f64 / (80.0 * 60.0);
-                assert!(frac > 0.5, "{}: only {frac} of pixels hit geometry", kind.name());
+                assert!(
+                    frac > 0.5,
+                    "{}: only {frac} of pixels hit geometry",
+                    kind.name()
+                );
             }
         }
         assert!(SceneKind::from_name("castle").is_err());

@@ -83,7 +83,10 @@ pub fn render_view(
 ) -> Result<RenderedView> {
     let s = options.supersampling;
     if s == 0 || s % 2 == 0 {
-        return Err(Error::invalid("supersampling", format!("{s} (must be odd)")));
+        return Err(Error::invalid(
+            "supersampling",
+            format!("{s} (must be odd)"),
+        ));
     }
     Camera::Pinhole(*camera).validate()?;
     let sf = f64::from(s);
@@ -123,17 +126,19 @@ pub fn render_view(
         });
 
     if options.noise_sigma > 0.0 || (options.exposure - 1.0).abs() > f32::EPSILON {
-        rgb.par_chunks_mut(w * 3).enumerate().for_each(|(row, line)| {
-            let mut rng = Rng::derive(options.noise_seed, row as u64);
-            for v in line.iter_mut() {
-                let noise = if options.noise_sigma > 0.0 {
-                    options.noise_sigma * rng.normal() as f32
-                } else {
-                    0.0
-                };
-                *v = (*v * options.exposure + noise).clamp(0.0, 1.0);
-            }
-        });
+        rgb.par_chunks_mut(w * 3)
+            .enumerate()
+            .for_each(|(row, line)| {
+                let mut rng = Rng::derive(options.noise_seed, row as u64);
+                for v in line.iter_mut() {
+                    let noise = if options.noise_sigma > 0.0 {
+                        options.noise_sigma * rng.normal() as f32
+                    } else {
+                        0.0
+                    };
+                    *v = (*v * options.exposure + noise).clamp(0.0, 1.0);
+                }
+            });
     }
     Ok(RenderedView {
         image: ImageF32::from_vec(camera.width, camera.height, 3, rgb)?,
@@ -171,7 +176,12 @@ fn lerp_vertex(a: &ClipVertex, b: &ClipVertex, t: f64) -> ClipVertex {
     }
 }
 
-fn clip_and_project(scene: &Scene, cam_from_world: &Rigid3, proj: &Projector, near: f64) -> Vec<CamTriangle> {
+fn clip_and_project(
+    scene: &Scene,
+    cam_from_world: &Rigid3,
+    proj: &Projector,
+    near: f64,
+) -> Vec<CamTriangle> {
     let mut out = Vec::new();
     for (mesh_idx, mesh) in scene.meshes.iter().enumerate() {
         let cam_verts: Vec<ClipVertex> = mesh
@@ -244,7 +254,11 @@ impl CamTriangle {
     /// Perspective-correct barycentrics and z-depth from screen barycentrics.
     #[inline]
     fn perspective(&self, b: &[f64; 3]) -> ([f64; 3], f64) {
-        let w = [b[0] * self.inv_z[0], b[1] * self.inv_z[1], b[2] * self.inv_z[2]];
+        let w = [
+            b[0] * self.inv_z[0],
+            b[1] * self.inv_z[1],
+            b[2] * self.inv_z[2],
+        ];
         let inv_z = w[0] + w[1] + w[2];
         ([w[0] / inv_z, w[1] / inv_z, w[2] / inv_z], 1.0 / inv_z)
     }
@@ -284,9 +298,21 @@ fn render_band(
         let xs = tri.screen.map(|p| p.x);
         let ys = tri.screen.map(|p| p.y);
         let min_x = xs.iter().copied().fold(f64::INFINITY, f64::min).max(0.0);
-        let max_xx = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max).min(max_x);
-        let min_y = ys.iter().copied().fold(f64::INFINITY, f64::min).max(band_top);
-        let max_y = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max).min(band_bottom);
+        let max_xx = xs
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+            .min(max_x);
+        let min_y = ys
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            .max(band_top);
+        let max_y = ys
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+            .min(band_bottom);
         if min_x >= max_xx || min_y >= max_y {
             continue;
         }
@@ -335,7 +361,10 @@ fn render_band(
                         background
                     } else {
                         let tri = &triangles[id as usize];
-                        let p = Vector2::new((x * s + dx) as f64 + 0.5, (sy0 + y * s + dy) as f64 + 0.5);
+                        let p = Vector2::new(
+                            (x * s + dx) as f64 + 0.5,
+                            (sy0 + y * s + dy) as f64 + 0.5,
+                        );
                         shade(scene, tri, &p, world_from_cam, light, options)
                     };
                     for c in 0..3 {
@@ -344,12 +373,15 @@ fn render_band(
                 }
             }
             let o = (y * target.width + x) * 3;
-            for c in 0..3 {
-                target.rgb[o + c] = (acc[c] * inv_count).clamp(0.0, 1.0);
+            for (dst, a) in target.rgb[o..o + 3].iter_mut().zip(acc) {
+                *dst = (a * inv_count).clamp(0.0, 1.0);
             }
             let kc = (y * s + centre) * sw + x * s + centre;
-            target.depth[y * target.width + x] =
-                if tri_id[kc] == u32::MAX { 0.0 } else { zbuf[kc] as f32 };
+            target.depth[y * target.width + x] = if tri_id[kc] == u32::MAX {
+                0.0
+            } else {
+                zbuf[kc] as f32
+            };
         }
     }
 }
@@ -380,7 +412,8 @@ fn shade(
     let intensity = light.ambient + light.diffuse * lambert;
     let mut color = albedo.map(|a| a * intensity);
     if options.specular && mesh.specular > 0.0 {
-        let point_in_cam = tri.point_in_cam[0] * pc[0] + tri.point_in_cam[1] * pc[1] + tri.point_in_cam[2] * pc[2];
+        let point_in_cam =
+            tri.point_in_cam[0] * pc[0] + tri.point_in_cam[1] * pc[1] + tri.point_in_cam[2] * pc[2];
         let to_eye = world_from_cam.rotate_vector(&(-point_in_cam)).normalize();
         let half = (to_eye + light.direction).normalize();
         let spec = mesh.specular * (normal.dot(&half).max(0.0) as f32).powf(40.0);
@@ -419,7 +452,11 @@ mod tests {
             t,
         ));
         let cam = PinholeCamera::centered(64, 48, 50.0);
-        let pose = look_at(Vector3::new(0.0, 0.0, 1.0), Vector3::new(0.0, 3.0, 0.0), Vector3::z());
+        let pose = look_at(
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(0.0, 3.0, 0.0),
+            Vector3::z(),
+        );
         let view = render_view(&scene, &cam, &pose, &RenderOptions::default()).unwrap();
         let camera = Camera::Pinhole(cam);
         let mut checked = 0;
@@ -427,7 +464,11 @@ mod tests {
             for x in 0..64 {
                 if let Some(p) = view.depth.point_in_cam(x, y, &camera) {
                     let world = pose.inverse().transform_vector_point(&p);
-                    assert!(world.z.abs() < 1e-5, "pixel ({x},{y}) at height {}", world.z);
+                    assert!(
+                        world.z.abs() < 1e-5,
+                        "pixel ({x},{y}) at height {}",
+                        world.z
+                    );
                     checked += 1;
                 }
             }
@@ -435,7 +476,16 @@ mod tests {
         // The lower part of the image sees the floor, the top sees the background.
         assert!(checked > 64 * 20, "{checked}");
         assert_eq!(view.depth.get(32, 0), None);
-        assert!(render_view(&scene, &cam, &pose, &RenderOptions { supersampling: 2, ..Default::default() }).is_err());
+        assert!(render_view(
+            &scene,
+            &cam,
+            &pose,
+            &RenderOptions {
+                supersampling: 2,
+                ..Default::default()
+            }
+        )
+        .is_err());
     }
 }
 
@@ -457,13 +507,22 @@ mod exactness_tests {
     fn depth_at(view: &RenderedView, x: f64, y: f64) -> Option<f64> {
         let (u, v) = (x - 0.5, y - 0.5);
         let (x0, y0) = (u.floor(), v.floor());
-        if x0 < 0.0 || y0 < 0.0 || x0 + 1.0 >= f64::from(view.depth.width) || y0 + 1.0 >= f64::from(view.depth.height) {
+        if x0 < 0.0
+            || y0 < 0.0
+            || x0 + 1.0 >= f64::from(view.depth.width)
+            || y0 + 1.0 >= f64::from(view.depth.height)
+        {
             return None;
         }
         let (fx, fy) = (u - x0, v - y0);
         let (x0, y0) = (x0 as u32, y0 as u32);
         let inv = |xx, yy| view.depth.get(xx, yy).map(|d| 1.0 / f64::from(d));
-        let (a, b, c, d) = (inv(x0, y0)?, inv(x0 + 1, y0)?, inv(x0, y0 + 1)?, inv(x0 + 1, y0 + 1)?);
+        let (a, b, c, d) = (
+            inv(x0, y0)?,
+            inv(x0 + 1, y0)?,
+            inv(x0, y0 + 1)?,
+            inv(x0 + 1, y0 + 1)?,
+        );
         let top = a * (1.0 - fx) + b * fx;
         let bottom = c * (1.0 - fx) + d * fx;
         Some(1.0 / (top * (1.0 - fy) + bottom * fy))
@@ -482,10 +541,14 @@ mod exactness_tests {
                 if gx.hypot(gy) < 0.02 {
                     continue;
                 }
-                let Some(p) = a.depth.point_in_cam(x, y, &a.camera) else { continue };
+                let Some(p) = a.depth.point_in_cam(x, y, &a.camera) else {
+                    continue;
+                };
                 let world = world_from_a.transform_vector_point(&p);
                 let pb = b.cam_from_world.transform_vector_point(&world);
-                let Some(px) = b.camera.project(&pb) else { continue };
+                let Some(px) = b.camera.project(&pb) else {
+                    continue;
+                };
                 if let Some(d) = depth_at(b, px.x, px.y) {
                     if ((d - pb.z) / pb.z).abs() < 0.01 {
                         out.push((x, y, world));
@@ -498,7 +561,12 @@ mod exactness_tests {
 
     /// Median |intensity difference| and median relative depth disagreement over `pixels`, projecting into
     /// `b` with `b_pose`.
-    fn consistency(a: &RenderedView, b: &RenderedView, b_pose: &Rigid3, pixels: &[(u32, u32, Vector3<f64>)]) -> (f64, f64) {
+    fn consistency(
+        a: &RenderedView,
+        b: &RenderedView,
+        b_pose: &Rigid3,
+        pixels: &[(u32, u32, Vector3<f64>)],
+    ) -> (f64, f64) {
         let ga = a.image.to_gray();
         let gb = b.image.to_gray();
         let cam: &Camera = &b.camera;
@@ -511,7 +579,7 @@ mod exactness_tests {
                 dd.push(1.0);
                 continue;
             };
-            let sample = gb.sample_bilinear(px.x, px.y, 0).map_or(1.0, |v| f64::from(v));
+            let sample = gb.sample_bilinear(px.x, px.y, 0).map_or(1.0, f64::from);
             di.push((sample - f64::from(ga.at(x, y, 0))).abs());
             dd.push(depth_at(b, px.x, px.y).map_or(1.0, |d| ((d - pb.z) / pb.z).abs()));
         }
@@ -520,24 +588,54 @@ mod exactness_tests {
 
     #[test]
     fn depth_and_pose_predict_the_other_view() {
-        let o = SceneOptions { views: 24, width: 320, height: 240, ..Default::default() };
+        let o = SceneOptions {
+            views: 24,
+            width: 320,
+            height: 240,
+            ..Default::default()
+        };
         for kind in [SceneKind::Room, SceneKind::Orbit] {
             let scene = SyntheticScene::preset(kind, &o).unwrap();
             let (a, b) = (scene.render(0).unwrap(), scene.render(2).unwrap());
             let pixels = covisible(&a, &b);
-            assert!(pixels.len() > 2000, "{}: only {} co-visible textured pixels", kind.name(), pixels.len());
+            assert!(
+                pixels.len() > 2000,
+                "{}: only {} co-visible textured pixels",
+                kind.name(),
+                pixels.len()
+            );
             let (di, dd) = consistency(&a, &b, &b.cam_from_world, &pixels);
-            assert!(di < 3.0 / 255.0, "{}: median intensity difference {di}", kind.name());
-            assert!(dd < 1e-3, "{}: median relative depth disagreement {dd}", kind.name());
+            assert!(
+                di < 3.0 / 255.0,
+                "{}: median intensity difference {di}",
+                kind.name()
+            );
+            assert!(
+                dd < 1e-3,
+                "{}: median relative depth disagreement {dd}",
+                kind.name()
+            );
             // A pose off by 1 degree and 3 cm predicts far worse.
             let wrong = Rigid3::new(
                 UnitQuaternion::from_euler_angles(0.0, 1f64.to_radians(), 0.0),
                 Vector3::new(0.03, 0.0, 0.0),
             ) * b.cam_from_world;
             let (wi, wd) = consistency(&a, &b, &wrong, &pixels);
-            assert!(wi > 3.0 * di && wi > 4.0 / 255.0, "{}: wrong-pose intensity {wi} vs {di}", kind.name());
-            assert!(wd > 10.0 * dd && wd > 2e-3, "{}: wrong-pose depth {wd} vs {dd}", kind.name());
-            eprintln!("{}: {} px, intensity {di:.5} (wrong {wi:.5}), depth {dd:.2e} (wrong {wd:.2e})", kind.name(), pixels.len());
+            assert!(
+                wi > 3.0 * di && wi > 4.0 / 255.0,
+                "{}: wrong-pose intensity {wi} vs {di}",
+                kind.name()
+            );
+            assert!(
+                wd > 10.0 * dd && wd > 2e-3,
+                "{}: wrong-pose depth {wd} vs {dd}",
+                kind.name()
+            );
+            eprintln!(
+                "{}: {} px, intensity {di:.5} (wrong {wi:.5}), depth {dd:.2e} (wrong {wd:.2e})",
+                kind.name(),
+                pixels.len()
+            );
         }
     }
 }

@@ -78,7 +78,10 @@ impl Scene {
 
     /// Axis-aligned bounds (min, max) of all vertices; `None` for an empty scene.
     pub fn bounding_box(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
-        let mut it = self.meshes.iter().flat_map(|m| m.vertices.iter().map(|v| v.position));
+        let mut it = self
+            .meshes
+            .iter()
+            .flat_map(|m| m.vertices.iter().map(|v| v.position));
         let first = it.next()?;
         Some(it.fold((first, first), |(lo, hi), p| (lo.inf(&p), hi.sup(&p))))
     }
@@ -90,9 +93,9 @@ impl Scene {
             .meshes
             .iter()
             .flat_map(|m| {
-                m.triangles.iter().map(move |t| {
-                    [0, 1, 2].map(|k| m.vertices[t[k] as usize].position)
-                })
+                m.triangles
+                    .iter()
+                    .map(move |t| [0, 1, 2].map(|k| m.vertices[t[k] as usize].position))
             })
             .collect();
         let mut cumulative = Vec::with_capacity(tris.len());
@@ -155,7 +158,12 @@ impl Mesh {
         };
         let (su, sv) = (edge_u.norm() / tile_m, edge_v.norm() / tile_m);
         m.push_quad(
-            [origin, origin + edge_u, origin + edge_u + edge_v, origin + edge_v],
+            [
+                origin,
+                origin + edge_u,
+                origin + edge_u + edge_v,
+                origin + edge_v,
+            ],
             [
                 Vector2::new(0.0, sv),
                 Vector2::new(su, sv),
@@ -182,19 +190,47 @@ impl Mesh {
         };
         // Each face as (origin corner, u corner, v corner): outward normal = u x v.
         let faces = [
-            (corner(-1., -1., -1.), corner(1., -1., -1.), corner(-1., -1., 1.)), // -y
-            (corner(1., 1., -1.), corner(-1., 1., -1.), corner(1., 1., 1.)),     // +y
-            (corner(1., -1., -1.), corner(1., 1., -1.), corner(1., -1., 1.)),    // +x
-            (corner(-1., 1., -1.), corner(-1., -1., -1.), corner(-1., 1., 1.)),  // -x
-            (corner(-1., -1., 1.), corner(1., -1., 1.), corner(-1., 1., 1.)),    // +z
-            (corner(-1., 1., -1.), corner(1., 1., -1.), corner(-1., -1., -1.)),  // -z
+            (
+                corner(-1., -1., -1.),
+                corner(1., -1., -1.),
+                corner(-1., -1., 1.),
+            ), // -y
+            (
+                corner(1., 1., -1.),
+                corner(-1., 1., -1.),
+                corner(1., 1., 1.),
+            ), // +y
+            (
+                corner(1., -1., -1.),
+                corner(1., 1., -1.),
+                corner(1., -1., 1.),
+            ), // +x
+            (
+                corner(-1., 1., -1.),
+                corner(-1., -1., -1.),
+                corner(-1., 1., 1.),
+            ), // -x
+            (
+                corner(-1., -1., 1.),
+                corner(1., -1., 1.),
+                corner(-1., 1., 1.),
+            ), // +z
+            (
+                corner(-1., 1., -1.),
+                corner(1., 1., -1.),
+                corner(-1., -1., -1.),
+            ), // -z
         ];
         let mut m = Mesh {
             texture,
             ..Mesh::default()
         };
         for (o, u, v) in faces {
-            let (eu, ev) = if inward { (v - o, u - o) } else { (u - o, v - o) };
+            let (eu, ev) = if inward {
+                (v - o, u - o)
+            } else {
+                (u - o, v - o)
+            };
             let q = Mesh::quad(o, eu, ev, tile_m, texture);
             m.append(q);
         }
@@ -202,7 +238,13 @@ impl Mesh {
     }
 
     /// A UV sphere; the texture wraps `tiles` times around the equator.
-    pub fn sphere(center: Vector3<f64>, radius: f64, rings: u32, tiles: f64, texture: usize) -> Mesh {
+    pub fn sphere(
+        center: Vector3<f64>,
+        radius: f64,
+        rings: u32,
+        tiles: f64,
+        texture: usize,
+    ) -> Mesh {
         let rings = rings.max(4);
         let segments = rings * 2;
         let mut m = Mesh {
@@ -213,7 +255,11 @@ impl Mesh {
             let theta = std::f64::consts::PI * f64::from(r) / f64::from(rings);
             for s in 0..=segments {
                 let phi = std::f64::consts::TAU * f64::from(s) / f64::from(segments);
-                let n = Vector3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos());
+                let n = Vector3::new(
+                    theta.sin() * phi.cos(),
+                    theta.sin() * phi.sin(),
+                    theta.cos(),
+                );
                 m.vertices.push(Vertex {
                     position: center + n * radius,
                     normal: n,
@@ -287,12 +333,16 @@ impl Mesh {
                 m.vertices.push(Vertex {
                     position: base_center + d * radius + Vector3::new(0.0, 0.0, z),
                     normal,
-                    uv: Vector2::new(0.5 + 0.5 * d.x * radius / tile_m, 0.5 + 0.5 * d.y * radius / tile_m),
+                    uv: Vector2::new(
+                        0.5 + 0.5 * d.x * radius / tile_m,
+                        0.5 + 0.5 * d.y * radius / tile_m,
+                    ),
                 });
             }
             for s in 0..segments {
                 let (a, b) = (c + 1 + s, c + 2 + s);
-                m.triangles.push(if up > 0.0 { [c, a, b] } else { [c, b, a] });
+                m.triangles
+                    .push(if up > 0.0 { [c, a, b] } else { [c, b, a] });
             }
         }
         m
@@ -359,7 +409,14 @@ mod tests {
 
     #[test]
     fn normals_follow_winding_and_surface_samples_lie_on_surfaces() {
-        let cube = Mesh::cuboid(Vector3::zeros(), Vector3::new(1.0, 2.0, 3.0), 0.3, 1.0, 0, false);
+        let cube = Mesh::cuboid(
+            Vector3::zeros(),
+            Vector3::new(1.0, 2.0, 3.0),
+            0.3,
+            1.0,
+            0,
+            false,
+        );
         for t in &cube.triangles {
             let [a, b, c] = t.map(|i| cube.vertices[i as usize]);
             let geo = (b.position - a.position).cross(&(c.position - a.position));

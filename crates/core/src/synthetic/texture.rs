@@ -305,7 +305,9 @@ const LATTICE: i32 = 256;
 impl ValueNoise {
     fn new(rng: &mut Rng) -> Self {
         Self {
-            table: (0..LATTICE * LATTICE).map(|_| rng.uniform() as f32).collect(),
+            table: (0..LATTICE * LATTICE)
+                .map(|_| rng.uniform() as f32)
+                .collect(),
         }
     }
 
@@ -391,6 +393,10 @@ mod tests {
         let vals: Vec<f32> = a.levels[0].rgb.iter().map(|p| p[0]).collect();
         let mean = vals.iter().sum::<f32>() / vals.len() as f32;
         let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / vals.len() as f32;
-        assert!(var.sqrt() > 0.03, "noise texture should vary: std {}", var.sqrt());
+        assert!(
+            var.sqrt() > 0.03,
+            "noise texture should vary: std {}",
+            var.sqrt()
+        );
     }
 }
