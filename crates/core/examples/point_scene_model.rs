@@ -8,7 +8,11 @@ use std::path::PathBuf;
 use sfm_core::synthetic::points::{generate_point_scene, PointSceneOptions};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let dir = PathBuf::from(std::env::args().nth(1).ok_or("usage: point_scene_model OUT_DIR")?);
+    let dir = PathBuf::from(
+        std::env::args()
+            .nth(1)
+            .ok_or("usage: point_scene_model OUT_DIR")?,
+    );
     let scene = generate_point_scene(&PointSceneOptions::default());
     sfm_core::io::colmap::write_text_model(&scene.ground_truth, &dir)?;
     println!(
