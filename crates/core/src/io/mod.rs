@@ -4,6 +4,7 @@
 mod atomic;
 pub mod colmap;
 pub mod depth_png;
+pub mod features;
 pub mod npy;
 
 pub use atomic::{write_atomic, write_atomic_with};
