@@ -22,7 +22,11 @@ pub struct Plane {
 impl Plane {
     /// A zero image.
     pub fn zeros(width: usize, height: usize) -> Self {
-        Self { width, height, data: vec![0.0; width * height] }
+        Self {
+            width,
+            height,
+            data: vec![0.0; width * height],
+        }
     }
 
     /// Value at (x, y).
@@ -58,13 +62,16 @@ impl Plane {
     pub fn downsampled(&self) -> Plane {
         let (w, h) = (self.width / 2, self.height / 2);
         let mut out = Plane::zeros(w, h);
-        out.data.par_chunks_mut(w.max(1)).enumerate().for_each(|(y, row)| {
-            let r0 = &self.data[2 * y * self.width..];
-            let r1 = &self.data[(2 * y + 1) * self.width..];
-            for (x, v) in row.iter_mut().enumerate() {
-                *v = 0.25 * (r0[2 * x] + r0[2 * x + 1] + r1[2 * x] + r1[2 * x + 1]);
-            }
-        });
+        out.data
+            .par_chunks_mut(w.max(1))
+            .enumerate()
+            .for_each(|(y, row)| {
+                let r0 = &self.data[2 * y * self.width..];
+                let r1 = &self.data[(2 * y + 1) * self.width..];
+                for (x, v) in row.iter_mut().enumerate() {
+                    *v = 0.25 * (r0[2 * x] + r0[2 * x + 1] + r1[2 * x] + r1[2 * x + 1]);
+                }
+            });
         out
     }
 
@@ -169,11 +176,20 @@ pub fn build_pyramid(
             .map(|g| Plane {
                 width: g[0].width,
                 height: g[0].height,
-                data: g[1].data.iter().zip(&g[0].data).map(|(a, b)| a - b).collect(),
+                data: g[1]
+                    .data
+                    .iter()
+                    .zip(&g[0].data)
+                    .map(|(a, b)| a - b)
+                    .collect(),
             })
             .collect();
         base = gaussians[layers].downsampled();
-        octaves.push(Octave { index, gaussians, dogs });
+        octaves.push(Octave {
+            index,
+            gaussians,
+            dogs,
+        });
         index += 1;
     }
     octaves
@@ -191,7 +207,9 @@ mod tests {
         let b = p.blurred(2.5);
         let sum: f32 = b.data.iter().sum();
         assert!((sum - 1.0).abs() < 1e-4);
-        let var: f32 = (0..41).map(|x| b.at(x, 20) * (x as f32 - 20.0).powi(2)).sum::<f32>()
+        let var: f32 = (0..41)
+            .map(|x| b.at(x, 20) * (x as f32 - 20.0).powi(2))
+            .sum::<f32>()
             / (0..41).map(|x| b.at(x, 20)).sum::<f32>();
         assert!((var.sqrt() - 2.5).abs() < 0.05, "{}", var.sqrt());
     }

@@ -76,8 +76,16 @@ pub fn sift(image: &ImageF32, options: &SiftOptions) -> Features {
     let gray = image.to_gray();
     let (w, h) = sfm_core::image::size_within(gray.width, gray.height, options.max_image_size);
     let scale_back = gray.width as f32 / w as f32;
-    let work = if (w, h) != (gray.width, gray.height) { gray.resized(w, h) } else { gray };
-    let plane = Plane { width: work.width as usize, height: work.height as usize, data: work.data };
+    let work = if (w, h) != (gray.width, gray.height) {
+        gray.resized(w, h)
+    } else {
+        gray
+    };
+    let plane = Plane {
+        width: work.width as usize,
+        height: work.height as usize,
+        data: work.data,
+    };
     let mut features = sift_plane(&plane, options);
     if scale_back != 1.0 {
         for k in &mut features.keypoints {
@@ -91,10 +99,24 @@ pub fn sift(image: &ImageF32, options: &SiftOptions) -> Features {
 
 fn sift_plane(plane: &Plane, o: &SiftOptions) -> Features {
     if plane.width < 2 * BORDER + 3 || plane.height < 2 * BORDER + 3 {
-        return Features { keypoints: Vec::new(), descriptors: Descriptors { dim: DESCRIPTOR_DIM, data: Vec::new() } };
+        return Features {
+            keypoints: Vec::new(),
+            descriptors: Descriptors {
+                dim: DESCRIPTOR_DIM,
+                data: Vec::new(),
+            },
+        };
     }
     let layers = o.octave_resolution.max(1);
-    let pyramid = build_pyramid(plane, o.first_octave, layers, SIGMA0, ASSUMED_BLUR, o.max_octaves, 2 * BORDER + 8);
+    let pyramid = build_pyramid(
+        plane,
+        o.first_octave,
+        layers,
+        SIGMA0,
+        ASSUMED_BLUR,
+        o.max_octaves,
+        2 * BORDER + 8,
+    );
     let mut extrema: Vec<Extremum> = pyramid
         .par_iter()
         .enumerate()
@@ -129,7 +151,11 @@ fn sift_plane(plane: &Plane, o: &SiftOptions) -> Features {
                 scale: sigma_oct * f,
                 orientation: *angle,
             };
-            (kp, e.response, descriptor(oct, e, sigma_oct, *angle, o.root_sift))
+            (
+                kp,
+                e.response,
+                descriptor(oct, e, sigma_oct, *angle, o.root_sift),
+            )
         })
         .collect();
     if described.len() > budget {
@@ -144,7 +170,13 @@ fn sift_plane(plane: &Plane, o: &SiftOptions) -> Features {
             *k
         })
         .collect();
-    Features { keypoints, descriptors: Descriptors { dim: DESCRIPTOR_DIM, data } }
+    Features {
+        keypoints,
+        descriptors: Descriptors {
+            dim: DESCRIPTOR_DIM,
+            data,
+        },
+    }
 }
 
 fn detect_octave(oi: usize, oct: &Octave, layers: usize, o: &SiftOptions) -> Vec<Extremum> {
@@ -178,16 +210,38 @@ fn detect_octave(oi: usize, oct: &Octave, layers: usize, o: &SiftOptions) -> Vec
 fn is_extremum(below: &Plane, cur: &Plane, above: &Plane, x: usize, y: usize, v: f32) -> bool {
     let w = cur.width;
     let idx = y * w + x;
-    let offsets = [idx - w - 1, idx - w, idx - w + 1, idx - 1, idx, idx + 1, idx + w - 1, idx + w, idx + w + 1];
+    let offsets = [
+        idx - w - 1,
+        idx - w,
+        idx - w + 1,
+        idx - 1,
+        idx,
+        idx + 1,
+        idx + w - 1,
+        idx + w,
+        idx + w + 1,
+    ];
     if v > 0.0 {
-        offsets.iter().all(|&i| below.data[i] <= v && above.data[i] <= v && (i == idx || cur.data[i] <= v))
+        offsets
+            .iter()
+            .all(|&i| below.data[i] <= v && above.data[i] <= v && (i == idx || cur.data[i] <= v))
     } else {
-        offsets.iter().all(|&i| below.data[i] >= v && above.data[i] >= v && (i == idx || cur.data[i] >= v))
+        offsets
+            .iter()
+            .all(|&i| below.data[i] >= v && above.data[i] >= v && (i == idx || cur.data[i] >= v))
     }
 }
 
 /// Quadratic refinement of an extremum (Brown and Lowe 2002), contrast and edge tests.
-fn refine(oi: usize, oct: &Octave, layer: usize, x: usize, y: usize, layers: usize, o: &SiftOptions) -> Option<Extremum> {
+fn refine(
+    oi: usize,
+    oct: &Octave,
+    layer: usize,
+    x: usize,
+    y: usize,
+    layers: usize,
+    o: &SiftOptions,
+) -> Option<Extremum> {
     let (w, h) = (oct.dogs[0].width, oct.dogs[0].height);
     let (mut xi, mut yi, mut li) = (x, y, layer);
     let mut offset = [0.0f32; 3];
@@ -209,7 +263,13 @@ fn refine(oi: usize, oct: &Octave, layer: usize, x: usize, y: usize, layers: usi
         let nx = xi as i64 + sol[0].round() as i64;
         let ny = yi as i64 + sol[1].round() as i64;
         let nl = li as i64 + sol[2].round() as i64;
-        if nl < 1 || nl > layers as i64 || nx < BORDER as i64 || ny < BORDER as i64 || nx >= (w - BORDER) as i64 || ny >= (h - BORDER) as i64 {
+        if nl < 1
+            || nl > layers as i64
+            || nx < BORDER as i64
+            || ny < BORDER as i64
+            || nx >= (w - BORDER) as i64
+            || ny >= (h - BORDER) as i64
+        {
             return None;
         }
         (xi, yi, li) = (nx as usize, ny as usize, nl as usize);
@@ -218,7 +278,8 @@ fn refine(oi: usize, oct: &Octave, layer: usize, x: usize, y: usize, layers: usi
         return None;
     }
     let dog = &oct.dogs[li];
-    let value = dog.at(xi, yi) + 0.5 * (grad[0] * offset[0] + grad[1] * offset[1] + grad[2] * offset[2]);
+    let value =
+        dog.at(xi, yi) + 0.5 * (grad[0] * offset[0] + grad[1] * offset[1] + grad[2] * offset[2]);
     if value.abs() < o.peak_threshold {
         return None;
     }
@@ -226,7 +287,9 @@ fn refine(oi: usize, oct: &Octave, layer: usize, x: usize, y: usize, layers: usi
     let c = dog.at(xi, yi);
     let dxx = dog.at(xi + 1, yi) + dog.at(xi - 1, yi) - 2.0 * c;
     let dyy = dog.at(xi, yi + 1) + dog.at(xi, yi - 1) - 2.0 * c;
-    let dxy = 0.25 * (dog.at(xi + 1, yi + 1) - dog.at(xi - 1, yi + 1) - dog.at(xi + 1, yi - 1) + dog.at(xi - 1, yi - 1));
+    let dxy = 0.25
+        * (dog.at(xi + 1, yi + 1) - dog.at(xi - 1, yi + 1) - dog.at(xi + 1, yi - 1)
+            + dog.at(xi - 1, yi - 1));
     let tr = dxx + dyy;
     let det = dxx * dyy - dxy * dxy;
     let r = o.edge_threshold;
@@ -253,16 +316,22 @@ fn derivatives(oct: &Octave, l: usize, x: usize, y: usize) -> (f32, [f32; 3], [[
     let dxx = c.at(x + 1, y) + c.at(x - 1, y) - 2.0 * v;
     let dyy = c.at(x, y + 1) + c.at(x, y - 1) - 2.0 * v;
     let dss = n.at(x, y) + p.at(x, y) - 2.0 * v;
-    let dxy = 0.25 * (c.at(x + 1, y + 1) - c.at(x - 1, y + 1) - c.at(x + 1, y - 1) + c.at(x - 1, y - 1));
+    let dxy =
+        0.25 * (c.at(x + 1, y + 1) - c.at(x - 1, y + 1) - c.at(x + 1, y - 1) + c.at(x - 1, y - 1));
     let dxs = 0.25 * (n.at(x + 1, y) - n.at(x - 1, y) - p.at(x + 1, y) + p.at(x - 1, y));
     let dys = 0.25 * (n.at(x, y + 1) - n.at(x, y - 1) - p.at(x, y + 1) + p.at(x, y - 1));
-    (v, [dx, dy, ds], [[dxx, dxy, dxs], [dxy, dyy, dys], [dxs, dys, dss]])
+    (
+        v,
+        [dx, dy, ds],
+        [[dxx, dxy, dxs], [dxy, dyy, dys], [dxs, dys, dss]],
+    )
 }
 
 /// Solves a 3x3 system by Cramer's rule; `None` when singular.
 fn solve3(a: &[[f32; 3]; 3], b: &[f32; 3]) -> Option<[f32; 3]> {
     let det3 = |m: &[[f32; 3]; 3]| {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
     };
     let d = det3(a);
@@ -280,7 +349,13 @@ fn solve3(a: &[[f32; 3]; 3], b: &[f32; 3]) -> Option<[f32; 3]> {
     Some(out)
 }
 
-fn select_spread(mut e: Vec<Extremum>, pyramid: &[Octave], w: usize, h: usize, budget: usize) -> Vec<Extremum> {
+fn select_spread(
+    mut e: Vec<Extremum>,
+    pyramid: &[Octave],
+    w: usize,
+    h: usize,
+    budget: usize,
+) -> Vec<Extremum> {
     e.sort_by(|a, b| b.response.total_cmp(&a.response));
     let grid = 8usize;
     let quota = budget / (grid * grid) / 2;
@@ -311,7 +386,10 @@ fn select_spread(mut e: Vec<Extremum>, pyramid: &[Octave], w: usize, h: usize, b
 
 #[inline]
 fn gradient(g: &Plane, x: usize, y: usize) -> (f32, f32) {
-    (g.at(x + 1, y) - g.at(x - 1, y), g.at(x, y + 1) - g.at(x, y - 1))
+    (
+        g.at(x + 1, y) - g.at(x - 1, y),
+        g.at(x, y + 1) - g.at(x, y - 1),
+    )
 }
 
 /// Dominant gradient orientations around an extremum (36-bin histogram, peaks above 80 % of the maximum).
@@ -336,7 +414,8 @@ fn orientations(oct: &Octave, e: &Extremum, layers: usize, max_n: usize) -> Vec<
             let mag = (gx * gx + gy * gy).sqrt();
             let angle = gy.atan2(gx);
             let wgt = (((dx * dx + dy * dy) as f32) * denom).exp();
-            let bin = ((angle / std::f32::consts::TAU * ORI_BINS as f32).round() as i64).rem_euclid(ORI_BINS as i64) as usize;
+            let bin = ((angle / std::f32::consts::TAU * ORI_BINS as f32).round() as i64)
+                .rem_euclid(ORI_BINS as i64) as usize;
             hist[bin] += wgt * mag;
         }
     }
@@ -373,7 +452,13 @@ fn orientations(oct: &Octave, e: &Extremum, layers: usize, max_n: usize) -> Vec<
 /// The 128-byte descriptor: gradients in a rotated 4x4 grid of cells 3 sigma wide, Gaussian-weighted,
 /// trilinearly binned into 8 orientations, normalised, clipped at 0.2, renormalised (or RootSIFT), then
 /// quantised as `min(255, 512 v)` (COLMAP's conversion).
-fn descriptor(oct: &Octave, e: &Extremum, sigma_oct: f32, angle: f32, root: bool) -> [u8; DESCRIPTOR_DIM] {
+fn descriptor(
+    oct: &Octave,
+    e: &Extremum,
+    sigma_oct: f32,
+    angle: f32,
+    root: bool,
+) -> [u8; DESCRIPTOR_DIM] {
     let g = &oct.gaussians[e.layer];
     let d = DESC_WIDTH as f32;
     let hist_width = 3.0 * sigma_oct;
@@ -406,8 +491,10 @@ fn descriptor(oct: &Octave, e: &Extremum, sigma_oct: f32, angle: f32, root: bool
                 continue;
             }
             let (gx, gy) = gradient(g, x as usize, y as usize);
-            let mag = (gx * gx + gy * gy).sqrt() * ((x_rot * x_rot + y_rot * y_rot) * weight_scale).exp();
-            let mut obin = (gy.atan2(gx) - angle).rem_euclid(std::f32::consts::TAU) * n / std::f32::consts::TAU;
+            let mag =
+                (gx * gx + gy * gy).sqrt() * ((x_rot * x_rot + y_rot * y_rot) * weight_scale).exp();
+            let mut obin = (gy.atan2(gx) - angle).rem_euclid(std::f32::consts::TAU) * n
+                / std::f32::consts::TAU;
             if obin >= n {
                 obin -= n;
             }
@@ -448,7 +535,12 @@ fn normalize_descriptor(v: &mut [f32; DESCRIPTOR_DIM], root: bool) {
     }
     let clip = 0.2 * norm;
     v.iter_mut().for_each(|x| *x = x.min(clip));
-    let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(f32::EPSILON);
+    let norm = v
+        .iter()
+        .map(|x| x * x)
+        .sum::<f32>()
+        .sqrt()
+        .max(f32::EPSILON);
     v.iter_mut().for_each(|x| *x /= norm);
     if root {
         let l1 = v.iter().sum::<f32>().max(f32::EPSILON);
@@ -487,14 +579,25 @@ mod tests {
             })
             .expect("the blob is detected");
         assert!((best.x - cx).hypot(best.y - cy) < 0.5, "{best:?}");
-        assert!((best.scale / s - 1.0).abs() < 0.25, "scale {} vs {s}", best.scale);
+        assert!(
+            (best.scale / s - 1.0).abs() < 0.25,
+            "scale {} vs {s}",
+            best.scale
+        );
     }
 
     fn textured(w: u32, h: u32, seed: u64) -> ImageF32 {
         // Smooth random texture: sum of blobs.
         let mut rng = sfm_core::rng::Rng::new(seed);
         let blobs: Vec<(f32, f32, f32, f32)> = (0..150)
-            .map(|_| (rng.range(0.0, w as f64) as f32, rng.range(0.0, h as f64) as f32, rng.range(2.0, 8.0) as f32, rng.range(-0.5, 0.5) as f32))
+            .map(|_| {
+                (
+                    rng.range(0.0, w as f64) as f32,
+                    rng.range(0.0, h as f64) as f32,
+                    rng.range(2.0, 8.0) as f32,
+                    rng.range(-0.5, 0.5) as f32,
+                )
+            })
             .collect();
         let mut data = vec![0.5f32; (w * h) as usize];
         for y in 0..h {
@@ -526,7 +629,11 @@ mod tests {
     }
 
     fn dist(a: &[u8], b: &[u8]) -> f32 {
-        a.iter().zip(b).map(|(&x, &y)| (f32::from(x) - f32::from(y)).powi(2)).sum::<f32>().sqrt()
+        a.iter()
+            .zip(b)
+            .map(|(&x, &y)| (f32::from(x) - f32::from(y)).powi(2))
+            .sum::<f32>()
+            .sqrt()
     }
 
     #[test]
@@ -543,36 +650,62 @@ mod tests {
             let (ex, ey) = (160.0 - k.y, k.x);
             let found = b.keypoints.iter().enumerate().find(|(_, q)| {
                 (q.x - ex).hypot(q.y - ey) < 0.5 && (q.scale / k.scale - 1.0).abs() < 0.1 && {
-                    let d = (q.orientation - k.orientation - std::f32::consts::FRAC_PI_2).rem_euclid(std::f32::consts::TAU);
+                    let d = (q.orientation - k.orientation - std::f32::consts::FRAC_PI_2)
+                        .rem_euclid(std::f32::consts::TAU);
                     d.min(std::f32::consts::TAU - d) < 0.15
                 }
             });
             if let Some((j, _)) = found {
                 close.push(dist(a.descriptors.row(i), b.descriptors.row(j)));
-                random.push(dist(a.descriptors.row(i), b.descriptors.row((j + 7) % b.keypoints.len())));
+                random.push(dist(
+                    a.descriptors.row(i),
+                    b.descriptors.row((j + 7) % b.keypoints.len()),
+                ));
             }
         }
-        assert!(close.len() > 15, "only {} keypoints re-found after rotation", close.len());
+        assert!(
+            close.len() > 15,
+            "only {} keypoints re-found after rotation",
+            close.len()
+        );
         close.sort_by(f32::total_cmp);
         random.sort_by(f32::total_cmp);
         let (mc, mr) = (close[close.len() / 2], random[random.len() / 2]);
-        assert!(mc < 0.25 * mr, "median descriptor distance {mc} (rotated) vs {mr} (unrelated)");
+        assert!(
+            mc < 0.25 * mr,
+            "median descriptor distance {mc} (rotated) vs {mr} (unrelated)"
+        );
     }
 
     #[test]
     fn tiny_and_flat_images_give_no_features() {
-        assert!(sift(&ImageF32::filled(8, 8, 1, 0.5), &SiftOptions::default()).keypoints.is_empty());
-        assert!(sift(&ImageF32::filled(200, 100, 3, 0.5), &SiftOptions::default()).keypoints.is_empty());
+        assert!(
+            sift(&ImageF32::filled(8, 8, 1, 0.5), &SiftOptions::default())
+                .keypoints
+                .is_empty()
+        );
+        assert!(
+            sift(&ImageF32::filled(200, 100, 3, 0.5), &SiftOptions::default())
+                .keypoints
+                .is_empty()
+        );
     }
 
     #[test]
     fn max_features_is_respected_and_spread() {
         let img = textured(320, 240, 5);
-        let o = SiftOptions { max_num_features: 100, ..Default::default() };
+        let o = SiftOptions {
+            max_num_features: 100,
+            ..Default::default()
+        };
         let f = sift(&img, &o);
         assert!(f.keypoints.len() <= 100 && f.keypoints.len() > 50);
         assert_eq!(f.descriptors.len(), f.keypoints.len());
         let left = f.keypoints.iter().filter(|k| k.x < 160.0).count();
-        assert!(left > 20 && left < 80, "{left} of {} on the left half", f.keypoints.len());
+        assert!(
+            left > 20 && left < 80,
+            "{left} of {} on the left half",
+            f.keypoints.len()
+        );
     }
 }

@@ -26,7 +26,10 @@ pub fn write_features(path: &Path, features: &Features) -> Result<()> {
     if features.descriptors.len() != n {
         return Err(Error::invalid(
             "features",
-            format!("{n} keypoints but {} descriptors", features.descriptors.len()),
+            format!(
+                "{n} keypoints but {} descriptors",
+                features.descriptors.len()
+            ),
         ));
     }
     super::write_atomic_with(path, |w| {
@@ -61,7 +64,10 @@ pub fn read_features(path: &Path) -> Result<Features> {
     if r.remaining() != need {
         return Err(Error::format(
             path,
-            format!("{n} features of dimension {dim} need {need} bytes after the header, file has {}", r.remaining()),
+            format!(
+                "{n} features of dimension {dim} need {need} bytes after the header, file has {}",
+                r.remaining()
+            ),
         ));
     }
     let mut keypoints = Vec::with_capacity(n);
@@ -122,7 +128,10 @@ pub fn read_matches(path: &Path) -> Result<Vec<PairMatches>> {
         let view2 = r.u32()?;
         let n = r.u32()? as usize;
         if n.saturating_mul(8) > r.remaining() {
-            return Err(Error::format(path, format!("pair ({view1}, {view2}) claims {n} matches; file is truncated")));
+            return Err(Error::format(
+                path,
+                format!("pair ({view1}, {view2}) claims {n} matches; file is truncated"),
+            ));
         }
         let mut matches = Vec::with_capacity(n);
         for _ in 0..n {
@@ -131,7 +140,11 @@ pub fn read_matches(path: &Path) -> Result<Vec<PairMatches>> {
                 idx2: r.u32()?,
             });
         }
-        pairs.push(PairMatches { view1, view2, matches });
+        pairs.push(PairMatches {
+            view1,
+            view2,
+            matches,
+        });
     }
     if r.remaining() != 0 {
         return Err(Error::format(path, "trailing bytes after the last pair"));
@@ -147,7 +160,11 @@ struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     fn new(bytes: &'a [u8], path: &'a Path) -> Self {
-        Self { bytes, pos: 0, path }
+        Self {
+            bytes,
+            pos: 0,
+            path,
+        }
     }
 
     fn remaining(&self) -> usize {
@@ -179,7 +196,10 @@ impl<'a> Reader<'a> {
         self.pos = 8;
         let v = self.u32()?;
         if v != VERSION {
-            return Err(Error::format(self.path, format!("{what} file version {v}, this build reads {VERSION}")));
+            return Err(Error::format(
+                self.path,
+                format!("{what} file version {v}, this build reads {VERSION}"),
+            ));
         }
         Ok(())
     }
@@ -192,8 +212,18 @@ mod tests {
     fn sample() -> Features {
         Features {
             keypoints: vec![
-                Keypoint { x: 1.5, y: 2.5, scale: 3.0, orientation: -0.5 },
-                Keypoint { x: 10.0, y: 20.0, scale: 1.2, orientation: 3.0 },
+                Keypoint {
+                    x: 1.5,
+                    y: 2.5,
+                    scale: 3.0,
+                    orientation: -0.5,
+                },
+                Keypoint {
+                    x: 10.0,
+                    y: 20.0,
+                    scale: 1.2,
+                    orientation: 3.0,
+                },
             ],
             descriptors: Descriptors::new(4, vec![1, 2, 3, 4, 5, 6, 7, 8]).unwrap(),
         }
@@ -206,8 +236,16 @@ mod tests {
         write_features(&p, &sample()).unwrap();
         assert_eq!(read_features(&p).unwrap(), sample());
         let m = vec![
-            PairMatches { view1: 1, view2: 2, matches: vec![Match { idx1: 0, idx2: 1 }] },
-            PairMatches { view1: 1, view2: 3, matches: vec![] },
+            PairMatches {
+                view1: 1,
+                view2: 2,
+                matches: vec![Match { idx1: 0, idx2: 1 }],
+            },
+            PairMatches {
+                view1: 1,
+                view2: 3,
+                matches: vec![],
+            },
         ];
         let q = dir.path().join("m.bin");
         write_matches(&q, &m).unwrap();
@@ -232,9 +270,20 @@ mod tests {
         let mut v2 = bytes;
         v2[8] = 2;
         std::fs::write(&p, &v2).unwrap();
-        assert!(read_features(&p).unwrap_err().to_string().contains("version 2"));
+        assert!(read_features(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("version 2"));
         let q = dir.path().join("m.bin");
-        write_matches(&q, &[PairMatches { view1: 1, view2: 2, matches: vec![Match { idx1: 3, idx2: 4 }] }]).unwrap();
+        write_matches(
+            &q,
+            &[PairMatches {
+                view1: 1,
+                view2: 2,
+                matches: vec![Match { idx1: 3, idx2: 4 }],
+            }],
+        )
+        .unwrap();
         let mb = std::fs::read(&q).unwrap();
         for cut in 0..mb.len() {
             std::fs::write(&q, &mb[..cut]).unwrap();

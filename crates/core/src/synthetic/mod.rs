@@ -8,6 +8,7 @@ pub mod presets;
 pub mod render;
 pub mod scene;
 pub mod texture;
+pub mod truth;
 
 pub use dataset::write_dataset;
 pub use presets::{SceneKind, SceneOptions, SyntheticScene};

@@ -495,37 +495,13 @@ mod exactness_tests {
     use crate::camera::Camera;
     use crate::synthetic::presets::{SceneKind, SceneOptions, SyntheticScene};
     use crate::synthetic::render::RenderedView;
+    use crate::synthetic::truth::depth_at;
     use crate::Rigid3;
     use nalgebra::{UnitQuaternion, Vector3};
 
     fn median(mut v: Vec<f64>) -> f64 {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
-    }
-
-    /// Bilinear inverse-depth sample (exact on planes); `None` if a neighbour is invalid.
-    fn depth_at(view: &RenderedView, x: f64, y: f64) -> Option<f64> {
-        let (u, v) = (x - 0.5, y - 0.5);
-        let (x0, y0) = (u.floor(), v.floor());
-        if x0 < 0.0
-            || y0 < 0.0
-            || x0 + 1.0 >= f64::from(view.depth.width)
-            || y0 + 1.0 >= f64::from(view.depth.height)
-        {
-            return None;
-        }
-        let (fx, fy) = (u - x0, v - y0);
-        let (x0, y0) = (x0 as u32, y0 as u32);
-        let inv = |xx, yy| view.depth.get(xx, yy).map(|d| 1.0 / f64::from(d));
-        let (a, b, c, d) = (
-            inv(x0, y0)?,
-            inv(x0 + 1, y0)?,
-            inv(x0, y0 + 1)?,
-            inv(x0 + 1, y0 + 1)?,
-        );
-        let top = a * (1.0 - fx) + b * fx;
-        let bottom = c * (1.0 - fx) + d * fx;
-        Some(1.0 / (top * (1.0 - fy) + bottom * fy))
     }
 
     /// Textured pixels of `a` (stride 2) that are co-visible in `b` under the true pose, with their world

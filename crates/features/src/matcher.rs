@@ -1,0 +1,283 @@
+//! Putative descriptor matching: nearest neighbour by descriptor angle with Lowe's ratio test (IJCV 2004,
+//! §7.1) and a mutual (cross) check, as in COLMAP's `SiftMatchingOptions`. Similarities are computed as
+//! blocked matrix products (nalgebra, which calls matrixmultiply's vectorised sgemm), in parallel over blocks.
+//! Guided matching restricts candidates to an epipolar band given a fundamental matrix.
+
+use nalgebra::{DMatrix, Matrix3, Vector3};
+use rayon::prelude::*;
+use sfm_core::{Descriptors, Keypoint, Match};
+
+/// Matching options (COLMAP defaults).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MatchOptions {
+    /// Maximum ratio of the best to the second-best descriptor angle (default 0.8).
+    pub max_ratio: f32,
+    /// Maximum descriptor angle of a match, radians (default 0.7).
+    pub max_distance: f32,
+    /// Keep only mutual nearest neighbours (default true).
+    pub cross_check: bool,
+}
+
+impl Default for MatchOptions {
+    fn default() -> Self {
+        Self {
+            max_ratio: 0.8,
+            max_distance: 0.7,
+            cross_check: true,
+        }
+    }
+}
+
+const BLOCK: usize = 1024;
+
+/// Unit-norm f32 copies of the descriptors, row-major.
+fn normalized(d: &Descriptors) -> Vec<f32> {
+    let mut out = Vec::with_capacity(d.data.len());
+    for i in 0..d.len() {
+        let row = d.row(i);
+        let n = row
+            .iter()
+            .map(|&v| f32::from(v).powi(2))
+            .sum::<f32>()
+            .sqrt()
+            .max(1e-6);
+        out.extend(row.iter().map(|&v| f32::from(v) / n));
+    }
+    out
+}
+
+struct Best {
+    /// Per query row: (best index, best similarity, second-best similarity).
+    rows: Vec<(u32, f32, f32)>,
+    /// Per train row: (best query index, similarity).
+    cols: Vec<(u32, f32)>,
+}
+
+/// For every row of `a`, the best and second-best similarities in `b` among allowed candidates, and for
+/// every row of `b` its best row of `a`.
+fn best_neighbours(
+    a: &[f32],
+    b: &[f32],
+    dim: usize,
+    allowed: Option<&(dyn Fn(usize, usize) -> bool + Sync)>,
+) -> Best {
+    let (na, nb) = (a.len() / dim, b.len() / dim);
+    let bt = DMatrix::from_row_slice(nb, dim, b);
+    let blocks: Vec<Best> = (0..na.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|blk| {
+            let start = blk * BLOCK;
+            let m = BLOCK.min(na - start);
+            let ablk = DMatrix::from_column_slice(dim, m, &a[start * dim..(start + m) * dim]);
+            let sim = &bt * &ablk; // nb x m, column i = similarities of query start + i
+            let mut rows = Vec::with_capacity(m);
+            let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
+            for i in 0..m {
+                let col = sim.column(i);
+                let (mut best, mut bi, mut second) =
+                    (f32::NEG_INFINITY, u32::MAX, f32::NEG_INFINITY);
+                for (j, &s) in col.iter().enumerate() {
+                    if let Some(f) = allowed {
+                        if !f(start + i, j) {
+                            continue;
+                        }
+                    }
+                    if s > best {
+                        second = best;
+                        best = s;
+                        bi = j as u32;
+                    } else if s > second {
+                        second = s;
+                    }
+                    if s > cols[j].1 {
+                        cols[j] = ((start + i) as u32, s);
+                    }
+                }
+                rows.push((bi, best, second));
+            }
+            Best { rows, cols }
+        })
+        .collect();
+    let mut rows = Vec::with_capacity(na);
+    let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
+    for b in blocks {
+        rows.extend(b.rows);
+        for (c, x) in cols.iter_mut().zip(b.cols) {
+            if x.1 > c.1 {
+                *c = x;
+            }
+        }
+    }
+    Best { rows, cols }
+}
+
+fn angle(similarity: f32) -> f32 {
+    similarity.clamp(-1.0, 1.0).acos()
+}
+
+fn select(best: &Best, o: &MatchOptions) -> Vec<Match> {
+    best.rows
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &(j, s1, s2))| {
+            if j == u32::MAX {
+                return None;
+            }
+            let (d1, d2) = (angle(s1), angle(s2));
+            if d1 > o.max_distance || d1 >= o.max_ratio * d2 {
+                return None;
+            }
+            if o.cross_check && best.cols[j as usize].0 != i as u32 {
+                return None;
+            }
+            Some(Match {
+                idx1: i as u32,
+                idx2: j,
+            })
+        })
+        .collect()
+}
+
+/// Putative matches between two descriptor sets.
+pub fn match_descriptors(a: &Descriptors, b: &Descriptors, options: &MatchOptions) -> Vec<Match> {
+    if a.is_empty() || b.is_empty() || a.dim != b.dim {
+        return Vec::new();
+    }
+    let (na, nb) = (normalized(a), normalized(b));
+    select(&best_neighbours(&na, &nb, a.dim, None), options)
+}
+
+/// Guided matching: like [`match_descriptors`], but a candidate pair is considered only if keypoint 2 lies
+/// within `max_epipolar_error_px` of the epipolar line `F x1` (F maps image-1 pixels to image-2 lines).
+pub fn match_guided(
+    keypoints1: &[Keypoint],
+    a: &Descriptors,
+    keypoints2: &[Keypoint],
+    b: &Descriptors,
+    fundamental: &Matrix3<f64>,
+    max_epipolar_error_px: f64,
+    options: &MatchOptions,
+) -> Vec<Match> {
+    if a.is_empty() || b.is_empty() || a.dim != b.dim {
+        return Vec::new();
+    }
+    let lines: Vec<Vector3<f64>> = keypoints1
+        .iter()
+        .map(|k| {
+            let l = fundamental * Vector3::new(f64::from(k.x), f64::from(k.y), 1.0);
+            l / l.x.hypot(l.y).max(1e-12)
+        })
+        .collect();
+    let allowed = |i: usize, j: usize| {
+        let k = &keypoints2[j];
+        let l = &lines[i];
+        (l.x * f64::from(k.x) + l.y * f64::from(k.y) + l.z).abs() <= max_epipolar_error_px
+    };
+    let (na, nb) = (normalized(a), normalized(b));
+    select(&best_neighbours(&na, &nb, a.dim, Some(&allowed)), options)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sfm_core::rng::Rng;
+
+    fn random_descriptors(n: usize, rng: &mut Rng) -> Descriptors {
+        Descriptors::new(128, (0..n * 128).map(|_| rng.below(256) as u8).collect()).unwrap()
+    }
+
+    fn perturbed(d: &Descriptors, order: &[usize], noise: i32, rng: &mut Rng) -> Descriptors {
+        let mut data = Vec::new();
+        for &i in order {
+            data.extend(d.row(i).iter().map(|&v| {
+                (i32::from(v) + rng.below((2 * noise + 1) as usize) as i32 - noise).clamp(0, 255)
+                    as u8
+            }));
+        }
+        Descriptors::new(128, data).unwrap()
+    }
+
+    #[test]
+    fn recovers_a_permutation_and_rejects_unrelated() {
+        let mut rng = Rng::new(1);
+        let a = random_descriptors(3000, &mut rng);
+        let order = rng.sample_indices(3000, 3000);
+        let b = perturbed(&a, &order, 20, &mut rng);
+        let m = match_descriptors(&a, &b, &MatchOptions::default());
+        let correct = m
+            .iter()
+            .filter(|m| order[m.idx2 as usize] == m.idx1 as usize)
+            .count();
+        assert!(
+            correct > 2900 && correct == m.len(),
+            "{correct} of {}",
+            m.len()
+        );
+        let unrelated = random_descriptors(500, &mut rng);
+        // Random descriptors are all about equally far: the ratio test rejects almost everything.
+        let m2 = match_descriptors(&a, &unrelated, &MatchOptions::default());
+        assert!(m2.len() < 15, "{}", m2.len());
+    }
+
+    #[test]
+    fn guided_matching_respects_the_epipolar_band() {
+        let mut rng = Rng::new(2);
+        let a = random_descriptors(50, &mut rng);
+        let order: Vec<usize> = (0..50).collect();
+        let b = perturbed(&a, &order, 5, &mut rng);
+        let kp = |x: f32, y: f32| Keypoint {
+            x,
+            y,
+            scale: 1.0,
+            orientation: 0.0,
+        };
+        let k1: Vec<Keypoint> = (0..50).map(|i| kp(10.0 + i as f32, 5.0)).collect();
+        // Pure horizontal translation: epipolar lines are rows (F = [t]x with t = (1, 0, 0)).
+        let f = Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0);
+        let mut k2: Vec<Keypoint> = (0..50).map(|i| kp(30.0 + i as f32, 5.0)).collect();
+        for k in k2.iter_mut().skip(25) {
+            k.y = 50.0; // off the epipolar line
+        }
+        let m = match_guided(&k1, &a, &k2, &b, &f, 2.0, &MatchOptions::default());
+        assert_eq!(m.len(), 25);
+        assert!(m.iter().all(|m| m.idx1 == m.idx2 && m.idx2 < 25));
+    }
+}
+
+#[cfg(test)]
+mod rendered_tests {
+    use super::*;
+    use crate::sift::{sift, SiftOptions};
+    use sfm_core::synthetic::truth::corresponding_pixel;
+    use sfm_core::synthetic::{SceneKind, SceneOptions, SyntheticScene};
+
+    #[test]
+    fn matching_a_rendered_pair_recovers_true_correspondences() {
+        let o = SceneOptions {
+            views: 20,
+            width: 480,
+            height: 360,
+            ..Default::default()
+        };
+        let scene = SyntheticScene::preset(SceneKind::Room, &o).unwrap();
+        let (a, b) = (scene.render(0).unwrap(), scene.render(2).unwrap());
+        let (fa, fb) = (
+            sift(&a.image, &SiftOptions::default()),
+            sift(&b.image, &SiftOptions::default()),
+        );
+        let m = match_descriptors(&fa.descriptors, &fb.descriptors, &MatchOptions::default());
+        let (mut correct, mut known) = (0, 0);
+        for x in &m {
+            let (ka, kb) = (fa.keypoints[x.idx1 as usize], fb.keypoints[x.idx2 as usize]);
+            if let Some(t) = corresponding_pixel(&a, &b, f64::from(ka.x), f64::from(ka.y)) {
+                known += 1;
+                if (t.x - f64::from(kb.x)).hypot(t.y - f64::from(kb.y)) < 2.0 {
+                    correct += 1;
+                }
+            }
+        }
+        let precision = f64::from(correct) / f64::from(known.max(1));
+        assert!(correct > 300, "{correct} correct of {} matches", m.len());
+        assert!(precision > 0.9, "precision {precision} ({correct}/{known})");
+    }
+}
