@@ -28,7 +28,7 @@ impl Default for MatchOptions {
     }
 }
 
-const BLOCK: usize = 1024;
+const BLOCK: usize = 256;
 
 /// Unit-norm f32 copies of the descriptors, row-major.
 fn normalized(d: &Descriptors) -> Vec<f32> {
@@ -69,32 +69,45 @@ fn best_neighbours(
             let start = blk * BLOCK;
             let m = BLOCK.min(na - start);
             let ablk = DMatrix::from_column_slice(dim, m, &a[start * dim..(start + m) * dim]);
-            let sim = &bt * &ablk; // nb x m, column i = similarities of query start + i
+            let mut sim = &bt * &ablk; // nb x m, column i = similarities of query start + i
             let mut rows = Vec::with_capacity(m);
-            let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
+            let mut col_best = vec![f32::NEG_INFINITY; nb];
+            let mut col_arg = vec![u32::MAX; nb];
             for i in 0..m {
-                let col = sim.column(i);
-                let (mut best, mut bi, mut second) =
-                    (f32::NEG_INFINITY, u32::MAX, f32::NEG_INFINITY);
-                for (j, &s) in col.iter().enumerate() {
-                    if let Some(f) = allowed {
-                        if !f(start + i, j) {
-                            continue;
+                let mut col = sim.column_mut(i);
+                let col = col.as_mut_slice();
+                if let Some(allowed) = allowed {
+                    for (j, s) in col.iter_mut().enumerate() {
+                        if !allowed(start + i, j) {
+                            *s = f32::NEG_INFINITY;
                         }
                     }
-                    if s > best {
-                        second = best;
-                        best = s;
-                        bi = j as u32;
-                    } else if s > second {
-                        second = s;
-                    }
-                    if s > cols[j].1 {
-                        cols[j] = ((start + i) as u32, s);
-                    }
                 }
+                let best = max_of(col);
+                let bi = col.iter().position(|&s| s == best);
+                let second = match bi {
+                    Some(k) if best > f32::NEG_INFINITY => {
+                        col[k] = f32::NEG_INFINITY;
+                        let second = max_of(col);
+                        col[k] = best;
+                        second
+                    }
+                    _ => f32::NEG_INFINITY,
+                };
+                let q = (start + i) as u32;
+                for ((cb, ca), &s) in col_best.iter_mut().zip(col_arg.iter_mut()).zip(col.iter()) {
+                    let better = s > *cb;
+                    *cb = if better { s } else { *cb };
+                    *ca = if better { q } else { *ca };
+                }
+                let bi = if best > f32::NEG_INFINITY {
+                    bi.map_or(u32::MAX, |k| k as u32)
+                } else {
+                    u32::MAX
+                };
                 rows.push((bi, best, second));
             }
+            let cols = col_arg.into_iter().zip(col_best).collect();
             Best { rows, cols }
         })
         .collect();
@@ -109,6 +122,22 @@ fn best_neighbours(
         }
     }
     Best { rows, cols }
+}
+
+/// Maximum of a slice, in 16 independent lanes so the loop vectorises.
+fn max_of(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 16];
+    let mut chunks = v.chunks_exact(16);
+    for c in &mut chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a = if x > *a { x } else { *a };
+        }
+    }
+    let mut m = acc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for &x in chunks.remainder() {
+        m = if x > m { x } else { m };
+    }
+    m
 }
 
 fn angle(similarity: f32) -> f32 {

@@ -136,6 +136,71 @@ pub struct Octave {
     pub gaussians: Vec<Plane>,
     /// Differences of consecutive Gaussians.
     pub dogs: Vec<Plane>,
+    /// Gradient magnitude of each Gaussian image (empty planes where not computed).
+    pub grad_mag: Vec<Plane>,
+    /// Gradient orientation (radians, `atan2(dy, dx)` in image axes) of each Gaussian image.
+    pub grad_ori: Vec<Plane>,
+}
+
+impl Octave {
+    /// Computes gradient magnitude and orientation (central differences; zero on the border) of the Gaussian
+    /// images `layers`.
+    pub fn compute_gradients(&mut self, layers: std::ops::RangeInclusive<usize>) {
+        let n = self.gaussians.len();
+        self.grad_mag = vec![Plane::zeros(0, 0); n];
+        self.grad_ori = vec![Plane::zeros(0, 0); n];
+        for l in layers.filter(|&l| l < n) {
+            let g = &self.gaussians[l];
+            let (w, h) = (g.width, g.height);
+            let mut mag = Plane::zeros(w, h);
+            let mut ori = Plane::zeros(w, h);
+            mag.data
+                .par_chunks_mut(w)
+                .zip(ori.data.par_chunks_mut(w))
+                .enumerate()
+                .for_each(|(y, (m, o))| {
+                    if y == 0 || y + 1 >= h || w < 3 {
+                        return;
+                    }
+                    let (up, row, down) = (
+                        &g.data[(y - 1) * w..y * w],
+                        &g.data[y * w..(y + 1) * w],
+                        &g.data[(y + 1) * w..(y + 2) * w],
+                    );
+                    for x in 1..w - 1 {
+                        let dx = row[x + 1] - row[x - 1];
+                        let dy = down[x] - up[x];
+                        m[x] = (dx * dx + dy * dy).sqrt();
+                        o[x] = fast_atan2(dy, dx);
+                    }
+                });
+            self.grad_mag[l] = mag;
+            self.grad_ori[l] = ori;
+        }
+    }
+}
+
+/// `atan2(y, x)` to within 3e-4 rad (0.02 degrees), branch-free so loops over it vectorise.
+#[inline]
+pub fn fast_atan2(y: f32, x: f32) -> f32 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let mx = ax.max(ay);
+    let mn = ax.min(ay);
+    let a = if mx > 0.0 { mn / mx } else { 0.0 };
+    let s = a * a;
+    // Minimax polynomial for atan on [0, 1].
+    let mut r = ((-0.046_496_475 * s + 0.159_314_22) * s - 0.327_622_76) * s * a + a;
+    r = if ay > ax {
+        std::f32::consts::FRAC_PI_2 - r
+    } else {
+        r
+    };
+    r = if x < 0.0 { std::f32::consts::PI - r } else { r };
+    if y < 0.0 {
+        -r
+    } else {
+        r
+    }
 }
 
 /// Builds the Gaussian/DoG pyramid of a grey image in [0, 1].
@@ -189,6 +254,8 @@ pub fn build_pyramid(
             index,
             gaussians,
             dogs,
+            grad_mag: Vec::new(),
+            grad_ori: Vec::new(),
         });
         index += 1;
     }
@@ -212,6 +279,17 @@ mod tests {
             .sum::<f32>()
             / (0..41).map(|x| b.at(x, 20)).sum::<f32>();
         assert!((var.sqrt() - 2.5).abs() < 0.05, "{}", var.sqrt());
+    }
+
+    #[test]
+    fn fast_atan2_is_accurate() {
+        for i in 0..1000 {
+            let t = i as f32 * 0.0063 - std::f32::consts::PI;
+            let (y, x) = (t.sin() * 2.5, t.cos() * 2.5);
+            let e = (fast_atan2(y, x) - y.atan2(x)).abs();
+            assert!(e < 3e-4, "{t}: {e}");
+        }
+        assert_eq!(fast_atan2(0.0, 0.0), 0.0);
     }
 
     #[test]

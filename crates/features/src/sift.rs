@@ -108,7 +108,7 @@ fn sift_plane(plane: &Plane, o: &SiftOptions) -> Features {
         };
     }
     let layers = o.octave_resolution.max(1);
-    let pyramid = build_pyramid(
+    let mut pyramid = build_pyramid(
         plane,
         o.first_octave,
         layers,
@@ -117,6 +117,9 @@ fn sift_plane(plane: &Plane, o: &SiftOptions) -> Features {
         o.max_octaves,
         2 * BORDER + 8,
     );
+    pyramid
+        .iter_mut()
+        .for_each(|oct| oct.compute_gradients(1..=layers));
     let mut extrema: Vec<Extremum> = pyramid
         .par_iter()
         .enumerate()
@@ -384,22 +387,19 @@ fn select_spread(
     out
 }
 
-#[inline]
-fn gradient(g: &Plane, x: usize, y: usize) -> (f32, f32) {
-    (
-        g.at(x + 1, y) - g.at(x - 1, y),
-        g.at(x, y + 1) - g.at(x, y - 1),
-    )
-}
-
 /// Dominant gradient orientations around an extremum (36-bin histogram, peaks above 80 % of the maximum).
 fn orientations(oct: &Octave, e: &Extremum, layers: usize, max_n: usize) -> Vec<f32> {
-    let g = &oct.gaussians[e.layer];
+    let (g, go) = (&oct.grad_mag[e.layer], &oct.grad_ori[e.layer]);
     let sigma = 1.5 * SIGMA0 * 2f32.powf((e.layer as f32 + e.layer_offset) / layers as f32);
     let radius = (3.0 * sigma).round() as i64;
     let (cx, cy) = (e.x.round() as i64, e.y.round() as i64);
     let mut hist = [0.0f32; ORI_BINS];
     let denom = -1.0 / (2.0 * sigma * sigma);
+    // The Gaussian weight is separable: exp(-(dx^2 + dy^2) / 2s^2) = w(dx) w(dy).
+    let wx: Vec<f32> = (-radius..=radius)
+        .map(|d| ((d * d) as f32 * denom).exp())
+        .collect();
+    let wy = &wx;
     for dy in -radius..=radius {
         let y = cy + dy;
         if y < 1 || y >= g.height as i64 - 1 {
@@ -410,10 +410,9 @@ fn orientations(oct: &Octave, e: &Extremum, layers: usize, max_n: usize) -> Vec<
             if x < 1 || x >= g.width as i64 - 1 {
                 continue;
             }
-            let (gx, gy) = gradient(g, x as usize, y as usize);
-            let mag = (gx * gx + gy * gy).sqrt();
-            let angle = gy.atan2(gx);
-            let wgt = (((dx * dx + dy * dy) as f32) * denom).exp();
+            let k = y as usize * g.width + x as usize;
+            let (mag, angle) = (g.data[k], go.data[k]);
+            let wgt = wy[(dy + radius) as usize] * wx[(dx + radius) as usize];
             let bin = ((angle / std::f32::consts::TAU * ORI_BINS as f32).round() as i64)
                 .rem_euclid(ORI_BINS as i64) as usize;
             hist[bin] += wgt * mag;
@@ -459,7 +458,8 @@ fn descriptor(
     angle: f32,
     root: bool,
 ) -> [u8; DESCRIPTOR_DIM] {
-    let g = &oct.gaussians[e.layer];
+    let (gm, go) = (&oct.grad_mag[e.layer], &oct.grad_ori[e.layer]);
+    let g = gm;
     let d = DESC_WIDTH as f32;
     let hist_width = 3.0 * sigma_oct;
     let radius = (hist_width * std::f32::consts::SQRT_2 * (d + 1.0) * 0.5).round() as i64;
@@ -470,6 +470,21 @@ fn descriptor(
     let n = DESC_BINS as f32;
     let weight_scale = -1.0 / (0.5 * d * d);
     let mut hist = [0.0f32; (DESC_WIDTH + 2) * (DESC_WIDTH + 2) * (DESC_BINS + 2)];
+    // Rotation keeps distances, so the Gaussian weight exp(-(x_rot^2 + y_rot^2) / (d^2 / 2)) with
+    // x_rot^2 + y_rot^2 = (px^2 + py^2) / hist_width^2 is separable in px and py.
+    let wscale = weight_scale / (hist_width * hist_width);
+    let wx: Vec<f32> = (-radius..=radius)
+        .map(|j| {
+            let p = j as f32 - fx;
+            (p * p * wscale).exp()
+        })
+        .collect();
+    let wy: Vec<f32> = (-radius..=radius)
+        .map(|i| {
+            let p = i as f32 - fy;
+            (p * p * wscale).exp()
+        })
+        .collect();
     let idx = |r: usize, c: usize, o: usize| (r * (DESC_WIDTH + 2) + c) * (DESC_BINS + 2) + o;
     for i in -radius..=radius {
         let y = cy + i;
@@ -490,11 +505,17 @@ fn descriptor(
             if rbin <= -1.0 || rbin >= d || cbin <= -1.0 || cbin >= d {
                 continue;
             }
-            let (gx, gy) = gradient(g, x as usize, y as usize);
-            let mag =
-                (gx * gx + gy * gy).sqrt() * ((x_rot * x_rot + y_rot * y_rot) * weight_scale).exp();
-            let mut obin = (gy.atan2(gx) - angle).rem_euclid(std::f32::consts::TAU) * n
-                / std::f32::consts::TAU;
+            let k = y as usize * g.width + x as usize;
+            let mag = gm.data[k] * wy[(i + radius) as usize] * wx[(j + radius) as usize];
+            // Both angles lie in (-pi, pi] resp. [0, 2 pi): one wrap suffices.
+            let mut rel = go.data[k] - angle;
+            if rel < 0.0 {
+                rel += std::f32::consts::TAU;
+            }
+            if rel < 0.0 {
+                rel += std::f32::consts::TAU;
+            }
+            let mut obin = rel * (n / std::f32::consts::TAU);
             if obin >= n {
                 obin -= n;
             }
