@@ -54,9 +54,9 @@ fn render(dir: &Path) -> Res<()> {
         std::fs::create_dir_all(&out)?;
         let mut total = 0.0;
         for (i, name) in sc.names.iter().enumerate() {
+            let t = Instant::now();
             let img =
                 sfm_core::image::load_rgb_f32(&sd.join("images").join(format!("{name}.png")))?;
-            let t = Instant::now();
             let f = sift(&img, &SiftOptions::default());
             total += t.elapsed().as_secs_f64();
             write_features(&out.join(format!("{name}.sift")), &f)?;

@@ -485,7 +485,9 @@ fn descriptor(
             (p * p * wscale).exp()
         })
         .collect();
-    let idx = |r: usize, c: usize, o: usize| (r * (DESC_WIDTH + 2) + c) * (DESC_BINS + 2) + o;
+    const COL_STRIDE: usize = DESC_BINS + 2;
+    const ROW_STRIDE: usize = (DESC_WIDTH + 2) * COL_STRIDE;
+    let idx = |r: usize, c: usize, o: usize| r * ROW_STRIDE + c * COL_STRIDE + o;
     for i in -radius..=radius {
         let y = cy + i;
         if y < 1 || y >= g.height as i64 - 1 {
@@ -522,12 +524,22 @@ fn descriptor(
             let (r0, c0, o0) = (rbin.floor(), cbin.floor(), obin.floor());
             let (dr, dc, dob) = (rbin - r0, cbin - c0, obin - o0);
             let (r0, c0, o0) = ((r0 + 1.0) as usize, (c0 + 1.0) as usize, o0 as usize);
-            for (rr, wr) in [(r0, 1.0 - dr), (r0 + 1, dr)] {
-                for (cc, wc) in [(c0, 1.0 - dc), (c0 + 1, dc)] {
-                    for (oo, wo) in [(o0, 1.0 - dob), (o0 + 1, dob)] {
-                        hist[idx(rr, cc, oo)] += mag * wr * wc * wo;
-                    }
-                }
+            // The eight trilinear neighbours sit at fixed offsets from one base index: one bounds check.
+            let base = idx(r0, c0, o0);
+            let Some(h) = hist.get_mut(base..base + ROW_STRIDE + COL_STRIDE + 2) else {
+                continue;
+            };
+            let (v_r0, v_r1) = (mag * (1.0 - dr), mag * dr);
+            let (v_00, v_01, v_10, v_11) =
+                (v_r0 * (1.0 - dc), v_r0 * dc, v_r1 * (1.0 - dc), v_r1 * dc);
+            for (off, v) in [
+                (0, v_00),
+                (COL_STRIDE, v_01),
+                (ROW_STRIDE, v_10),
+                (ROW_STRIDE + COL_STRIDE, v_11),
+            ] {
+                h[off] += v * (1.0 - dob);
+                h[off + 1] += v * dob;
             }
         }
     }
