@@ -7,14 +7,20 @@
 #
 # Needs Debian's `colmap` and `python3-opencv` packages (apt-get install colmap python3-opencv); a detector
 # whose tool is missing is skipped. Times per image include decoding the PNG. All tools use 2 threads.
+# SFM_BENCH_FEATURES="kornia opencv" adds the optional Rust backends (kornia-imgproc's SIFT; OpenCV through
+# the opencv crate, which needs libopencv-dev clang libclang-dev).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work=${1:-target/bench-features}
-cargo build --release -q -p sfm-features --example bench_features
+features=${SFM_BENCH_FEATURES:-}
+cargo build --release -q -p sfm-features --example bench_features --features "$features"
 bench=target/release/examples/bench_features
 rm -rf "$work"
 "$bench" render "$work"
 detectors=(ours)
+for f in $features; do
+    case $f in kornia) detectors+=(kornia) ;; opencv) detectors+=(opencv-rs) ;; esac
+done
 if command -v colmap > /dev/null; then
     for size in 640x480 1024x768; do
         d="$work/$size"

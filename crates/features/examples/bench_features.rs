@@ -16,7 +16,7 @@ use sfm_core::io::features::{read_features, write_features};
 use sfm_core::synthetic::truth::corresponding_pixel;
 use sfm_core::synthetic::{write_dataset, RenderedView, SceneKind, SceneOptions, SyntheticScene};
 use sfm_core::{Descriptors, Features};
-use sfm_features::{match_descriptors, sift, MatchOptions, SiftOptions};
+use sfm_features::{detect_and_describe, match_descriptors, Backend, FeatureOptions, MatchOptions};
 
 // As in the `sfm` binary (see its main.rs): large buffers are recycled instead of page-faulted in anew.
 #[global_allocator]
@@ -45,34 +45,50 @@ fn size_dir(dir: &Path, (w, h): (u32, u32)) -> PathBuf {
     dir.join(format!("{w}x{h}"))
 }
 
+/// The backends compiled into this build, with the folder name their features go to.
+fn backends() -> Vec<(&'static str, Backend)> {
+    let mut b = vec![("ours", Backend::Sift)];
+    if cfg!(feature = "kornia") {
+        b.push(("kornia", Backend::Kornia));
+    }
+    if cfg!(feature = "opencv") {
+        b.push(("opencv-rs", Backend::OpenCv));
+    }
+    b
+}
+
 fn render(dir: &Path) -> Res<()> {
     for size in SIZES {
         let sd = size_dir(dir, size);
         let sc = scene(size.0, size.1)?;
         write_dataset(&sc, &sd)?;
-        let out = sd.join("ours");
-        std::fs::create_dir_all(&out)?;
-        let mut total = 0.0;
-        for (i, name) in sc.names.iter().enumerate() {
-            let t = Instant::now();
-            let img =
-                sfm_core::image::load_rgb_f32(&sd.join("images").join(format!("{name}.png")))?;
-            let f = sift(&img, &SiftOptions::default());
-            total += t.elapsed().as_secs_f64();
-            write_features(&out.join(format!("{name}.sift")), &f)?;
-            if i == 0 {
-                eprintln!(
-                    "{}x{}: {} keypoints in frame 0",
-                    size.0,
-                    size.1,
-                    f.keypoints.len()
-                );
+        for (folder, backend) in backends() {
+            let out = sd.join(folder);
+            std::fs::create_dir_all(&out)?;
+            let options = FeatureOptions {
+                backend,
+                ..Default::default()
+            };
+            let mut total = 0.0;
+            for name in &sc.names {
+                let t = Instant::now();
+                let img =
+                    sfm_core::image::load_rgb_f32(&sd.join("images").join(format!("{name}.png")))?;
+                let f = detect_and_describe(&img, &options)?;
+                total += t.elapsed().as_secs_f64();
+                write_features(&out.join(format!("{name}.sift")), &f)?;
             }
+            std::fs::write(
+                out.join("time_s.txt"),
+                format!("{:.4}\n", total / sc.names.len() as f64),
+            )?;
+            eprintln!(
+                "{}x{} {folder}: {:.4} s per image",
+                size.0,
+                size.1,
+                total / sc.names.len() as f64
+            );
         }
-        std::fs::write(
-            out.join("time_s.txt"),
-            format!("{}\n", total / sc.names.len() as f64),
-        )?;
     }
     Ok(())
 }

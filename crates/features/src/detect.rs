@@ -1,5 +1,6 @@
-//! One interface over the feature backends. Our SIFT is the default and always built; the kornia and OpenCV
-//! backends (comparison, and users who already have OpenCV) are planned behind cargo features.
+//! One interface over the feature backends. Our SIFT is the default and always built; OpenCV's SIFT (for
+//! comparison, and for users who already have OpenCV) is behind the `opencv` cargo feature, kornia-imgproc's
+//! pure-Rust port of it behind `kornia`.
 
 use sfm_core::{Features, ImageF32};
 
@@ -12,6 +13,21 @@ pub enum Backend {
     /// sfm's own SIFT ([`crate::sift`]).
     #[default]
     Sift,
+    /// OpenCV's SIFT (cargo feature `opencv`).
+    OpenCv,
+    /// kornia-imgproc's SIFT (cargo feature `kornia`).
+    Kornia,
+}
+
+impl Backend {
+    /// The backend's name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Sift => "sift",
+            Backend::OpenCv => "opencv",
+            Backend::Kornia => "kornia",
+        }
+    }
 }
 
 /// Feature extraction options.
@@ -27,7 +43,8 @@ pub struct FeatureOptions {
 /// image's pixel coordinates (centres at +0.5).
 ///
 /// # Errors
-/// [`Error::InvalidImage`] for an empty image or non-finite pixel values.
+/// [`Error::InvalidImage`] for an empty image or non-finite pixel values; [`Error::BackendUnavailable`] for a
+/// backend this build lacks; [`Error::Backend`] when a backend library fails.
 pub fn detect_and_describe(image: &ImageF32, options: &FeatureOptions) -> Result<Features> {
     if image.width == 0 || image.height == 0 || image.data.is_empty() {
         return Err(Error::InvalidImage(format!(
@@ -40,6 +57,14 @@ pub fn detect_and_describe(image: &ImageF32, options: &FeatureOptions) -> Result
     }
     match options.backend {
         Backend::Sift => Ok(sift(image, &options.sift)),
+        #[cfg(feature = "opencv")]
+        Backend::OpenCv => crate::opencv_backend::opencv_sift(image, &options.sift),
+        #[cfg(not(feature = "opencv"))]
+        Backend::OpenCv => Err(Error::BackendUnavailable("opencv")),
+        #[cfg(feature = "kornia")]
+        Backend::Kornia => crate::kornia_backend::kornia_sift(image, &options.sift),
+        #[cfg(not(feature = "kornia"))]
+        Backend::Kornia => Err(Error::BackendUnavailable("kornia")),
     }
 }
 

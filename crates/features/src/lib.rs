@@ -16,7 +16,11 @@
 
 pub mod detect;
 pub mod error;
+#[cfg(feature = "kornia")]
+pub mod kornia_backend;
 pub mod matcher;
+#[cfg(feature = "opencv")]
+pub mod opencv_backend;
 pub mod pairs;
 pub mod scale_space;
 pub mod sift;

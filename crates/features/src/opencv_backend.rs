@@ -1,0 +1,117 @@
+//! OpenCV's SIFT (`cv::SIFT`, Lowe 2004 as implemented in OpenCV's features2d) behind the `opencv` cargo
+//! feature, converted to sfm's conventions: pixel centres at +0.5, orientation in radians, descriptors
+//! quantised to bytes (OpenCV already scales them to 0..255), optionally RootSIFT like ours.
+
+use opencv::core::{KeyPoint, Mat, Vector};
+use opencv::prelude::*;
+use sfm_core::{Descriptors, Features, ImageF32, Keypoint};
+
+use crate::error::{Error, Result};
+use crate::sift::{SiftOptions, DESCRIPTOR_DIM};
+
+fn cv_err(e: opencv::Error) -> Error {
+    Error::Backend(format!("OpenCV: {e}"))
+}
+
+/// Runs OpenCV's SIFT with the feature cap, octave layers and edge threshold of `options` (OpenCV's own
+/// contrast threshold 0.04 is kept: it is defined on a different scale than ours).
+///
+/// # Errors
+/// [`Error::Backend`] when OpenCV fails.
+pub fn opencv_sift(image: &ImageF32, options: &SiftOptions) -> Result<Features> {
+    let gray = image.to_gray();
+    let bytes: Vec<u8> = gray
+        .data
+        .iter()
+        .map(|v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
+        .collect();
+    let mat = Mat::new_rows_cols_with_data(gray.height as i32, gray.width as i32, &bytes)
+        .map_err(cv_err)?;
+    let mut sift = opencv::features2d::SIFT::create(
+        options.max_num_features as i32,
+        options.octave_resolution as i32,
+        0.04,
+        f64::from(options.edge_threshold),
+        1.6,
+    )
+    .map_err(cv_err)?;
+    let mut kps = Vector::<KeyPoint>::new();
+    let mut desc = Mat::default();
+    sift.detect_and_compute(&mat, &Mat::default(), &mut kps, &mut desc, false)
+        .map_err(cv_err)?;
+    let n = kps.len();
+    let values: &[f32] = if n == 0 {
+        &[]
+    } else {
+        desc.data_typed::<f32>().map_err(cv_err)?
+    };
+    if values.len() != n * DESCRIPTOR_DIM {
+        return Err(Error::Backend(format!(
+            "OpenCV returned {} descriptor values for {n} keypoints",
+            values.len()
+        )));
+    }
+    let mut data = Vec::with_capacity(n * DESCRIPTOR_DIM);
+    for row in values.chunks_exact(DESCRIPTOR_DIM) {
+        if options.root_sift {
+            let l1: f32 = row.iter().sum::<f32>().max(f32::EPSILON);
+            data.extend(
+                row.iter()
+                    .map(|v| (512.0 * (v / l1).sqrt()).round().clamp(0.0, 255.0) as u8),
+            );
+        } else {
+            data.extend(row.iter().map(|v| v.round().clamp(0.0, 255.0) as u8));
+        }
+    }
+    let keypoints = kps
+        .iter()
+        .map(|k| Keypoint {
+            x: k.pt().x + 0.5,
+            y: k.pt().y + 0.5,
+            scale: k.size() / 2.0,
+            orientation: k.angle().to_radians(),
+        })
+        .collect();
+    Ok(Features {
+        keypoints,
+        descriptors: Descriptors {
+            dim: DESCRIPTOR_DIM,
+            data,
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::matcher::{match_descriptors, MatchOptions};
+    use sfm_core::synthetic::truth::corresponding_pixel;
+    use sfm_core::synthetic::{SceneKind, SceneOptions, SyntheticScene};
+
+    #[test]
+    fn opencv_backend_matches_a_rendered_pair() {
+        let o = SceneOptions {
+            views: 20,
+            width: 480,
+            height: 360,
+            ..Default::default()
+        };
+        let scene = SyntheticScene::preset(SceneKind::Room, &o).unwrap();
+        let (a, b) = (scene.render(0).unwrap(), scene.render(2).unwrap());
+        let so = SiftOptions::default();
+        let (fa, fb) = (
+            opencv_sift(&a.image, &so).unwrap(),
+            opencv_sift(&b.image, &so).unwrap(),
+        );
+        let m = match_descriptors(&fa.descriptors, &fb.descriptors, &MatchOptions::default());
+        let correct = m
+            .iter()
+            .filter(|x| {
+                let (ka, kb) = (fa.keypoints[x.idx1 as usize], fb.keypoints[x.idx2 as usize]);
+                corresponding_pixel(&a, &b, f64::from(ka.x), f64::from(ka.y))
+                    .is_some_and(|t| (t.x - f64::from(kb.x)).hypot(t.y - f64::from(kb.y)) < 2.0)
+            })
+            .count();
+        assert!(correct > 150, "{correct} correct of {}", m.len());
+    }
+}
