@@ -91,21 +91,31 @@ impl Plane {
             padded[..r].fill(src[0]);
             padded[r..r + w].copy_from_slice(src);
             padded[r + w..].fill(src[w - 1]);
-            out.fill(0.0);
-            for (t, &k) in kernel.iter().enumerate() {
-                for (o, &p) in out.iter_mut().zip(&padded[t..t + w]) {
-                    *o += k * p;
+            // Symmetric kernel: k[r] p[x] + sum_t k[t] (p[x - r + t] + p[x + r - t]), half the multiplies.
+            for (o, &p) in out.iter_mut().zip(&padded[r..r + w]) {
+                *o = kernel[r] * p;
+            }
+            for (t, &k) in kernel[..r].iter().enumerate() {
+                let (left, right) = (&padded[t..t + w], &padded[2 * r - t..2 * r - t + w]);
+                for ((o, &a), &b) in out.iter_mut().zip(left).zip(right) {
+                    *o += k * (a + b);
                 }
             }
         });
         // Vertical pass: each output row is a weighted sum of input rows.
         let mut out = Plane::zeros(w, h);
+        let source_row = |t: usize, y: usize| {
+            let sy = (y + t).saturating_sub(r).min(h - 1);
+            &tmp.data[sy * w..(sy + 1) * w]
+        };
         out.data.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for (t, &k) in kernel.iter().enumerate() {
-                let sy = (y + t).saturating_sub(r).min(h - 1);
-                let src = &tmp.data[sy * w..(sy + 1) * w];
-                for (o, &p) in row.iter_mut().zip(src) {
-                    *o += k * p;
+            for (o, &p) in row.iter_mut().zip(source_row(r, y)) {
+                *o = kernel[r] * p;
+            }
+            for (t, &k) in kernel[..r].iter().enumerate() {
+                let (above, below) = (source_row(t, y), source_row(2 * r - t, y));
+                for ((o, &a), &b) in row.iter_mut().zip(above).zip(below) {
+                    *o += k * (a + b);
                 }
             }
         });
@@ -238,15 +248,17 @@ pub fn build_pyramid(
         }
         let dogs = gaussians
             .windows(2)
-            .map(|g| Plane {
-                width: g[0].width,
-                height: g[0].height,
-                data: g[1]
-                    .data
-                    .iter()
-                    .zip(&g[0].data)
-                    .map(|(a, b)| a - b)
-                    .collect(),
+            .map(|g| {
+                let mut d = Plane::zeros(g[0].width, g[0].height);
+                d.data
+                    .par_chunks_mut(4096)
+                    .zip(g[1].data.par_chunks(4096).zip(g[0].data.par_chunks(4096)))
+                    .for_each(|(d, (a, b))| {
+                        for ((d, a), b) in d.iter_mut().zip(a).zip(b) {
+                            *d = a - b;
+                        }
+                    });
+                d
             })
             .collect();
         base = gaussians[layers].downsampled();
