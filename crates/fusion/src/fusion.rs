@@ -7,7 +7,7 @@
 //! be processed in parallel and the result does not depend on scheduling. Depth maps are only borrowed; the
 //! only per-view allocation is the list of fused points.
 
-use nalgebra::{Point2, Vector3};
+use nalgebra::{Matrix3, Point2, Vector3};
 use rayon::prelude::*;
 use sfm_core::{Camera, DepthMap, ImageF32, Rigid3};
 
@@ -58,9 +58,13 @@ impl Default for FusionOptions {
     }
 }
 
+/// A view with its pose as matrices (a 3x3 product is cheaper than rotating by a quaternion, and this runs
+/// several times per pixel and neighbour).
 struct Prepared<'a> {
     view: FusionView<'a>,
-    world_from_cam: Rigid3,
+    r_cam_from_world: Matrix3<f64>,
+    t_cam_from_world: Vector3<f64>,
+    r_world_from_cam: Matrix3<f64>,
     center: Vector3<f64>,
 }
 
@@ -71,12 +75,16 @@ impl Prepared<'_> {
 
     fn point_in_world(&self, x: u32, y: u32) -> Option<Vector3<f64>> {
         let p = self.view.depth.point_in_cam(x, y, &self.view.camera)?;
-        Some(self.world_from_cam.transform_vector_point(&p))
+        Some(self.r_world_from_cam * p + self.center)
+    }
+
+    fn to_cam(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.r_cam_from_world * p + self.t_cam_from_world
     }
 
     /// Pixel (column, row) a world point projects to, with its depth in this camera.
     fn project(&self, p: &Vector3<f64>) -> Option<(u32, u32, Point2<f64>, f64)> {
-        let pc = self.view.cam_from_world.transform_vector_point(p);
+        let pc = self.to_cam(p);
         let px = self.view.camera.project(&pc)?;
         let (w, h) = self.size();
         if px.x < 0.0 || px.y < 0.0 || px.x >= f64::from(w) || px.y >= f64::from(h) {
@@ -152,10 +160,15 @@ pub fn fuse_depth_maps(views: &[FusionView<'_>], options: &FusionOptions) -> Res
     }
     let prepared: Vec<Prepared<'_>> = views
         .iter()
-        .map(|v| Prepared {
-            view: *v,
-            world_from_cam: v.cam_from_world.inverse(),
-            center: v.cam_from_world.camera_center(),
+        .map(|v| {
+            let r = v.cam_from_world.rotation_matrix();
+            Prepared {
+                view: *v,
+                r_cam_from_world: r,
+                t_cam_from_world: v.cam_from_world.translation,
+                r_world_from_cam: r.transpose(),
+                center: v.cam_from_world.camera_center(),
+            }
         })
         .collect();
     let neighbors: Vec<Vec<usize>> = (0..prepared.len())
@@ -164,7 +177,13 @@ pub fn fuse_depth_maps(views: &[FusionView<'_>], options: &FusionOptions) -> Res
         .collect();
     let clouds: Vec<PointCloud> = (0..prepared.len())
         .into_par_iter()
-        .map(|r| fuse_reference(&prepared, r, &neighbors[r], options))
+        .map(|r| {
+            // Lower-numbered neighbours first: a pixel that one of them agrees with is theirs to emit, and
+            // the search stops there.
+            let mut order = neighbors[r].clone();
+            order.sort_by_key(|&s| s > r);
+            fuse_reference(&prepared, r, &order, options)
+        })
         .collect();
     let mut cloud = PointCloud::default();
     for c in clouds {
@@ -224,14 +243,11 @@ fn fuse_reference(
             let Some(p) = reference.point_in_world(x, y) else {
                 continue;
             };
-            let n_ref = if cos_max.is_some() {
-                reference.normal(x, y)
-            } else {
-                None
-            };
+            // The reference normal is computed when first needed, and only if the normal test is on.
+            let mut n_ref: Option<Option<Vector3<f64>>> = None;
             let mut sum = p;
             let mut color = reference.color(x, y);
-            let mut normal = n_ref.unwrap_or_else(Vector3::zeros);
+            let mut normal = Vector3::zeros();
             let mut count = 1usize;
             let mut emitted_elsewhere = false;
             let centre = Point2::new(f64::from(x) + 0.5, f64::from(y) + 0.5);
@@ -250,14 +266,19 @@ fn fuse_reference(
                 let Some(q) = other.point_in_world(u, v) else {
                     continue;
                 };
-                let back = reference.view.cam_from_world.transform_vector_point(&q);
+                let back = reference.to_cam(&q);
                 let Some(px) = reference.view.camera.project(&back) else {
                     continue;
                 };
                 if (px - centre).norm() > o.max_reproj_error_px {
                     continue;
                 }
-                if let (Some(c), Some(nr)) = (cos_max, n_ref) {
+                if let Some(c) = cos_max {
+                    let nr = *n_ref.get_or_insert_with(|| reference.normal(x, y));
+                    let Some(nr) = nr else { continue };
+                    if normal == Vector3::zeros() {
+                        normal = nr;
+                    }
                     match other.normal(u, v) {
                         Some(ns) if ns.dot(&nr) >= c => normal += ns,
                         _ => continue,
