@@ -5,14 +5,20 @@
 pub mod error;
 pub mod filter;
 pub mod fusion;
+pub mod gltf;
 pub mod grid;
+pub mod mesh;
 pub mod metrics;
 pub mod ply;
 pub mod point_cloud;
+pub mod tsdf;
 
 pub use error::{Error, Result};
 pub use filter::{remove_statistical_outliers, voxel_downsample};
 pub use fusion::{fuse_depth_maps, FusionOptions, FusionView};
+pub use gltf::{write_gltf_mesh, write_gltf_points};
+pub use mesh::TriangleMesh;
 pub use metrics::{score_cloud, CloudScore};
 pub use ply::{read_ply, write_ply, PlyFormat};
 pub use point_cloud::PointCloud;
+pub use tsdf::{mesh_depth_maps, TsdfOptions, TsdfVolume};
