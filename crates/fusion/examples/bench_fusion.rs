@@ -2,14 +2,19 @@
 //! corrupted with 2 % Gaussian depth noise plus 5 % outliers — timing the fusion, measuring its peak memory
 //! (resident-set high-water mark, reset through /proc/self/clear_refs before the fusion) and scoring the cloud
 //! against the true surface (all views' exact depth, back-projected) at 0.5 % and 1 % of the scene's bounding-box
-//! diagonal. `cargo run --release -p sfm-fusion --example bench_fusion`
+//! diagonal; then meshes the exact depth maps (TSDF + marching tetrahedra), times it and scores the mesh
+//! vertices the same way. With an argument, the mesh is also written there (`.glb`/`.gltf`), for the glTF
+//! validator. `cargo run --release -p sfm-fusion --example bench_fusion [-- mesh.glb]`
 
 use std::time::Instant;
 
 use sfm_core::rng::Rng;
 use sfm_core::synthetic::{RenderedView, SceneKind, SceneOptions, SyntheticScene};
 use sfm_fusion::filter::voxel_downsample;
-use sfm_fusion::{fuse_depth_maps, score_cloud, FusionOptions, FusionView, PointCloud};
+use sfm_fusion::{
+    fuse_depth_maps, mesh_depth_maps, score_cloud, write_gltf_mesh, FusionOptions, FusionView,
+    PointCloud, TsdfOptions,
+};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -150,5 +155,31 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         diag,
         &tolerant,
     )?;
+
+    println!("\n| mesh (exact depth) | vertices | triangles | meshing s | peak MB | P / R / F at 0.5 % | P / R / F at 1 % |");
+    println!("|---|---|---|---|---|---|---|");
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+    let before = current_rss_mb();
+    let t = Instant::now();
+    let mesh = mesh_depth_maps(&fusion_views(&views), &TsdfOptions::default())?;
+    let secs = t.elapsed().as_secs_f64();
+    let peak = peak_rss_mb() - before;
+    let s05 = score_cloud(&mesh.positions, &truth, 0.005 * diag);
+    let s1 = score_cloud(&mesh.positions, &truth, 0.01 * diag);
+    println!(
+        "| TSDF, automatic voxel | {} | {} | {secs:.2} | {peak:.0} | {:.3} / {:.3} / {:.3} | {:.3} / {:.3} / {:.3} |",
+        mesh.vertex_count(),
+        mesh.triangle_count(),
+        s05.precision,
+        s05.recall,
+        s05.f_score,
+        s1.precision,
+        s1.recall,
+        s1.f_score
+    );
+    if let Some(out) = std::env::args().nth(1) {
+        write_gltf_mesh(std::path::Path::new(&out), &mesh)?;
+        eprintln!("mesh written to {out}");
+    }
     Ok(())
 }
