@@ -13,11 +13,39 @@ use crate::point_cloud::PointCloud;
 
 /// Running sums of one voxel: count, position, normal, colour.
 #[derive(Clone, Copy, Default)]
-struct VoxelSum {
-    count: usize,
-    position: [f64; 3],
-    normal: [f64; 3],
-    color: [f64; 3],
+pub(crate) struct VoxelSum {
+    pub(crate) count: usize,
+    pub(crate) position: [f64; 3],
+    pub(crate) normal: [f64; 3],
+    pub(crate) color: [f64; 3],
+}
+
+impl VoxelSum {
+    pub(crate) fn add(&mut self, position: &[f32; 3], normal: &[f32; 3], color: &[u8; 3]) {
+        self.count += 1;
+        for k in 0..3 {
+            self.position[k] += f64::from(position[k]);
+            self.normal[k] += f64::from(normal[k]);
+            self.color[k] += f64::from(color[k]);
+        }
+    }
+
+    /// Mean position, unit mean normal ((0, 0, 1) if they cancel) and mean colour.
+    pub(crate) fn mean(&self) -> ([f32; 3], [f32; 3], [u8; 3]) {
+        let n = self.count.max(1) as f64;
+        let q = self.normal;
+        let l = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
+        let normal = if l > 1e-12 {
+            q.map(|v| (v / l) as f32)
+        } else {
+            [0.0, 0.0, 1.0]
+        };
+        (
+            self.position.map(|v| (v / n) as f32),
+            normal,
+            self.color.map(|v| (v / n).round() as u8),
+        )
+    }
 }
 
 /// One point per occupied voxel of side `voxel` (> 0): mean position, colour and normal of its points.
@@ -30,26 +58,14 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f32) -> PointCloud {
             order.push(key);
             VoxelSum::default()
         });
-        e.count += 1;
-        for k in 0..3 {
-            e.position[k] += f64::from(cloud.positions[i][k]);
-            e.normal[k] += f64::from(cloud.normals[i][k]);
-            e.color[k] += f64::from(cloud.colors[i][k]);
-        }
+        e.add(&cloud.positions[i], &cloud.normals[i], &cloud.colors[i]);
     }
     let mut out = PointCloud::default();
     for key in order {
-        let VoxelSum {
-            count,
-            position: p,
-            normal: q,
-            color: c,
-        } = cells[&key];
-        let n = count as f64;
-        let norm = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt().max(1e-12);
-        out.positions.push(p.map(|v| (v / n) as f32));
-        out.normals.push(q.map(|v| (v / norm) as f32));
-        out.colors.push(c.map(|v| (v / n).round() as u8));
+        let (p, q, c) = cells[&key].mean();
+        out.positions.push(p);
+        out.normals.push(q);
+        out.colors.push(c);
     }
     out
 }

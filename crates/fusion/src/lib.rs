@@ -2,6 +2,7 @@
 //! filtering and down-sampling, and the accuracy/completeness metric used to score clouds.
 #![deny(missing_docs)]
 
+pub mod decimate;
 pub mod error;
 pub mod filter;
 pub mod fusion;
@@ -13,6 +14,7 @@ pub mod ply;
 pub mod point_cloud;
 pub mod tsdf;
 
+pub use decimate::decimate_by_clustering;
 pub use error::{Error, Result};
 pub use filter::{remove_statistical_outliers, voxel_downsample};
 pub use fusion::{fuse_depth_maps, FusionOptions, FusionView};
