@@ -1,1 +1,19 @@
-//! placeholder
+//! sfm-init: the initializer of the refinement stage — robust estimation (RANSAC), two-view geometry
+//! (normalized 8-point fundamental and essential matrices, relative pose with the cheirality test) and
+//! triangulation. Registration, bundle adjustment and the incremental mapper build on these.
+#![deny(missing_docs)]
+
+pub mod error;
+pub mod essential;
+pub mod ransac;
+pub mod relative_pose;
+pub mod triangulation;
+
+pub use error::{Error, Result};
+pub use essential::{
+    estimate_essential_matrix, estimate_fundamental_matrix, sampson_error_sq, EssentialEstimator,
+    FundamentalEstimator,
+};
+pub use ransac::{ransac, Estimator, RansacOptions, RansacReport};
+pub use relative_pose::{decompose_essential_matrix, pose_from_essential};
+pub use triangulation::{triangulate_dlt, triangulate_midpoint, triangulation_angle_deg};
