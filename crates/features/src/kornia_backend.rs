@@ -2,7 +2,9 @@
 //! converted to sfm's conventions like the OpenCV backend.
 
 use kornia_imgproc::features::{sift_detect_and_compute, FirstOctave, SiftConfig, SiftWorkspace};
-use sfm_core::{Descriptors, Features, ImageF32, Keypoint};
+use sfm_core::{Descriptors, Features, ImageF32};
+
+use crate::detect::{bytes_from_opencv_scale, keypoint_from_opencv};
 
 use crate::error::{Error, Result};
 use crate::sift::{SiftOptions, DESCRIPTOR_DIM};
@@ -44,27 +46,11 @@ pub fn kornia_sift(image: &ImageF32, options: &SiftOptions) -> Result<Features> 
             "kornia SIFT: descriptor block does not match the keypoints".into(),
         ));
     }
-    let mut data = Vec::with_capacity(f.descriptors.len());
-    for row in f.descriptors.chunks_exact(DESCRIPTOR_DIM) {
-        if options.root_sift {
-            let l1: f32 = row.iter().sum::<f32>().max(f32::EPSILON);
-            data.extend(
-                row.iter()
-                    .map(|v| (512.0 * (v / l1).sqrt()).round().clamp(0.0, 255.0) as u8),
-            );
-        } else {
-            data.extend(row.iter().map(|v| v.round().clamp(0.0, 255.0) as u8));
-        }
-    }
+    let data = bytes_from_opencv_scale(&f.descriptors, options.root_sift);
     let keypoints = f
         .keypoints
         .iter()
-        .map(|k| Keypoint {
-            x: k.x + 0.5,
-            y: k.y + 0.5,
-            scale: k.size / 2.0,
-            orientation: k.angle.to_radians(),
-        })
+        .map(|k| keypoint_from_opencv(k.x, k.y, k.size, k.angle))
         .collect();
     Ok(Features {
         keypoints,
@@ -78,34 +64,17 @@ pub fn kornia_sift(image: &ImageF32, options: &SiftOptions) -> Result<Features> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::matcher::{match_descriptors, MatchOptions};
-    use sfm_core::synthetic::truth::corresponding_pixel;
-    use sfm_core::synthetic::{SceneKind, SceneOptions, SyntheticScene};
+    use crate::test_support::{pair_quality, rendered_room_pair};
 
     #[test]
-    fn kornia_backend_matches_a_rendered_pair() {
-        let o = SceneOptions {
-            views: 20,
-            width: 480,
-            height: 360,
-            ..Default::default()
-        };
-        let scene = SyntheticScene::preset(SceneKind::Room, &o).unwrap();
-        let (a, b) = (scene.render(0).unwrap(), scene.render(2).unwrap());
+    fn backend_matches_a_rendered_pair() {
+        let (a, b) = rendered_room_pair();
         let so = SiftOptions::default();
         let (fa, fb) = (
             kornia_sift(&a.image, &so).unwrap(),
             kornia_sift(&b.image, &so).unwrap(),
         );
-        let m = match_descriptors(&fa.descriptors, &fb.descriptors, &MatchOptions::default());
-        let correct = m
-            .iter()
-            .filter(|x| {
-                let (ka, kb) = (fa.keypoints[x.idx1 as usize], fb.keypoints[x.idx2 as usize]);
-                corresponding_pixel(&a, &b, f64::from(ka.x), f64::from(ka.y))
-                    .is_some_and(|t| (t.x - f64::from(kb.x)).hypot(t.y - f64::from(kb.y)) < 2.0)
-            })
-            .count();
-        assert!(correct > 150, "{correct} correct of {}", m.len());
+        let q = pair_quality(&a, &b, &fa, &fb);
+        assert!(q.correct > 150, "{} correct of {}", q.correct, q.matches);
     }
 }

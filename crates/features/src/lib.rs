@@ -24,6 +24,8 @@ pub mod opencv_backend;
 pub mod pairs;
 pub mod scale_space;
 pub mod sift;
+#[cfg(test)]
+mod test_support;
 
 pub use detect::{detect_and_describe, Backend, FeatureOptions};
 pub use error::{Error, Result};

@@ -275,38 +275,29 @@ mod tests {
 
 #[cfg(test)]
 mod rendered_tests {
-    use super::*;
     use crate::sift::{sift, SiftOptions};
-    use sfm_core::synthetic::truth::corresponding_pixel;
-    use sfm_core::synthetic::{SceneKind, SceneOptions, SyntheticScene};
+    use crate::test_support::{pair_quality, rendered_room_pair};
 
     #[test]
     fn matching_a_rendered_pair_recovers_true_correspondences() {
-        let o = SceneOptions {
-            views: 20,
-            width: 480,
-            height: 360,
-            ..Default::default()
-        };
-        let scene = SyntheticScene::preset(SceneKind::Room, &o).unwrap();
-        let (a, b) = (scene.render(0).unwrap(), scene.render(2).unwrap());
+        let (a, b) = rendered_room_pair();
         let (fa, fb) = (
             sift(&a.image, &SiftOptions::default()),
             sift(&b.image, &SiftOptions::default()),
         );
-        let m = match_descriptors(&fa.descriptors, &fb.descriptors, &MatchOptions::default());
-        let (mut correct, mut known) = (0, 0);
-        for x in &m {
-            let (ka, kb) = (fa.keypoints[x.idx1 as usize], fb.keypoints[x.idx2 as usize]);
-            if let Some(t) = corresponding_pixel(&a, &b, f64::from(ka.x), f64::from(ka.y)) {
-                known += 1;
-                if (t.x - f64::from(kb.x)).hypot(t.y - f64::from(kb.y)) < 2.0 {
-                    correct += 1;
-                }
-            }
-        }
-        let precision = f64::from(correct) / f64::from(known.max(1));
-        assert!(correct > 300, "{correct} correct of {} matches", m.len());
-        assert!(precision > 0.9, "precision {precision} ({correct}/{known})");
+        let q = pair_quality(&a, &b, &fa, &fb);
+        let precision = q.correct as f64 / q.known.max(1) as f64;
+        assert!(
+            q.correct > 300,
+            "{} correct of {} matches",
+            q.correct,
+            q.matches
+        );
+        assert!(
+            precision > 0.9,
+            "precision {precision} ({}/{})",
+            q.correct,
+            q.known
+        );
     }
 }
