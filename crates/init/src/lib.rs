@@ -5,15 +5,19 @@
 
 pub mod error;
 pub mod essential;
+pub mod homography;
 pub mod ransac;
 pub mod relative_pose;
 pub mod triangulation;
+pub mod verify;
 
 pub use error::{Error, Result};
 pub use essential::{
     estimate_essential_matrix, estimate_fundamental_matrix, sampson_error_sq, EssentialEstimator,
     FundamentalEstimator,
 };
+pub use homography::{estimate_homography, HomographyEstimator, HomographyModel};
 pub use ransac::{ransac, Estimator, RansacOptions, RansacReport};
 pub use relative_pose::{decompose_essential_matrix, pose_from_essential};
 pub use triangulation::{triangulate_dlt, triangulate_midpoint, triangulation_angle_deg};
+pub use verify::{verify_pair, TwoViewGeometry, TwoViewModel, VerifyOptions};

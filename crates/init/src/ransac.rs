@@ -133,10 +133,10 @@ pub fn ransac<E: Estimator>(estimator: &E, options: &RansacOptions) -> RansacRep
         for model in estimator.fit(&sample) {
             let (count, cost) = score(estimator, &model, max_sq);
             let mut cand = (model, count, cost);
-            // Minimal samples of noisy points give rough models; one with at least a quarter of the best support is
+            // Minimal samples of noisy points give rough models; one with at least half the best support is
             // polished before the comparison, so a rough correct model is not lost to a lucky wrong one.
-            let promising = best.as_ref().is_none_or(|b| cost < b.2 || 4 * count >= b.1);
-            if options.local_optimization && promising && count > s {
+            let promising = best.as_ref().is_none_or(|b| cost < b.2 || 2 * count >= b.1);
+            if options.local_optimization && promising && count >= 3 * s {
                 cand = local_optimize(estimator, cand, max_sq);
             }
             if best.as_ref().is_none_or(|b| cand.2 < b.2) {
