@@ -6,6 +6,7 @@
 pub mod error;
 pub mod essential;
 pub mod homography;
+pub mod pnp;
 pub mod ransac;
 pub mod relative_pose;
 pub mod triangulation;
@@ -17,6 +18,7 @@ pub use essential::{
     FundamentalEstimator,
 };
 pub use homography::{estimate_homography, HomographyEstimator, HomographyModel};
+pub use pnp::{p3p, refine_pose, AbsolutePoseEstimator};
 pub use ransac::{ransac, Estimator, RansacOptions, RansacReport};
 pub use relative_pose::{decompose_essential_matrix, pose_from_essential};
 pub use triangulation::{triangulate_dlt, triangulate_midpoint, triangulation_angle_deg};
