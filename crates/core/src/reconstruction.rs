@@ -32,8 +32,8 @@ pub struct View {
     pub observations: Vec<Observation>,
 }
 
-/// One element of a track: observation `observation_idx` of view `view_id`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// One element of a track: observation `observation_idx` of view `view_id` (its keypoint index).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 pub struct TrackElement {
     /// The view.
     pub view_id: ViewId,

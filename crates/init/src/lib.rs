@@ -9,6 +9,7 @@ pub mod homography;
 pub mod pnp;
 pub mod ransac;
 pub mod relative_pose;
+pub mod tracks;
 pub mod triangulation;
 pub mod verify;
 
@@ -21,5 +22,6 @@ pub use homography::{estimate_homography, HomographyEstimator, HomographyModel};
 pub use pnp::{p3p, refine_pose, AbsolutePoseEstimator};
 pub use ransac::{ransac, Estimator, RansacOptions, RansacReport};
 pub use relative_pose::{decompose_essential_matrix, pose_from_essential};
+pub use tracks::build_tracks;
 pub use triangulation::{triangulate_dlt, triangulate_midpoint, triangulation_angle_deg};
 pub use verify::{verify_pair, TwoViewGeometry, TwoViewModel, VerifyOptions};
