@@ -3,6 +3,7 @@
 //! triangulation. Registration, bundle adjustment and the incremental mapper build on these.
 #![deny(missing_docs)]
 
+pub mod bundle_adjustment;
 pub mod error;
 pub mod essential;
 pub mod homography;
@@ -13,6 +14,9 @@ pub mod tracks;
 pub mod triangulation;
 pub mod verify;
 
+pub use bundle_adjustment::{
+    bundle_adjust, BaObservation, BundleConfig, BundleOptions, BundleProblem, BundleReport,
+};
 pub use error::{Error, Result};
 pub use essential::{
     estimate_essential_matrix, estimate_fundamental_matrix, sampson_error_sq, EssentialEstimator,
