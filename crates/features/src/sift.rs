@@ -251,9 +251,8 @@ fn refine(
     let mut converged = false;
     let mut grad = [0.0f32; 3];
     for _ in 0..5 {
-        let (d, g, hess) = derivatives(oct, li, xi, yi);
+        let (g, hess) = derivatives(oct, li, xi, yi);
         grad = g;
-        let _ = d;
         let sol = solve3(&hess, &[-g[0], -g[1], -g[2]])?;
         offset = sol;
         if sol.iter().all(|v| v.abs() < 0.5) {
@@ -309,8 +308,8 @@ fn refine(
     })
 }
 
-/// DoG value, gradient and Hessian in (x, y, layer) by central differences.
-fn derivatives(oct: &Octave, l: usize, x: usize, y: usize) -> (f32, [f32; 3], [[f32; 3]; 3]) {
+/// DoG gradient and Hessian in (x, y, layer) by central differences.
+fn derivatives(oct: &Octave, l: usize, x: usize, y: usize) -> ([f32; 3], [[f32; 3]; 3]) {
     let (p, c, n) = (&oct.dogs[l - 1], &oct.dogs[l], &oct.dogs[l + 1]);
     let v = c.at(x, y);
     let dx = 0.5 * (c.at(x + 1, y) - c.at(x - 1, y));
@@ -324,7 +323,6 @@ fn derivatives(oct: &Octave, l: usize, x: usize, y: usize) -> (f32, [f32; 3], [[
     let dxs = 0.25 * (n.at(x + 1, y) - n.at(x - 1, y) - p.at(x + 1, y) + p.at(x - 1, y));
     let dys = 0.25 * (n.at(x, y + 1) - n.at(x, y - 1) - p.at(x, y + 1) + p.at(x, y - 1));
     (
-        v,
         [dx, dy, ds],
         [[dxx, dxy, dxs], [dxy, dyy, dys], [dxs, dys, dss]],
     )
