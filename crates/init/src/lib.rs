@@ -7,6 +7,7 @@ pub mod bundle_adjustment;
 pub mod error;
 pub mod essential;
 pub mod homography;
+mod lm;
 pub mod pnp;
 pub mod ransac;
 pub mod relative_pose;

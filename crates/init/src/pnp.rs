@@ -4,7 +4,7 @@
 //! it, and Levenberg-Marquardt refinement of the reprojection error. Observations are normalised camera
 //! coordinates; residuals are scaled to pixels by a focal length.
 
-use nalgebra::{Matrix3, Matrix6, Point2, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Matrix3, Point2, UnitQuaternion, Vector3, Vector6};
 use sfm_core::Rigid3;
 
 use crate::ransac::Estimator;
@@ -173,62 +173,8 @@ pub fn refine_pose(
             })
             .collect()
     };
-    let cost = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
-    let mut pose = *pose;
-    let mut r0 = residuals(&pose);
-    let mut c0 = cost(&r0);
-    let mut lambda = 1e-3;
-    for _ in 0..iterations {
-        let h = 1e-7;
-        let cols: Vec<Vec<f64>> = (0..6)
-            .map(|k| {
-                let mut d = Vector6::zeros();
-                d[k] = h;
-                residuals(&(Rigid3::exp(&d) * pose))
-                    .iter()
-                    .zip(&r0)
-                    .map(|(a, b)| (a - b) / h)
-                    .collect()
-            })
-            .collect();
-        let mut jtj = Matrix6::<f64>::zeros();
-        let mut jtr = Vector6::<f64>::zeros();
-        for i in 0..r0.len() {
-            for a in 0..6 {
-                jtr[a] += cols[a][i] * r0[i];
-                for b in 0..6 {
-                    jtj[(a, b)] += cols[a][i] * cols[b][i];
-                }
-            }
-        }
-        let mut improved = false;
-        for _ in 0..8 {
-            let mut damped = jtj;
-            for k in 0..6 {
-                damped[(k, k)] += lambda * jtj[(k, k)].max(1e-12);
-            }
-            let Some(delta) = damped.lu().solve(&(-jtr)) else {
-                break;
-            };
-            let cand = Rigid3::exp(&delta) * pose;
-            let r1 = residuals(&cand);
-            let c1 = cost(&r1);
-            if c1 < c0 {
-                let converged = c0 - c1 < 1e-12 * c0.max(1e-300);
-                pose = cand;
-                r0 = r1;
-                c0 = c1;
-                lambda = (lambda * 0.3).max(1e-12);
-                improved = !converged;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
-        }
-    }
-    pose
+    let step = |p: &Rigid3, d: &[f64]| Rigid3::exp(&Vector6::from_column_slice(d)) * *p;
+    crate::lm::minimize(*pose, 6, iterations, residuals, step)
 }
 
 /// RANSAC estimator of an absolute pose from 2D-3D correspondences (P3P minimal, LM refinement).

@@ -52,7 +52,7 @@ pub fn refine_essential_matrix(
     x2: &[Point2<f64>],
     iterations: usize,
 ) -> Matrix3<f64> {
-    let Some((mut pose, _)) = pose_from_essential(e, x1, x2) else {
+    let Some((pose, _)) = pose_from_essential(e, x1, x2) else {
         return *e;
     };
     let residuals = |p: &Rigid3| -> Vec<f64> {
@@ -69,7 +69,7 @@ pub fn refine_essential_matrix(
             .collect()
     };
     // Update: rotation by exp(w) on the left, translation direction moved in its tangent plane.
-    let step = |p: &Rigid3, d: &[f64; 5]| -> Rigid3 {
+    let step = |p: &Rigid3, d: &[f64]| -> Rigid3 {
         let t = p.translation.normalize();
         let helper = if t.x.abs() < 0.9 {
             Vector3::x()
@@ -81,62 +81,7 @@ pub fn refine_essential_matrix(
         let r = UnitQuaternion::from_scaled_axis(Vector3::new(d[0], d[1], d[2])) * p.rotation;
         Rigid3::new(r, (t + b1 * d[3] + b2 * d[4]).normalize())
     };
-    let cost = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
-    let mut r0 = residuals(&pose);
-    let mut c0 = cost(&r0);
-    let mut lambda = 1e-3;
-    for _ in 0..iterations {
-        // Forward-difference Jacobian (5 columns).
-        let h = 1e-7;
-        let cols: Vec<Vec<f64>> = (0..5)
-            .map(|k| {
-                let mut d = [0.0; 5];
-                d[k] = h;
-                residuals(&step(&pose, &d))
-                    .iter()
-                    .zip(&r0)
-                    .map(|(a, b)| (a - b) / h)
-                    .collect()
-            })
-            .collect();
-        let mut jtj = nalgebra::Matrix5::<f64>::zeros();
-        let mut jtr = nalgebra::Vector5::<f64>::zeros();
-        for i in 0..r0.len() {
-            for a in 0..5 {
-                jtr[a] += cols[a][i] * r0[i];
-                for b in 0..5 {
-                    jtj[(a, b)] += cols[a][i] * cols[b][i];
-                }
-            }
-        }
-        let mut improved = false;
-        for _ in 0..8 {
-            let mut damped = jtj;
-            for k in 0..5 {
-                damped[(k, k)] += lambda * jtj[(k, k)].max(1e-12);
-            }
-            let Some(delta) = damped.lu().solve(&(-jtr)) else {
-                break;
-            };
-            let d = [delta[0], delta[1], delta[2], delta[3], delta[4]];
-            let cand = step(&pose, &d);
-            let r1 = residuals(&cand);
-            let c1 = cost(&r1);
-            if c1 < c0 {
-                pose = cand;
-                r0 = r1;
-                let converged = (c0 - c1) < 1e-12 * c0.max(1e-300);
-                c0 = c1;
-                lambda = (lambda * 0.3).max(1e-12);
-                improved = !converged;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
-        }
-    }
+    let pose = crate::lm::minimize(pose, 5, iterations, residuals, step);
     essential_from_pose(&pose)
 }
 
