@@ -2,6 +2,8 @@
 //! point-level synthetic scenes (cameras on a 360 degree circle, 10 points per camera, 0.5 px noise, poses and
 //! points perturbed). Every camera sees every point in the generator; to get the sparsity of real SfM, each
 //! point keeps only the observations of the 10 consecutive cameras starting at a random one (track length 10).
+//! Each size is solved with the dense and the sparse Cholesky of the reduced camera system; the sparse solver
+//! reuses one symbolic factorisation for all iterations of a call.
 //! `cargo run --release -p sfm-init --example bench_ba`
 
 use std::time::Instant;
@@ -13,8 +15,8 @@ use sfm_core::Rigid3;
 use sfm_init::{bundle_adjust, BaObservation, BundleConfig, BundleOptions, BundleProblem};
 
 fn main() {
-    println!("| cameras | points | observations | s per LM iteration | RMSE before -> after 1 iteration (px) |");
-    println!("|---|---|---|---|---|");
+    println!("| cameras | points | observations | dense s/iter | sparse s/iter | dense/sparse | RMSE before -> after 3 iterations (px) |");
+    println!("|---|---|---|---|---|---|---|");
     for n in [20usize, 100, 500] {
         let s = generate_point_scene(&PointSceneOptions {
             num_views: n,
@@ -45,10 +47,8 @@ fn main() {
         }
         let mut rng = Rng::new(2);
         let mut problem = BundleProblem {
-            cameras: ids
-                .iter()
-                .map(|v| gt.cameras[&gt.views[v].camera_id])
-                .collect(),
+            cameras: gt.cameras.values().copied().take(1).collect(),
+            view_cameras: vec![0; ids.len()],
             poses: ids
                 .iter()
                 .map(|v| gt.views[v].cam_from_world.unwrap_or_default())
@@ -65,22 +65,31 @@ fn main() {
         for p in problem.poses.iter_mut().skip(1) {
             *p = Rigid3::exp(&Vector6::from_fn(|_, _| 0.002 * rng.normal())) * *p;
         }
-        let t = Instant::now();
-        let r = bundle_adjust(
-            &mut problem,
-            &BundleConfig::default(),
-            &BundleOptions {
-                max_iterations: 1,
-                ..Default::default()
-            },
-        );
-        let secs = t.elapsed().as_secs_f64();
+        let run = |sparse_min_params: usize| {
+            let mut p = problem.clone();
+            let t = Instant::now();
+            let r = bundle_adjust(
+                &mut p,
+                &BundleConfig::default(),
+                &BundleOptions {
+                    max_iterations: 3,
+                    function_tolerance: 0.0,
+                    sparse_min_params,
+                    ..Default::default()
+                },
+            );
+            (t.elapsed().as_secs_f64() / r.iterations.max(1) as f64, r)
+        };
+        let (dense, rd) = run(usize::MAX);
+        let (sparse, rs) = run(0);
+        assert!(!rd.sparse && rs.sparse, "solver choice");
         println!(
-            "| {n} | {} | {} | {secs:.3} | {:.2} -> {:.2} |",
+            "| {n} | {} | {} | {dense:.4} | {sparse:.4} | {:.1} | {:.2} -> {:.2} |",
             problem.points.len(),
             problem.observations.len(),
-            r.initial_rmse_px,
-            r.final_rmse_px
+            dense / sparse,
+            rs.initial_rmse_px,
+            rs.final_rmse_px
         );
     }
 }

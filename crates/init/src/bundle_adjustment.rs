@@ -1,15 +1,23 @@
-//! Bundle adjustment: Levenberg-Marquardt over camera poses and 3D points minimising the reprojection error
-//! under a Huber loss (Triggs et al., "Bundle Adjustment — A Modern Synthesis", 2000), with analytic Jacobians
-//! and the Schur complement onto the cameras (the reduced camera system, solved by faer's dense Cholesky).
+//! Bundle adjustment: Levenberg-Marquardt over camera poses, 3D points and (optionally) shared intrinsics,
+//! minimising the reprojection error under a Huber loss (Triggs et al., "Bundle Adjustment — A Modern
+//! Synthesis", 2000), with analytic Jacobians and the Schur complement onto the camera parameters (the reduced
+//! camera system). The reduced system is solved with faer: a dense Cholesky for small problems, a sparse
+//! Cholesky for large ones, whose symbolic factorisation is computed once per call and reused by every
+//! iteration (the sparsity pattern — which cameras share points — does not change while LM runs).
 //!
 //! Parametrisation: `cam_from_world = (exp(w) R, t + dt)`, so a translation coordinate can be held fixed. The
 //! gauge is fixed the way COLMAP does it: the first view's pose is constant and, when no other pose is held, one
 //! translation coordinate of the second view is too (which fixes the scale).
 
+use std::collections::HashMap;
+
 use faer::prelude::*;
+use faer::sparse::linalg::solvers::{Llt as SparseLlt, SymbolicLlt};
+use faer::sparse::{Pair, SparseColMat, SymbolicSparseColMat};
 use faer::{Mat, Side};
 use nalgebra::{
-    Matrix2x3, Matrix3, Matrix3x6, Matrix6, Point2, UnitQuaternion, Vector2, Vector3, Vector6,
+    Matrix2x3, Matrix2x6, Matrix3, Matrix3x6, Matrix6, Point2, UnitQuaternion, Vector2, Vector3,
+    Vector6,
 };
 use sfm_core::{Camera, Rigid3};
 
@@ -33,6 +41,9 @@ pub struct BundleOptions {
     pub huber_px: f64,
     /// Stop when the relative cost decrease falls below this (default 1e-10).
     pub function_tolerance: f64,
+    /// Reduced systems with at least this many free camera parameters use the sparse Cholesky (default 60,
+    /// about 10 cameras; `examples/bench_ba` measures the sparse solver faster from 20 cameras up).
+    pub sparse_min_params: usize,
 }
 
 impl Default for BundleOptions {
@@ -41,7 +52,62 @@ impl Default for BundleOptions {
             max_iterations: 50,
             huber_px: 1.0,
             function_tolerance: 1e-10,
+            sparse_min_params: 60,
         }
+    }
+}
+
+/// Which intrinsics BA refines (all shared by the views of one camera). COLMAP's defaults when refining:
+/// focal length and distortion, not the principal point (poorly constrained).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct IntrinsicsRefinement {
+    /// Focal length(s).
+    pub focal_length: bool,
+    /// Principal point.
+    pub principal_point: bool,
+    /// Radial distortion `k1` (SIMPLE_RADIAL).
+    pub distortion: bool,
+}
+
+impl IntrinsicsRefinement {
+    /// Focal length and distortion, as COLMAP refines them.
+    pub fn focal_and_distortion() -> Self {
+        Self {
+            focal_length: true,
+            principal_point: false,
+            distortion: true,
+        }
+    }
+
+    fn any(&self) -> bool {
+        self.focal_length || self.principal_point || self.distortion
+    }
+
+    /// Indices into `Camera::params()` that are free.
+    fn free_params(&self, camera: &Camera) -> Vec<usize> {
+        let mut free = Vec::new();
+        match camera {
+            Camera::Pinhole(_) => {
+                if self.focal_length {
+                    free.extend([0, 1]);
+                }
+                if self.principal_point {
+                    free.extend([2, 3]);
+                }
+            }
+            Camera::SimpleRadial(_) => {
+                if self.focal_length {
+                    free.push(0);
+                }
+                if self.principal_point {
+                    free.extend([1, 2]);
+                }
+                if self.distortion {
+                    free.push(3);
+                }
+            }
+        }
+        free
     }
 }
 
@@ -52,6 +118,8 @@ pub struct BundleConfig {
     pub constant_views: Vec<usize>,
     /// Hold every point fixed (pose-only refinement).
     pub constant_points: bool,
+    /// Intrinsics to refine (default: none, intrinsics constant).
+    pub intrinsics: IntrinsicsRefinement,
 }
 
 /// The outcome: costs and iterations (the problem is updated in place).
@@ -63,13 +131,17 @@ pub struct BundleReport {
     pub final_rmse_px: f64,
     /// LM iterations run.
     pub iterations: usize,
+    /// Whether the sparse solver was used.
+    pub sparse: bool,
 }
 
 /// Cameras, poses, points and observations.
 #[derive(Clone, Debug)]
 pub struct BundleProblem {
-    /// Camera model of each view (intrinsics are held constant).
+    /// Distinct cameras (intrinsics), shared by views.
     pub cameras: Vec<Camera>,
+    /// Index into `cameras` of each view.
+    pub view_cameras: Vec<usize>,
     /// `cam_from_world` of each view.
     pub poses: Vec<Rigid3>,
     /// 3D points, world frame.
@@ -78,11 +150,12 @@ pub struct BundleProblem {
     pub observations: Vec<BaObservation>,
 }
 
-/// Jacobian of the pixel with respect to the camera-frame point.
-fn projection_jacobian(
+/// Projection of a camera-frame point with its Jacobians with respect to the point (2x3) and to the
+/// camera's parameters in `Camera::params()` order (2x4).
+fn project_with_jacobians(
     camera: &Camera,
     pc: &Vector3<f64>,
-) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+) -> Option<(Vector2<f64>, Matrix2x3<f64>, nalgebra::Matrix2x4<f64>)> {
     if pc.z <= 1e-9 {
         return None;
     }
@@ -93,14 +166,25 @@ fn projection_jacobian(
         Camera::Pinhole(c) => {
             let px = Vector2::new(c.fx * n.x + c.cx, c.fy * n.y + c.cy);
             let j = Matrix2x3::from_rows(&[jn.row(0) * c.fx, jn.row(1) * c.fy]);
-            Some((px, j))
+            let ji = nalgebra::Matrix2x4::new(n.x, 0.0, 1.0, 0.0, 0.0, n.y, 0.0, 1.0);
+            Some((px, j, ji))
         }
         Camera::SimpleRadial(c) => {
             let r2 = n.norm_squared();
             let d = 1.0 + c.k1 * r2;
             let px = Vector2::new(c.f * n.x * d + c.cx, c.f * n.y * d + c.cy);
             let jd = nalgebra::Matrix2::identity() * d + n * n.transpose() * (2.0 * c.k1);
-            Some((px, jd * jn * c.f))
+            let ji = nalgebra::Matrix2x4::new(
+                n.x * d,
+                1.0,
+                0.0,
+                c.f * n.x * r2,
+                n.y * d,
+                0.0,
+                1.0,
+                c.f * n.y * r2,
+            );
+            Some((px, jd * jn * c.f, ji))
         }
     }
 }
@@ -110,9 +194,29 @@ fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
 }
 
 impl BundleProblem {
+    /// A problem where every view has its own camera (`view_cameras[i] = i`).
+    pub fn with_camera_per_view(
+        cameras: Vec<Camera>,
+        poses: Vec<Rigid3>,
+        points: Vec<Vector3<f64>>,
+        observations: Vec<BaObservation>,
+    ) -> Self {
+        Self {
+            view_cameras: (0..cameras.len()).collect(),
+            cameras,
+            poses,
+            points,
+            observations,
+        }
+    }
+
+    fn camera_of(&self, view: usize) -> &Camera {
+        &self.cameras[self.view_cameras[view]]
+    }
+
     fn residual(&self, o: &BaObservation) -> Option<Vector2<f64>> {
         let pc = self.poses[o.view].transform_vector_point(&self.points[o.point]);
-        let px = self.cameras[o.view].project(&pc)?;
+        let px = self.camera_of(o.view).project(&pc)?;
         Some(Vector2::new(px.x - o.xy.x, px.y - o.xy.y))
     }
 
@@ -142,19 +246,167 @@ impl BundleProblem {
             })
             .sum()
     }
+
+    fn is_consistent(&self) -> bool {
+        self.view_cameras.len() == self.poses.len()
+            && self.view_cameras.iter().all(|&c| c < self.cameras.len())
+            && self
+                .observations
+                .iter()
+                .all(|o| o.view < self.poses.len() && o.point < self.points.len())
+    }
 }
 
-/// Runs bundle adjustment on `problem` in place.
+/// A group of camera-side parameters: the 6 pose parameters of a view, or the intrinsics of a camera.
+/// `free` lists the group's free local parameters; `first` is the global index of the first of them.
+struct Group {
+    first: usize,
+    free: Vec<usize>,
+}
+
+/// The reduced camera system stored as 6x6 blocks (row group >= column group), with the scalar pattern of
+/// its lower triangle built once.
+struct ReducedSystem {
+    n: usize,
+    block_of: HashMap<(usize, usize), usize>,
+    values: Vec<f64>,
+    /// Scalar entries of the lower triangle: (row, col, index into `values`).
+    entries: Vec<(usize, usize, usize)>,
+    /// Index into `values` of each scalar diagonal entry.
+    diagonal: Vec<usize>,
+    sparse: Option<(
+        SymbolicSparseColMat<usize>,
+        faer::sparse::Argsort<usize>,
+        SymbolicLlt<usize>,
+    )>,
+}
+
+impl ReducedSystem {
+    fn new(
+        groups: &[Group],
+        pairs: impl Iterator<Item = (usize, usize)>,
+        sparse: bool,
+    ) -> Option<Self> {
+        let n = groups.iter().map(|g| g.free.len()).sum();
+        let mut block_of = HashMap::new();
+        for (a, b) in pairs {
+            let key = (a.max(b), a.min(b));
+            let next = block_of.len();
+            block_of.entry(key).or_insert(next);
+        }
+        let mut entries = Vec::new();
+        let mut diagonal = vec![0; n];
+        for (&(a, b), &k) in &block_of {
+            for (ii, &i) in groups[a].free.iter().enumerate() {
+                for (jj, &j) in groups[b].free.iter().enumerate() {
+                    let (row, col) = (groups[a].first + ii, groups[b].first + jj);
+                    if row >= col {
+                        entries.push((row, col, 36 * k + 6 * i + j));
+                    }
+                    if row == col {
+                        diagonal[row] = 36 * k + 6 * i + j;
+                    }
+                }
+            }
+        }
+        entries.sort_unstable_by_key(|&(r, c, _)| (c, r));
+        let sparse = if sparse {
+            let idx: Vec<Pair<usize, usize>> = entries
+                .iter()
+                .map(|&(row, col, _)| Pair { row, col })
+                .collect();
+            let (symbolic, argsort) =
+                SymbolicSparseColMat::try_new_from_indices(n, n, &idx).ok()?;
+            let llt = SymbolicLlt::try_new(symbolic.as_ref(), Side::Lower).ok()?;
+            Some((symbolic, argsort, llt))
+        } else {
+            None
+        };
+        Some(Self {
+            n,
+            values: vec![0.0; 36 * block_of.len()],
+            block_of,
+            entries,
+            diagonal,
+            sparse,
+        })
+    }
+
+    /// Adds `m` to block (a, b); blocks with a < b are stored transposed.
+    fn add(&mut self, a: usize, b: usize, m: &Matrix6<f64>, sign: f64) {
+        let Some(&k) = self.block_of.get(&(a.max(b), a.min(b))) else {
+            return;
+        };
+        let dst = &mut self.values[36 * k..36 * k + 36];
+        for i in 0..6 {
+            for j in 0..6 {
+                let v = if a >= b { m[(i, j)] } else { m[(j, i)] };
+                dst[6 * i + j] += sign * v;
+            }
+        }
+    }
+
+    /// Solves `S x = b` in place; `None` when S is not positive definite.
+    fn solve(&self, b: &mut Mat<f64>) -> Option<()> {
+        match &self.sparse {
+            Some((symbolic, argsort, llt_symbolic)) => {
+                let vals: Vec<f64> = self
+                    .entries
+                    .iter()
+                    .map(|&(_, _, k)| self.values[k])
+                    .collect();
+                let m = SparseColMat::new_from_argsort(symbolic.clone(), argsort, &vals).ok()?;
+                let llt =
+                    SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), m.as_ref(), Side::Lower)
+                        .ok()?;
+                llt.solve_in_place(b.as_mut());
+            }
+            None => {
+                let mut s = Mat::<f64>::zeros(self.n, self.n);
+                for &(r, c, k) in &self.entries {
+                    s[(r, c)] = self.values[k];
+                    s[(c, r)] = self.values[k];
+                }
+                let llt = s.llt(Side::Lower).ok()?;
+                llt.solve_in_place(b.as_mut());
+            }
+        }
+        b.col(0).iter().all(|v| v.is_finite()).then_some(())
+    }
+}
+
+/// One observation's linearisation: camera-side parts (group, 2x6 Jacobian with unused columns zero), the
+/// point Jacobian, the residual and the Huber weight.
+struct Linearized {
+    parts: [(usize, Matrix2x6<f64>); 2],
+    num_parts: usize,
+    jx: Matrix2x3<f64>,
+    r: Vector2<f64>,
+    weight: f64,
+}
+
+/// Runs bundle adjustment on `problem` in place. An inconsistent problem (indices out of range) is left
+/// unchanged and reported with zero iterations.
 pub fn bundle_adjust(
     problem: &mut BundleProblem,
     config: &BundleConfig,
     options: &BundleOptions,
 ) -> BundleReport {
     let nv = problem.poses.len();
+    let nc = problem.cameras.len();
     let np = problem.points.len();
     let initial = problem.rmse_px();
-    // Free-parameter mask per view: 3 rotation + 3 translation.
-    let mut free = vec![[true; 6]; nv];
+    let unchanged = BundleReport {
+        initial_rmse_px: initial,
+        final_rmse_px: initial,
+        iterations: 0,
+        sparse: false,
+    };
+    if !problem.is_consistent() || problem.observations.is_empty() {
+        return unchanged;
+    }
+    // Free parameters: 3 rotation + 3 translation per view, then the refined intrinsics of each camera.
+    let mut free_pose = vec![[true; 6]; nv];
     let constants: Vec<usize> = if config.constant_views.is_empty() {
         vec![0]
     } else {
@@ -162,7 +414,7 @@ pub fn bundle_adjust(
     };
     for &v in &constants {
         if v < nv {
-            free[v] = [false; 6];
+            free_pose[v] = [false; 6];
         }
     }
     if config.constant_views.is_empty() && nv > 1 && !config.constant_points {
@@ -171,83 +423,107 @@ pub fn bundle_adjust(
         let k = (0..3)
             .max_by(|&a, &b| t[a].abs().total_cmp(&t[b].abs()))
             .unwrap_or(0);
-        free[1][3 + k] = false;
+        free_pose[1][3 + k] = false;
     }
+    let mut groups = Vec::with_capacity(nv + nc);
+    let mut first = 0;
+    for f in &free_pose {
+        let free: Vec<usize> = (0..6).filter(|&k| f[k]).collect();
+        groups.push(Group { first, free });
+        first += groups[groups.len() - 1].free.len();
+    }
+    for camera in &problem.cameras {
+        let free = config.intrinsics.free_params(camera);
+        groups.push(Group { first, free });
+        first += groups[groups.len() - 1].free.len();
+    }
+    let n = first;
+    let refine_intrinsics = config.intrinsics.any();
+    if n == 0 && config.constant_points {
+        return unchanged;
+    }
+    // Sparsity: a view with its camera, and every two camera-side groups that share a point.
+    let mut groups_of_point: Vec<Vec<usize>> = vec![Vec::new(); np];
+    for o in &problem.observations {
+        groups_of_point[o.point].push(o.view);
+        if refine_intrinsics {
+            groups_of_point[o.point].push(nv + problem.view_cameras[o.view]);
+        }
+    }
+    for g in &mut groups_of_point {
+        g.sort_unstable();
+        g.dedup();
+    }
+    let nonempty = |g: usize| !groups[g].free.is_empty();
+    let mut pairs: Vec<(usize, usize)> = (0..nv + nc)
+        .filter(|&g| nonempty(g))
+        .map(|g| (g, g))
+        .collect();
+    if refine_intrinsics {
+        for v in 0..nv {
+            pairs.push((v, nv + problem.view_cameras[v]));
+        }
+    }
+    if !config.constant_points {
+        for g in &groups_of_point {
+            for (i, &a) in g.iter().enumerate() {
+                for &b in &g[..i] {
+                    pairs.push((a, b));
+                }
+            }
+        }
+    }
+    let pairs = pairs
+        .into_iter()
+        .filter(|&(a, b)| nonempty(a) && nonempty(b));
+    let use_sparse = n >= options.sparse_min_params;
+    let Some(mut system) = ReducedSystem::new(&groups, pairs, use_sparse) else {
+        return unchanged;
+    };
+    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); np];
+    for (k, o) in problem.observations.iter().enumerate() {
+        by_point[o.point].push(k);
+    }
+
     let mut lambda = 1e-4;
     let mut cost = problem.robust_cost(options.huber_px);
     let mut iterations = 0;
     for _ in 0..options.max_iterations {
         iterations += 1;
-        // Normal equations blocks.
-        let mut u = vec![Matrix6::<f64>::zeros(); nv];
-        let mut gc = vec![Vector6::<f64>::zeros(); nv];
+        let lin: Vec<Option<Linearized>> = problem
+            .observations
+            .iter()
+            .map(|o| linearize(problem, o, &free_pose, config, &groups, options.huber_px))
+            .collect();
+        // Camera-camera blocks and gradients without damping.
+        system.values.iter_mut().for_each(|v| *v = 0.0);
+        let mut grad = vec![0.0; n];
         let mut v = vec![Matrix3::<f64>::zeros(); np];
         let mut gp = vec![Vector3::<f64>::zeros(); np];
-        let mut w: Vec<(usize, usize, Matrix3x6<f64>)> =
-            Vec::with_capacity(problem.observations.len()); // (view, point, W^T block)
-        for o in &problem.observations {
-            let pose = &problem.poses[o.view];
-            let x = problem.points[o.point];
-            let rx = pose.rotation * x;
-            let pc = rx + pose.translation;
-            let Some((px, jp)) = projection_jacobian(&problem.cameras[o.view], &pc) else {
-                continue;
-            };
-            let r = Vector2::new(px.x - o.xy.x, px.y - o.xy.y);
-            let e = r.norm();
-            let weight = if e <= options.huber_px {
-                1.0
-            } else {
-                options.huber_px / e
-            };
-            // d pc / d w = -[R x]x ; d pc / d t = I ; d pc / d X = R.
-            let mut jc = nalgebra::Matrix2x6::<f64>::zeros();
-            jc.fixed_view_mut::<2, 3>(0, 0)
-                .copy_from(&(jp * -skew(&rx)));
-            jc.fixed_view_mut::<2, 3>(0, 3).copy_from(&jp);
-            for (k, f) in free[o.view].iter().enumerate() {
-                if !f {
-                    jc.column_mut(k).fill(0.0);
+        for (o, l) in problem.observations.iter().zip(&lin) {
+            let Some(l) = l else { continue };
+            for (ga, ja) in &l.parts[..l.num_parts] {
+                let ga_r = ja.transpose() * l.r * l.weight;
+                for (ii, &i) in groups[*ga].free.iter().enumerate() {
+                    grad[groups[*ga].first + ii] += ga_r[i];
+                }
+                for (gb, jb) in &l.parts[..l.num_parts] {
+                    if ga >= gb {
+                        system.add(*ga, *gb, &(ja.transpose() * jb * l.weight), 1.0);
+                    }
                 }
             }
-            let jx = if config.constant_points {
-                Matrix2x3::zeros()
-            } else {
-                jp * pose.rotation_matrix()
-            };
-            u[o.view] += weight * jc.transpose() * jc;
-            gc[o.view] += weight * jc.transpose() * r;
-            v[o.point] += weight * jx.transpose() * jx;
-            gp[o.point] += weight * jx.transpose() * r;
-            w.push((o.view, o.point, weight * jx.transpose() * jc));
+            v[o.point] += l.weight * l.jx.transpose() * l.jx;
+            gp[o.point] += l.weight * l.jx.transpose() * l.r;
         }
-        // Observations grouped by point for the Schur complement.
-        let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); np];
-        for (k, (_, p, _)) in w.iter().enumerate() {
-            by_point[*p].push(k);
-        }
+        let base = system.values.clone();
         let mut improved = false;
         for _ in 0..10 {
-            let n = 6 * nv;
-            let mut s = Mat::<f64>::zeros(n, n);
-            let mut b = Mat::<f64>::zeros(n, 1);
-            for c in 0..nv {
-                for i in 0..6 {
-                    for j in 0..6 {
-                        s[(6 * c + i, 6 * c + j)] = u[c][(i, j)];
-                    }
-                    s[(6 * c + i, 6 * c + i)] += lambda * u[c][(i, i)].max(1e-9);
-                    b[(6 * c + i, 0)] = -gc[c][i];
-                    if !free[c][i] {
-                        for j in 0..n {
-                            s[(6 * c + i, j)] = 0.0;
-                            s[(j, 6 * c + i)] = 0.0;
-                        }
-                        s[(6 * c + i, 6 * c + i)] = 1.0;
-                        b[(6 * c + i, 0)] = 0.0;
-                    }
-                }
+            system.values.copy_from_slice(&base);
+            for &d in &system.diagonal {
+                system.values[d] += lambda * base[d].max(1e-9);
             }
+            let mut b = Mat::<f64>::from_fn(n, 1, |i, _| -grad[i]);
             let mut v_inv = vec![Matrix3::<f64>::zeros(); np];
             if !config.constant_points {
                 for p in 0..np {
@@ -256,54 +532,70 @@ pub fn bundle_adjust(
                         vp[(k, k)] += lambda * vp[(k, k)].max(1e-9);
                     }
                     v_inv[p] = vp.try_inverse().unwrap_or_else(Matrix3::zeros);
-                    for &ka in &by_point[p] {
-                        let (ca, _, wa) = &w[ka];
-                        let wv = wa.transpose() * v_inv[p];
-                        let rhs = wv * gp[p];
-                        for i in 0..6 {
-                            if free[*ca][i] {
-                                b[(6 * ca + i, 0)] += rhs[i];
-                            }
-                        }
-                        for &kb in &by_point[p] {
-                            let (cb, _, wb) = &w[kb];
-                            let blk = wv * wb;
-                            for i in 0..6 {
-                                for j in 0..6 {
-                                    if free[*ca][i] && free[*cb][j] {
-                                        s[(6 * ca + i, 6 * cb + j)] -= blk[(i, j)];
-                                    }
-                                }
-                            }
-                        }
-                    }
+                    schur_point(
+                        &mut system,
+                        &mut b,
+                        &lin,
+                        &by_point[p],
+                        &v_inv[p],
+                        &gp[p],
+                        &groups,
+                    );
                 }
             }
-            let Ok(llt) = s.llt(Side::Lower) else {
+            if system.solve(&mut b).is_none() {
                 lambda *= 10.0;
                 continue;
-            };
-            llt.solve_in_place(b.as_mut());
-            let dc: Vec<Vector6<f64>> = (0..nv)
-                .map(|c| Vector6::from_fn(|i, _| b[(6 * c + i, 0)]))
-                .collect();
+            }
             let mut candidate = problem.clone();
-            for (pose, d) in candidate.poses.iter_mut().zip(&dc) {
+            let step_of = |g: usize| -> Vector6<f64> {
+                let mut d = Vector6::zeros();
+                for (ii, &i) in groups[g].free.iter().enumerate() {
+                    d[i] = b[(groups[g].first + ii, 0)];
+                }
+                d
+            };
+            let steps: Vec<Vector6<f64>> = (0..nv + nc).map(step_of).collect();
+            for (pose, d) in candidate.poses.iter_mut().zip(&steps) {
                 let rot = UnitQuaternion::from_scaled_axis(Vector3::new(d[0], d[1], d[2]))
                     * pose.rotation;
                 *pose = Rigid3::new(rot, pose.translation + Vector3::new(d[3], d[4], d[5]));
+            }
+            let mut valid = true;
+            if refine_intrinsics {
+                for (c, camera) in candidate.cameras.iter_mut().enumerate() {
+                    let d = steps[nv + c];
+                    let params: Vec<f64> = camera
+                        .params()
+                        .iter()
+                        .enumerate()
+                        .map(|(i, p)| p + d[i])
+                        .collect();
+                    let (w, h) = camera.size();
+                    match Camera::from_colmap(camera.model_name(), w, h, &params) {
+                        Ok(updated) => *camera = updated,
+                        Err(_) => valid = false,
+                    }
+                }
             }
             if !config.constant_points {
                 for p in 0..np {
                     let mut rhs = -gp[p];
                     for &k in &by_point[p] {
-                        let (c, _, wk) = &w[k];
-                        rhs -= wk * dc[*c];
+                        if let Some(l) = &lin[k] {
+                            for (g, j) in &l.parts[..l.num_parts] {
+                                rhs -= l.weight * l.jx.transpose() * (j * steps[*g]);
+                            }
+                        }
                     }
                     candidate.points[p] += v_inv[p] * rhs;
                 }
             }
-            let new_cost = candidate.robust_cost(options.huber_px);
+            let new_cost = if valid {
+                candidate.robust_cost(options.huber_px)
+            } else {
+                f64::INFINITY
+            };
             if new_cost < cost {
                 let rel = (cost - new_cost) / cost.max(1e-300);
                 *problem = candidate;
@@ -322,9 +614,94 @@ pub fn bundle_adjust(
         initial_rmse_px: initial,
         final_rmse_px: problem.rmse_px(),
         iterations,
+        sparse: use_sparse,
     }
 }
 
+fn linearize(
+    problem: &BundleProblem,
+    o: &BaObservation,
+    free_pose: &[[bool; 6]],
+    config: &BundleConfig,
+    groups: &[Group],
+    huber_px: f64,
+) -> Option<Linearized> {
+    let pose = &problem.poses[o.view];
+    let x = problem.points[o.point];
+    let rx = pose.rotation * x;
+    let pc = rx + pose.translation;
+    let cam = problem.view_cameras[o.view];
+    let (px, jp, ji) = project_with_jacobians(&problem.cameras[cam], &pc)?;
+    let r = Vector2::new(px.x - o.xy.x, px.y - o.xy.y);
+    let e = r.norm();
+    let weight = if e <= huber_px { 1.0 } else { huber_px / e };
+    // d pc / d w = -[R x]x ; d pc / d t = I ; d pc / d X = R.
+    let mut jc = Matrix2x6::<f64>::zeros();
+    jc.fixed_view_mut::<2, 3>(0, 0)
+        .copy_from(&(jp * -skew(&rx)));
+    jc.fixed_view_mut::<2, 3>(0, 3).copy_from(&jp);
+    for (k, f) in free_pose[o.view].iter().enumerate() {
+        if !f {
+            jc.column_mut(k).fill(0.0);
+        }
+    }
+    let jx = if config.constant_points {
+        Matrix2x3::zeros()
+    } else {
+        jp * pose.rotation_matrix()
+    };
+    let g_cam = problem.poses.len() + cam;
+    let mut jint = Matrix2x6::<f64>::zeros();
+    for &i in &groups[g_cam].free {
+        jint.set_column(i, &ji.column(i));
+    }
+    let num_parts = if groups[g_cam].free.is_empty() { 1 } else { 2 };
+    Some(Linearized {
+        parts: [(o.view, jc), (g_cam, jint)],
+        num_parts,
+        jx,
+        r,
+        weight,
+    })
+}
+
+/// Subtracts point `p`'s contribution `W^T V^-1 W` from the reduced system and adds `W^T V^-1 g_p` to the
+/// right-hand side.
+fn schur_point(
+    system: &mut ReducedSystem,
+    b: &mut Mat<f64>,
+    lin: &[Option<Linearized>],
+    obs: &[usize],
+    v_inv: &Matrix3<f64>,
+    gp: &Vector3<f64>,
+    groups: &[Group],
+) {
+    // W blocks (3x6) of every camera-side part that sees this point.
+    let mut w: Vec<(usize, Matrix3x6<f64>)> = Vec::with_capacity(2 * obs.len());
+    for &k in obs {
+        if let Some(l) = &lin[k] {
+            for (g, j) in &l.parts[..l.num_parts] {
+                w.push((*g, l.weight * l.jx.transpose() * j));
+            }
+        }
+    }
+    for (a, (ga, wa)) in w.iter().enumerate() {
+        let wv = wa.transpose() * v_inv;
+        let rhs = wv * gp;
+        for (ii, &i) in groups[*ga].free.iter().enumerate() {
+            b[(groups[*ga].first + ii, 0)] += rhs[i];
+        }
+        for (bi, (gb, wb)) in w[..=a].iter().enumerate() {
+            let blk = wv * wb;
+            if ga == gb && bi != a {
+                // Two parts of the same group (two views of one camera): both orders of the pair.
+                system.add(*ga, *gb, &(blk + blk.transpose()), -1.0);
+            } else {
+                system.add(*ga, *gb, &blk, -1.0);
+            }
+        }
+    }
+}
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -332,11 +709,20 @@ mod tests {
     use sfm_core::synthetic::points::{generate_point_scene, PointSceneOptions};
 
     fn problem_from_scene(noise_px: f64, seed: u64) -> (BundleProblem, BundleProblem) {
+        problem_with_camera(noise_px, seed, PointSceneOptions::default().camera)
+    }
+
+    fn problem_with_camera(
+        noise_px: f64,
+        seed: u64,
+        camera: Camera,
+    ) -> (BundleProblem, BundleProblem) {
         let s = generate_point_scene(&PointSceneOptions {
             num_views: 8,
             num_points: 300,
             noise_px,
             seed,
+            camera,
             ..Default::default()
         });
         let gt = &s.ground_truth;
@@ -353,18 +739,16 @@ mod tests {
                 });
             }
         }
-        let truth = BundleProblem {
-            cameras: ids
-                .iter()
+        let truth = BundleProblem::with_camera_per_view(
+            ids.iter()
                 .map(|v| gt.cameras[&gt.views[v].camera_id])
                 .collect(),
-            poses: ids
-                .iter()
+            ids.iter()
                 .map(|v| gt.views[v].cam_from_world.unwrap())
                 .collect(),
-            points: pids.iter().map(|p| gt.points[p].position).collect(),
-            observations: obs,
-        };
+            pids.iter().map(|p| gt.points[p].position).collect(),
+            obs,
+        );
         // Perturb every pose but the first, and every point.
         let mut rng = Rng::new(seed + 100);
         let mut noisy = truth.clone();
@@ -404,6 +788,7 @@ mod tests {
         let config = BundleConfig {
             constant_views: vec![0],
             constant_points: true,
+            ..Default::default()
         };
         let r = bundle_adjust(&mut noisy, &config, &BundleOptions::default());
         assert!(r.final_rmse_px < 1e-6, "{r:?}");
@@ -412,5 +797,91 @@ mod tests {
                 a.rotation_angle_deg_to(b) < 1e-6 && (a.translation - b.translation).norm() < 1e-6
             );
         }
+    }
+
+    #[test]
+    fn sparse_and_dense_solvers_agree() {
+        let (_, noisy) = problem_from_scene(0.5, 5);
+        let run = |sparse_min_params| {
+            let mut p = noisy.clone();
+            let r = bundle_adjust(
+                &mut p,
+                &BundleConfig::default(),
+                &BundleOptions {
+                    max_iterations: 5,
+                    sparse_min_params,
+                    ..Default::default()
+                },
+            );
+            (p, r)
+        };
+        let (dense, rd) = run(usize::MAX);
+        let (sparse, rs) = run(0);
+        assert!(!rd.sparse && rs.sparse);
+        assert!(
+            (rd.final_rmse_px - rs.final_rmse_px).abs() < 1e-9,
+            "{rd:?} {rs:?}"
+        );
+        for (a, b) in dense.poses.iter().zip(&sparse.poses) {
+            assert!((a.translation - b.translation).norm() < 1e-8);
+            assert!(a.rotation_angle_deg_to(b) < 1e-6);
+        }
+    }
+
+    #[test]
+    fn shared_focal_length_and_distortion_are_recovered() {
+        use sfm_core::camera::SimpleRadialCamera;
+        let truth_camera = Camera::SimpleRadial(SimpleRadialCamera {
+            width: 640,
+            height: 480,
+            f: 525.0,
+            cx: 320.0,
+            cy: 240.0,
+            k1: -0.08,
+        });
+        let (truth, noisy) = problem_with_camera(0.3, 6, truth_camera);
+        // One camera shared by all views, starting 6 % off in focal length and without distortion.
+        let mut start = BundleProblem {
+            cameras: vec![Camera::from_colmap(
+                "SIMPLE_RADIAL",
+                640,
+                480,
+                &[556.5, 320.0, 240.0, 0.0],
+            )
+            .unwrap()],
+            view_cameras: vec![0; noisy.poses.len()],
+            ..noisy
+        };
+        let floor = truth.rmse_px();
+        let config = BundleConfig {
+            intrinsics: IntrinsicsRefinement::focal_and_distortion(),
+            ..Default::default()
+        };
+        let r = bundle_adjust(&mut start, &config, &BundleOptions::default());
+        let p = start.cameras[0].params();
+        assert!((p[0] - 525.0).abs() < 0.01 * 525.0, "f {}", p[0]);
+        assert!((p[3] + 0.08).abs() < 0.01, "k1 {}", p[3]);
+        assert_eq!((p[1], p[2]), (320.0, 240.0), "principal point held");
+        assert!(r.final_rmse_px < 1.02 * floor, "{r:?} floor {floor}");
+        // Without intrinsics refinement the wrong focal length leaves a larger error (the points fill only
+        // the image centre, so structure absorbs much of it).
+        let mut fixed = BundleProblem {
+            cameras: vec![Camera::from_colmap(
+                "SIMPLE_RADIAL",
+                640,
+                480,
+                &[556.5, 320.0, 240.0, 0.0],
+            )
+            .unwrap()],
+            view_cameras: vec![0; truth.poses.len()],
+            ..problem_with_camera(0.3, 6, truth_camera).1
+        };
+        let rf = bundle_adjust(
+            &mut fixed,
+            &BundleConfig::default(),
+            &BundleOptions::default(),
+        );
+        eprintln!("refined {p:?} {r:?}; fixed {rf:?}");
+        assert!(rf.final_rmse_px > 1.05 * r.final_rmse_px, "{rf:?} vs {r:?}");
     }
 }

@@ -17,6 +17,7 @@ pub mod verify;
 
 pub use bundle_adjustment::{
     bundle_adjust, BaObservation, BundleConfig, BundleOptions, BundleProblem, BundleReport,
+    IntrinsicsRefinement,
 };
 pub use error::{Error, Result};
 pub use essential::{
