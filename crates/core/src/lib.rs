@@ -14,6 +14,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod alignment;
 pub mod camera;
 pub mod depth_map;
 pub mod error;

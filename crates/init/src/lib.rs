@@ -8,6 +8,7 @@ pub mod error;
 pub mod essential;
 pub mod homography;
 mod lm;
+pub mod mapper;
 pub mod pnp;
 pub mod ransac;
 pub mod relative_pose;
@@ -25,6 +26,10 @@ pub use essential::{
     FundamentalEstimator,
 };
 pub use homography::{estimate_homography, HomographyEstimator, HomographyModel};
+pub use mapper::{
+    reconstruct_sparse, triangulate_known_poses, MapperInput, MapperOptions, MapperView,
+    SparseReport,
+};
 pub use pnp::{p3p, refine_pose, AbsolutePoseEstimator};
 pub use ransac::{ransac, Estimator, RansacOptions, RansacReport};
 pub use relative_pose::{decompose_essential_matrix, pose_from_essential};

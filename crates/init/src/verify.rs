@@ -10,7 +10,7 @@ use sfm_core::{Camera, Match, Rigid3};
 
 use crate::essential::{EssentialEstimator, FundamentalEstimator};
 use crate::homography::HomographyEstimator;
-use crate::ransac::{ransac, RansacOptions};
+use crate::ransac::{ransac, required_iterations, RansacOptions};
 use crate::relative_pose::pose_from_essential;
 
 /// Verification options (COLMAP's `TwoViewGeometryOptions` defaults).
@@ -118,13 +118,22 @@ pub fn verify_pair(
         &options.ransac,
     );
     let f = ransac(&FundamentalEstimator { x1: &p1, x2: &p2 }, &options.ransac);
-    let h = ransac(&HomographyEstimator { x1: &p1, x2: &p2 }, &options.ransac);
     let best_epipolar = e.num_inliers.max(f.num_inliers);
     if best_epipolar < options.min_num_inliers
         || (best_epipolar as f64) < options.min_inlier_ratio * valid.len() as f64
     {
         return degenerate;
     }
+    // The homography only matters if it explains `max_h_inlier_ratio` of the epipolar inliers: search just
+    // long enough to find a model with that inlier ratio (in a general 3D scene no homography has it, and an
+    // uncapped search would run to `max_iterations`).
+    let h_ratio = options.max_h_inlier_ratio * best_epipolar as f64 / valid.len() as f64;
+    let h_options = RansacOptions {
+        max_iterations: required_iterations(h_ratio, 4, options.ransac.confidence)
+            .clamp(options.ransac.min_iterations, options.ransac.max_iterations),
+        ..options.ransac
+    };
+    let h = ransac(&HomographyEstimator { x1: &p1, x2: &p2 }, &h_options);
     let pick = |mask: &[bool]| -> Vec<Match> {
         valid
             .iter()
