@@ -8,6 +8,28 @@ pub enum Error {
     /// From sfm-core (I/O, formats, invalid values).
     #[error(transparent)]
     Core(#[from] sfm_core::Error),
+    /// From sfm-fusion.
+    #[error(transparent)]
+    Fusion(#[from] sfm_fusion::Error),
+    /// From sfm-deepsfm.
+    #[error(transparent)]
+    DeepSfm(#[from] sfm_deepsfm::Error),
+    /// Bad input: a photo folder, image, intrinsics, poses or weights file that cannot be used.
+    #[error("{path}: {reason}")]
+    Input {
+        /// The offending file or folder.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A stage that could not succeed on this input (e.g. no two images overlap).
+    #[error("stage {stage} failed: {reason}")]
+    Stage {
+        /// The stage.
+        stage: &'static str,
+        /// Why.
+        reason: String,
+    },
     /// An output path that cannot be written.
     #[error("cannot write {path}: {reason}")]
     Output {
@@ -28,8 +50,10 @@ impl Error {
                 | sfm_core::Error::Format { .. }
                 | sfm_core::Error::Image { .. },
             ) => 2,
-            Error::Output { .. } => 2,
-            Error::Core(_) => 1,
+            Error::Output { .. } | Error::Input { .. } => 2,
+            Error::Stage { .. } => 3,
+            Error::Core(_) | Error::Fusion(_) => 1,
+            Error::DeepSfm(e) => e.exit_code(),
         }
     }
 }

@@ -1,4 +1,20 @@
-//! sfm-deepsfm: the learned refinement stage after DeepSFM (Wei et al., ECCV 2020) — depth and pose cost
-//! volumes, the networks in candle, the classical aggregator and the refinement loop. Not implemented yet: this
-//! crate is an empty member of the workspace until the DeepSFM issue fills it.
+//! sfm-deepsfm: the refinement stage after DeepSFM (Wei et al., "DeepSFM: Structure From Motion via Deep
+//! Bundle Adjustment", ECCV 2020). Every registered frame gets an initial depth from a conventional plane
+//! sweep; the refinement loop then updates all frames' depths with the depth cost volume (D-CV). This
+//! version has the classical aggregator (fixed ZNCC features plus the D-CV's geometric-consistency term);
+//! the pose cost volume and the learned networks are not implemented yet.
 #![deny(missing_docs)]
+
+pub mod box_filter;
+pub mod cost_volume;
+pub mod error;
+pub mod frame;
+pub mod refine;
+
+pub use cost_volume::{
+    depth_cost_volume, depth_from_volume, inverse_depth_planes, CostVolume, ReadoutOptions,
+    SweepOptions,
+};
+pub use error::{Error, Result};
+pub use frame::{depth_range, frames_from_reconstruction, select_sources, undistort_resize, Frame};
+pub use refine::{refine, IterationReport, RefineOptions, RefineOutput};

@@ -801,8 +801,7 @@ impl<'a> Mapper<'a> {
                 },
             );
         }
-        let mut next: PointId = 1;
-        for p in self.points.iter().flatten() {
+        for (next, p) in (1 as PointId..).zip(self.points.iter().flatten()) {
             let mut track = p.observed.clone();
             track.sort_unstable();
             let mut color = [0.0f64; 3];
@@ -837,7 +836,6 @@ impl<'a> Mapper<'a> {
                     track,
                 },
             );
-            next += 1;
         }
         let unregistered = self
             .input
@@ -899,7 +897,7 @@ mod tests {
                     &p.matches,
                     &VerifyOptions::default(),
                 );
-                (g.model != TwoViewModel::Degenerate).then(|| PairMatches {
+                (g.model != TwoViewModel::Degenerate).then_some(PairMatches {
                     view1: p.view1,
                     view2: p.view2,
                     matches: g.inliers,

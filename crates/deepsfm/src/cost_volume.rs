@@ -1,0 +1,359 @@
+//! The depth cost volume with fixed features, for the conventional plane sweep (Collins, "A space-sweep
+//! approach to true multi-image matching", CVPR 1996) that gives every frame its initial depth, and for the
+//! classical aggregator of the refinement loop. Following the D-CV of DeepSFM (Wei et al., ECCV 2020, §3.2)
+//! each of L fronto-parallel planes, uniform in inverse depth, warps every source frame into the reference;
+//! the photometric part is the windowed zero-mean normalised cross-correlation (ZNCC) of the grey images,
+//! and, when the sources have depth maps, the geometric part compares the plane's depth seen from the
+//! source with the source's depth at the warped pixel, `|z_plane - z_source| / z_plane`. Per pixel the score
+//! of a plane is the mean over the best `top_k_sources` sources (robust to occlusion, as in COLMAP's
+//! multi-view photometric term).
+
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+use sfm_core::{DepthMap, PinholeCamera};
+
+use crate::box_filter::box_mean;
+use crate::frame::Frame;
+
+/// Cost-volume options.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SweepOptions {
+    /// Depth planes, uniform in inverse depth over the frame's depth range (default 64, the paper's L).
+    pub num_planes: usize,
+    /// ZNCC window radius, pixels (default 3: a 7x7 window).
+    pub window_radius: usize,
+    /// Sources averaged per pixel, the best-scoring first (default 2).
+    pub top_k_sources: usize,
+    /// Weight of the geometric term against ZNCC (default 0.5; only with source depths).
+    pub geometric_weight: f32,
+    /// Relative depth difference at which the geometric term saturates (default 0.05).
+    pub geometric_tau: f32,
+}
+
+impl Default for SweepOptions {
+    fn default() -> Self {
+        Self {
+            num_planes: 64,
+            window_radius: 3,
+            top_k_sources: 2,
+            geometric_weight: 0.5,
+            geometric_tau: 0.05,
+        }
+    }
+}
+
+/// Scores (higher is better, ZNCC scale: at most 1) of every plane at every pixel of a reference frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CostVolume {
+    /// Width of the reference.
+    pub width: u32,
+    /// Height.
+    pub height: u32,
+    /// Inverse depth of each plane, increasing.
+    pub inv_depths: Vec<f32>,
+    /// `planes x height x width` scores; `f32::NEG_INFINITY` where no source sees the pixel.
+    pub scores: Vec<f32>,
+    /// Standard deviation of the reference's grey values in each pixel's window (texture measure).
+    pub texture_std: Vec<f32>,
+}
+
+/// `num` inverse depths uniform between `1/far` and `1/near`.
+pub fn inverse_depth_planes(near: f32, far: f32, num: usize) -> Vec<f32> {
+    let (a, b) = (1.0 / far.max(1e-6), 1.0 / near.max(1e-6));
+    let n = num.max(2);
+    (0..n)
+        .map(|l| a + (b - a) * l as f32 / (n - 1) as f32)
+        .collect()
+}
+
+fn k_inverse(c: &PinholeCamera) -> Matrix3<f64> {
+    Matrix3::new(
+        1.0 / c.fx,
+        0.0,
+        -c.cx / c.fx,
+        0.0,
+        1.0 / c.fy,
+        -c.cy / c.fy,
+        0.0,
+        0.0,
+        1.0,
+    )
+}
+
+/// Bilinear sample of a single-channel plane at COLMAP pixel coordinates (centres at +0.5).
+#[inline]
+fn sample(data: &[f32], w: usize, h: usize, u: f32, v: f32) -> Option<f32> {
+    let x = u - 0.5;
+    let y = v - 0.5;
+    if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f32 && y <= (h - 1) as f32) {
+        return None;
+    }
+    let x0 = (x as usize).min(w.saturating_sub(2));
+    let y0 = (y as usize).min(h.saturating_sub(2));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let i = y0 * w + x0;
+    let (a, b, c, d) = (data[i], data[i + 1], data[i + w], data[i + w + 1]);
+    Some((a * (1.0 - fx) + b * fx) * (1.0 - fy) + (c * (1.0 - fx) + d * fx) * fy)
+}
+
+/// The source-from-reference transform of one source: `x_s ~ K_s R ray + rho K_s t` for a reference ray
+/// (z = 1) on the plane of inverse depth `rho`.
+struct SourceWarp {
+    kr: Matrix3<f64>,
+    kt: Vector3<f64>,
+    r: Matrix3<f64>,
+    t: Vector3<f64>,
+}
+
+/// Builds the cost volume of `reference` against `sources` over `inv_depths`; `source_depths[i]`, when
+/// given, is source i's current depth map (at its frame's size) and adds the geometric term.
+pub fn depth_cost_volume(
+    reference: &Frame,
+    sources: &[&Frame],
+    source_depths: Option<&[&DepthMap]>,
+    inv_depths: &[f32],
+    options: &SweepOptions,
+) -> CostVolume {
+    let (w, h) = (
+        reference.gray.width as usize,
+        reference.gray.height as usize,
+    );
+    let n = w * h;
+    let r = options.window_radius;
+    let rg = &reference.gray.data;
+    let mut scratch = vec![0.0f32; n];
+    let mut mean_r = rg.clone();
+    box_mean(&mut mean_r, w, h, r, &mut scratch);
+    let mut mean_rr: Vec<f32> = rg.iter().map(|v| v * v).collect();
+    box_mean(&mut mean_rr, w, h, r, &mut scratch);
+    let var_r: Vec<f32> = mean_rr
+        .iter()
+        .zip(&mean_r)
+        .map(|(rr, m)| (rr - m * m).max(0.0))
+        .collect();
+    // Rays of the reference pixels (z = 1).
+    let kinv = k_inverse(&reference.camera);
+    let rays: Vec<Vector3<f64>> = (0..n)
+        .map(|i| kinv * Vector3::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5, 1.0))
+        .collect();
+    let geo: Vec<SourceWarp> = sources
+        .iter()
+        .map(|s| {
+            let rel = s.cam_from_world * reference.cam_from_world.inverse();
+            let k = s.camera.k_matrix();
+            let rm = rel.rotation_matrix();
+            SourceWarp {
+                kr: k * rm,
+                kt: k * rel.translation,
+                r: rm,
+                t: rel.translation,
+            }
+        })
+        .collect();
+    let k_src = options.top_k_sources.clamp(1, sources.len().max(1));
+    let mut scores = vec![f32::NEG_INFINITY; inv_depths.len() * n];
+    scores
+        .par_chunks_mut(n)
+        .zip(inv_depths.par_iter())
+        .for_each_init(
+            || vec![vec![0.0f32; n]; 6],
+            |bufs, (slice, &rho)| {
+                let mut best: Vec<[f32; 4]> = vec![[f32::NEG_INFINITY; 4]; n];
+                for (si, src) in sources.iter().enumerate() {
+                    let SourceWarp { kr, kt, r: rm, t } = &geo[si];
+                    let (sw, sh) = (src.gray.width as usize, src.gray.height as usize);
+                    let [warped, valid, wrr, rw, gterm, scratch] = &mut bufs[..] else {
+                        return;
+                    };
+                    let depth_map = source_depths.and_then(|d| d.get(si));
+                    for i in 0..n {
+                        let ray = rays[i];
+                        let p = kr * ray + kt * f64::from(rho);
+                        let (u, v) = ((p.x / p.z) as f32, (p.y / p.z) as f32);
+                        let s = if p.z > 1e-9 {
+                            sample(&src.gray.data, sw, sh, u, v)
+                        } else {
+                            None
+                        };
+                        match s {
+                            Some(val) => {
+                                warped[i] = val;
+                                valid[i] = 1.0;
+                            }
+                            None => {
+                                warped[i] = 0.0;
+                                valid[i] = 0.0;
+                            }
+                        }
+                        gterm[i] = 0.0;
+                        if let (Some(dm), Some(_)) = (depth_map, s) {
+                            // Depth of the plane point in the source frame, and the source's own depth there.
+                            let z_plane = ((rm * ray).z + t.z * f64::from(rho)) / f64::from(rho);
+                            let (xs, ys) = (u.floor() as i64, v.floor() as i64);
+                            let z_src = if xs >= 0
+                                && ys >= 0
+                                && (xs as u32) < dm.width
+                                && (ys as u32) < dm.height
+                            {
+                                dm.get(xs as u32, ys as u32)
+                            } else {
+                                None
+                            };
+                            if let Some(zs) = z_src {
+                                let rel = ((z_plane as f32 - zs).abs()
+                                    / (z_plane as f32).max(1e-6))
+                                    / options.geometric_tau;
+                                gterm[i] = rel.min(1.0);
+                            }
+                        }
+                    }
+                    for i in 0..n {
+                        wrr[i] = warped[i] * warped[i];
+                        rw[i] = warped[i] * rg[i];
+                    }
+                    box_mean(warped, w, h, r, scratch);
+                    box_mean(valid, w, h, r, scratch);
+                    box_mean(wrr, w, h, r, scratch);
+                    box_mean(rw, w, h, r, scratch);
+                    if depth_map.is_some() {
+                        box_mean(gterm, w, h, r, scratch);
+                    }
+                    for i in 0..n {
+                        if valid[i] < 0.999 {
+                            continue;
+                        }
+                        let var_w = (wrr[i] - warped[i] * warped[i]).max(0.0);
+                        let cov = rw[i] - mean_r[i] * warped[i];
+                        let zncc = cov / (var_r[i] * var_w + 1e-10).sqrt();
+                        let score = zncc - options.geometric_weight * gterm[i];
+                        // Insert into the per-pixel best-k list (k <= 4).
+                        let b = &mut best[i];
+                        let mut j = k_src.min(4);
+                        if score > b[j - 1] {
+                            j -= 1;
+                            while j > 0 && score > b[j - 1] {
+                                b[j] = b[j - 1];
+                                j -= 1;
+                            }
+                            b[j] = score;
+                        }
+                    }
+                }
+                for (i, out) in slice.iter_mut().enumerate() {
+                    let b = &best[i];
+                    let vals: Vec<f32> = b[..k_src.min(4)]
+                        .iter()
+                        .copied()
+                        .filter(|v| v.is_finite())
+                        .collect();
+                    if !vals.is_empty() {
+                        *out = vals.iter().sum::<f32>() / vals.len() as f32;
+                    }
+                }
+            },
+        );
+    CostVolume {
+        width: w as u32,
+        height: h as u32,
+        inv_depths: inv_depths.to_vec(),
+        scores,
+        texture_std: var_r.iter().map(|v| v.sqrt()).collect(),
+    }
+}
+
+/// How a depth is read from the volume.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReadoutOptions {
+    /// Pixels whose best score is below this are invalid (default 0.5).
+    pub min_score: f32,
+    /// Pixels whose window has less grey-level standard deviation are invalid (default 0.01).
+    pub min_texture_std: f32,
+    /// Soft-argmax temperature on the scores within +-`soft_window` planes of the best one; `None` takes
+    /// the best plane with a parabolic sub-plane fit (default `None`).
+    pub soft_temperature: Option<f32>,
+    /// Half-width of the soft-argmax window, planes (default 3).
+    pub soft_window: usize,
+}
+
+impl Default for ReadoutOptions {
+    fn default() -> Self {
+        Self {
+            min_score: 0.5,
+            min_texture_std: 0.01,
+            soft_temperature: None,
+            soft_window: 3,
+        }
+    }
+}
+
+/// Depth (0 = invalid) and the best score per pixel.
+pub fn depth_from_volume(volume: &CostVolume, options: &ReadoutOptions) -> (DepthMap, Vec<f32>) {
+    let n = (volume.width * volume.height) as usize;
+    let l = volume.inv_depths.len();
+    let mut depth = vec![0.0f32; n];
+    let mut confidence = vec![0.0f32; n];
+    depth
+        .par_iter_mut()
+        .zip(confidence.par_iter_mut())
+        .enumerate()
+        .for_each(|(i, (d, c))| {
+            let s = |k: usize| volume.scores[k * n + i];
+            let (mut best, mut bs) = (0, f32::NEG_INFINITY);
+            for k in 0..l {
+                if s(k) > bs {
+                    bs = s(k);
+                    best = k;
+                }
+            }
+            *c = bs.max(-1.0);
+            if bs < options.min_score || volume.texture_std[i] < options.min_texture_std {
+                return;
+            }
+            let rho = match options.soft_temperature {
+                Some(t) => {
+                    let lo = best.saturating_sub(options.soft_window);
+                    let hi = (best + options.soft_window).min(l - 1);
+                    let (mut num, mut den) = (0.0f32, 0.0f32);
+                    for k in lo..=hi {
+                        if s(k).is_finite() {
+                            let p = ((s(k) - bs) / t).exp();
+                            num += p * volume.inv_depths[k];
+                            den += p;
+                        }
+                    }
+                    num / den
+                }
+                None => {
+                    let step = if l > 1 {
+                        volume.inv_depths[1] - volume.inv_depths[0]
+                    } else {
+                        0.0
+                    };
+                    let mut rho = volume.inv_depths[best];
+                    if best > 0
+                        && best + 1 < l
+                        && s(best - 1).is_finite()
+                        && s(best + 1).is_finite()
+                    {
+                        let (a, b, cc) = (s(best - 1), bs, s(best + 1));
+                        let den = a - 2.0 * b + cc;
+                        if den < -1e-9 {
+                            rho += step * (0.5 * (a - cc) / den).clamp(-0.5, 0.5);
+                        }
+                    }
+                    rho
+                }
+            };
+            if rho > 0.0 {
+                *d = 1.0 / rho;
+            }
+        });
+    (
+        DepthMap {
+            width: volume.width,
+            height: volume.height,
+            depth,
+        },
+        confidence,
+    )
+}

@@ -1,0 +1,327 @@
+//! The refinement loop over all frames (DeepSFM, Wei et al., ECCV 2020, §3.4 "iterative refinement"): an
+//! initial depth per frame from a conventional plane sweep over its depth range (the paper's suggestion
+//! when no DeMoN is at hand), then K iterations that update every frame's depth from its depth cost volume
+//! — whose geometric part uses the sources' depths of the previous iteration — feeding each iteration's
+//! output to the next. This file holds the classical aggregator (fixed ZNCC features, no weights).
+
+use std::collections::BTreeMap;
+
+use rayon::prelude::*;
+use serde::Serialize;
+use sfm_core::{DepthMap, ImageF32, Reconstruction, ViewId};
+
+use crate::cost_volume::{
+    depth_cost_volume, depth_from_volume, inverse_depth_planes, ReadoutOptions, SweepOptions,
+};
+use crate::error::Result;
+use crate::frame::{frames_from_reconstruction, select_sources, Frame};
+
+/// Refinement options.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RefineOptions {
+    /// Largest side of the working resolution, pixels (default 320: 320x240 for 4:3 photos).
+    pub max_size: u32,
+    /// Source frames per reference (default 2, as the paper trains with).
+    pub num_sources: usize,
+    /// Refinement iterations after the initial sweep (default 2; 0 keeps the initial depth).
+    pub iterations: usize,
+    /// Cost-volume settings of the initial sweep and of the iterations.
+    pub sweep: SweepOptions,
+    /// Readout of the initial sweep (winner-take-all with sub-plane fit).
+    pub initial_readout: ReadoutOptions,
+    /// Readout of the iterations (soft-argmax around the best plane).
+    pub refine_readout: ReadoutOptions,
+}
+
+impl Default for RefineOptions {
+    fn default() -> Self {
+        Self {
+            max_size: 320,
+            num_sources: 2,
+            iterations: 2,
+            sweep: SweepOptions::default(),
+            initial_readout: ReadoutOptions::default(),
+            refine_readout: ReadoutOptions {
+                min_score: 0.3,
+                soft_temperature: Some(0.05),
+                ..ReadoutOptions::default()
+            },
+        }
+    }
+}
+
+/// What one iteration changed.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct IterationReport {
+    /// 0 = the initial sweep.
+    pub iteration: usize,
+    /// Mean over frames of the fraction of pixels with a valid depth.
+    pub valid_fraction: f64,
+    /// Median over frames of the median relative depth change from the previous iteration.
+    pub median_relative_change: f64,
+    /// Mean best score (ZNCC scale) over valid pixels.
+    pub mean_score: f64,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+/// The refined frames: working-resolution frames (pinhole cameras, images), depth per frame, and the
+/// per-iteration report.
+#[derive(Clone, Debug)]
+pub struct RefineOutput {
+    /// Frames, in view-id order.
+    pub frames: Vec<Frame>,
+    /// Depth of each frame, same order.
+    pub depths: Vec<DepthMap>,
+    /// The reconstruction with the refined poses.
+    pub reconstruction: Reconstruction,
+    /// One entry per iteration, the initial sweep first.
+    pub iterations: Vec<IterationReport>,
+}
+
+/// Refines every registered view of `reconstruction` that has an image in `images` (RGB, any resolution).
+///
+/// # Errors
+/// [`crate::Error::Invalid`] when a view's camera is missing.
+pub fn refine(
+    reconstruction: &Reconstruction,
+    images: &BTreeMap<ViewId, ImageF32>,
+    options: &RefineOptions,
+) -> Result<RefineOutput> {
+    let frames = frames_from_reconstruction(reconstruction, images, options.max_size)?;
+    let index: BTreeMap<ViewId, usize> = frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| (f.view_id, i))
+        .collect();
+    let sources: Vec<Vec<usize>> = frames
+        .iter()
+        .map(|f| {
+            select_sources(reconstruction, f.view_id, options.num_sources)
+                .into_iter()
+                .filter_map(|id| index.get(&id).copied())
+                .collect()
+        })
+        .collect();
+    let mut reports = Vec::new();
+    let t = std::time::Instant::now();
+    let (mut depths, scores) =
+        sweep_all(&frames, &sources, None, options, &options.initial_readout);
+    reports.push(report(0, &depths, None, &scores, t.elapsed().as_secs_f64()));
+    for k in 1..=options.iterations {
+        let t = std::time::Instant::now();
+        let (next, scores) = sweep_all(
+            &frames,
+            &sources,
+            Some(&depths),
+            options,
+            &options.refine_readout,
+        );
+        reports.push(report(
+            k,
+            &next,
+            Some(&depths),
+            &scores,
+            t.elapsed().as_secs_f64(),
+        ));
+        depths = next;
+    }
+    Ok(RefineOutput {
+        frames,
+        depths,
+        reconstruction: reconstruction.clone(),
+        iterations: reports,
+    })
+}
+
+/// One depth update of every frame (frames one after another, planes in parallel inside, so memory holds
+/// one cost volume at a time).
+fn sweep_all(
+    frames: &[Frame],
+    sources: &[Vec<usize>],
+    previous: Option<&[DepthMap]>,
+    options: &RefineOptions,
+    readout: &ReadoutOptions,
+) -> (Vec<DepthMap>, Vec<Vec<f32>>) {
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let src: Vec<&Frame> = sources[i].iter().map(|&j| &frames[j]).collect();
+            if src.is_empty() {
+                return (
+                    DepthMap::invalid(f.gray.width, f.gray.height),
+                    vec![0.0; (f.gray.width * f.gray.height) as usize],
+                );
+            }
+            let planes =
+                inverse_depth_planes(f.depth_range.0, f.depth_range.1, options.sweep.num_planes);
+            let src_depths: Option<Vec<&DepthMap>> =
+                previous.map(|p| sources[i].iter().map(|&j| &p[j]).collect());
+            let volume = depth_cost_volume(f, &src, src_depths.as_deref(), &planes, &options.sweep);
+            depth_from_volume(&volume, readout)
+        })
+        .collect()
+}
+
+fn report(
+    iteration: usize,
+    depths: &[DepthMap],
+    previous: Option<&[DepthMap]>,
+    scores: &[Vec<f32>],
+    seconds: f64,
+) -> IterationReport {
+    let valid: Vec<f64> = depths
+        .iter()
+        .map(|d| d.valid_count() as f64 / d.depth.len().max(1) as f64)
+        .collect();
+    let mut changes: Vec<f64> = Vec::new();
+    if let Some(prev) = previous {
+        for (a, b) in depths.iter().zip(prev) {
+            let mut rel: Vec<f64> = a
+                .depth
+                .par_iter()
+                .zip(&b.depth)
+                .filter(|(x, y)| **x > 0.0 && **y > 0.0)
+                .map(|(x, y)| f64::from((x - y).abs() / y))
+                .collect();
+            if !rel.is_empty() {
+                rel.sort_by(f64::total_cmp);
+                changes.push(rel[rel.len() / 2]);
+            }
+        }
+    }
+    let (mut ssum, mut scount) = (0.0, 0usize);
+    for (d, s) in depths.iter().zip(scores) {
+        for (x, c) in d.depth.iter().zip(s) {
+            if *x > 0.0 {
+                ssum += f64::from(*c);
+                scount += 1;
+            }
+        }
+    }
+    IterationReport {
+        iteration,
+        valid_fraction: valid.iter().sum::<f64>() / valid.len().max(1) as f64,
+        median_relative_change: sfm_core::alignment::median(&changes),
+        mean_score: ssum / scount.max(1) as f64,
+        seconds,
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use nalgebra::Point2;
+    use sfm_core::synthetic::dataset::ground_truth_model;
+    use sfm_core::synthetic::{RenderedView, SceneKind, SceneOptions, SyntheticScene};
+    use sfm_core::{Observation, Point3D, TrackElement};
+
+    /// A rendered scene with its true model, plus sparse points sampled from the true depth (every
+    /// `step`-th pixel of every view, observed by each view that sees it unoccluded).
+    pub(crate) fn scene_with_points(
+        kind: SceneKind,
+        views: usize,
+        step: u32,
+    ) -> (Reconstruction, Vec<RenderedView>) {
+        let o = SceneOptions {
+            views,
+            width: 320,
+            height: 240,
+            ..Default::default()
+        };
+        let scene = SyntheticScene::preset(kind, &o).unwrap();
+        let rendered = scene.render_all().unwrap();
+        let mut rec = ground_truth_model(&scene);
+        let mut next = 1u64;
+        for (i, rv) in rendered.iter().enumerate() {
+            for y in (step / 2..rv.depth.height).step_by(step as usize) {
+                for x in (step / 2..rv.depth.width).step_by(step as usize) {
+                    let Some(pc) = rv.depth.point_in_cam(x, y, &rv.camera) else {
+                        continue;
+                    };
+                    let pw = rv.cam_from_world.inverse().transform_vector_point(&pc);
+                    let mut track = Vec::new();
+                    for (j, other) in rendered.iter().enumerate() {
+                        let q = other.cam_from_world.transform_vector_point(&pw);
+                        let Some(px) = other.camera.project(&q) else {
+                            continue;
+                        };
+                        if !other.camera.contains(&px) {
+                            continue;
+                        }
+                        let d = other.depth.get(px.x as u32, px.y as u32);
+                        if d.is_some_and(|d| (f64::from(d) - q.z).abs() < 0.01 * q.z) {
+                            let v = rec.views.get_mut(&(j as u32 + 1)).unwrap();
+                            v.observations.push(Observation {
+                                xy: Point2::new(px.x, px.y),
+                                point_id: Some(next),
+                            });
+                            track.push(TrackElement {
+                                view_id: j as u32 + 1,
+                                observation_idx: v.observations.len() as u32 - 1,
+                            });
+                        }
+                    }
+                    let _ = i;
+                    if track.len() >= 2 {
+                        rec.points.insert(
+                            next,
+                            Point3D {
+                                position: pw,
+                                color: [128; 3],
+                                error_px: 0.0,
+                                track,
+                            },
+                        );
+                        next += 1;
+                    }
+                }
+            }
+        }
+        (rec, rendered)
+    }
+
+    /// Median absolute relative error over pixels valid in both, and the fraction of truth pixels covered.
+    pub(crate) fn abs_rel(est: &DepthMap, truth: &DepthMap) -> (f64, f64) {
+        let t = truth.resized_nearest(est.width, est.height);
+        let mut rel = Vec::new();
+        let mut total = 0usize;
+        for (e, g) in est.depth.iter().zip(&t.depth) {
+            if *g > 0.0 {
+                total += 1;
+                if *e > 0.0 {
+                    rel.push(f64::from((e - g).abs() / g));
+                }
+            }
+        }
+        let covered = rel.len() as f64 / total.max(1) as f64;
+        (sfm_core::alignment::median(&rel), covered)
+    }
+
+    #[test]
+    fn plane_sweep_and_refinement_recover_the_true_depth_of_a_rendered_room() {
+        let (rec, rendered) = scene_with_points(SceneKind::Room, 6, 40);
+        let images: BTreeMap<ViewId, ImageF32> = rendered
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (i as u32 + 1, r.image.clone()))
+            .collect();
+        let out = refine(&rec, &images, &RefineOptions::default()).unwrap();
+        assert_eq!(out.depths.len(), 6);
+        let mut worst: f64 = 0.0;
+        let mut coverage = 0.0;
+        for (f, d) in out.frames.iter().zip(&out.depths) {
+            let truth = &rendered[f.view_id as usize - 1].depth;
+            let (e, c) = abs_rel(d, truth);
+            worst = worst.max(e);
+            coverage += c / 6.0;
+        }
+        eprintln!(
+            "{:?} worst median abs_rel {worst} coverage {coverage}",
+            out.iterations
+        );
+        assert!(worst < 0.02, "median abs_rel {worst}");
+        assert!(coverage > 0.5, "coverage {coverage}");
+    }
+}
