@@ -25,8 +25,62 @@ pub struct Cli {
 /// Subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Reconstruct a folder of photos: poses, depth maps, a fused point cloud (.ply) and a mesh (.glb).
+    Reconstruct(ReconstructArgs),
     /// Render a synthetic multi-view data set with exact depth and poses.
     Synth(SynthArgs),
+}
+
+/// `sfm reconstruct`.
+#[derive(Debug, Args)]
+pub struct ReconstructArgs {
+    /// Folder of JPEG/PNG photos.
+    pub photos: PathBuf,
+    /// Output file: .ply (point cloud) or .glb/.gltf (mesh); may be given twice.
+    #[arg(short, long = "output")]
+    pub output: Vec<PathBuf>,
+    /// Workspace folder (default: the first output without extension + .sfm).
+    #[arg(long)]
+    pub workspace: Option<PathBuf>,
+    /// Redo every stage instead of resuming.
+    #[arg(long)]
+    pub force: bool,
+    /// Include images in subfolders.
+    #[arg(long)]
+    pub recursive: bool,
+    /// Known pinhole intrinsics of the original images, pixels: fx,fy,cx,cy.
+    #[arg(long)]
+    pub intrinsics: Option<crate::photos::Intrinsics>,
+    /// Camera model when intrinsics are estimated: pinhole or simple-radial.
+    #[arg(long, default_value = "simple-radial")]
+    pub camera_model: crate::photos::CameraModel,
+    /// One camera (shared intrinsics) for all images.
+    #[arg(long)]
+    pub single_camera: bool,
+    /// Known poses: a COLMAP text model folder (cameras.txt, images.txt); SfM is skipped.
+    #[arg(long)]
+    pub poses: Option<PathBuf>,
+    /// Largest image side for features and SfM, pixels (default: per quality).
+    #[arg(long)]
+    pub max_image_size: Option<u32>,
+    /// draft, medium or high.
+    #[arg(long, default_value = "medium")]
+    pub quality: crate::Quality,
+    /// Refinement iterations (default: per quality; 0 keeps the plane-sweep depth).
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// learned or classical.
+    #[arg(long, default_value = "classical")]
+    pub refiner: crate::Refiner,
+    /// Weights of the learned refiner (.safetensors).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Seed of every randomised step.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Progress display: auto, none or json (JSON lines on stderr).
+    #[arg(long, default_value = "auto")]
+    pub progress: crate::progress::ProgressMode,
 }
 
 /// `sfm synth`.

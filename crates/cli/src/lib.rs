@@ -5,8 +5,14 @@
 
 pub mod args;
 pub mod error;
+pub mod photos;
+pub mod progress;
+pub mod reconstruct;
 pub mod run;
+pub mod sparse;
 pub mod synth;
+pub mod workspace;
 
 pub use error::{Error, Result};
+pub use reconstruct::{reconstruct, Outputs, Quality, ReconstructOptions, Refiner, Report};
 pub use sfm_core as core;

@@ -2,6 +2,9 @@
 
 use crate::args::{Cli, Command};
 use crate::error::Result;
+use crate::photos::CameraOptions;
+use crate::progress::ProgressMode;
+use crate::reconstruct::{reconstruct, ReconstructOptions};
 use crate::synth::{prepare_output, render_options, synth, SynthOptions};
 use sfm_core::synthetic::SceneOptions;
 
@@ -17,6 +20,54 @@ pub fn run(cli: Cli) -> Result<()> {
             .build_global();
     }
     match cli.command {
+        Command::Reconstruct(a) => {
+            let options = ReconstructOptions {
+                outputs: a.output,
+                workspace: a.workspace,
+                force: a.force,
+                recursive: a.recursive,
+                cameras: CameraOptions {
+                    intrinsics: a.intrinsics,
+                    model: a.camera_model,
+                    single_camera: a.single_camera,
+                },
+                poses: a.poses,
+                max_image_size: a.max_image_size,
+                quality: a.quality,
+                iterations: a.iterations,
+                refiner: a.refiner,
+                weights: a.weights,
+                seed: a.seed,
+                progress: if cli.quiet && a.progress == ProgressMode::Auto {
+                    ProgressMode::None
+                } else {
+                    a.progress
+                },
+            };
+            let out = reconstruct(&a.photos, &options)?;
+            if !cli.quiet {
+                let r = &out.report;
+                eprintln!(
+                    "sfm reconstruct: {}/{} images registered, {} sparse points, {} fused points in {:.1} s; workspace {}",
+                    r.registered,
+                    r.images,
+                    r.sparse_points,
+                    r.fused_points,
+                    r.total_seconds,
+                    out.workspace.display()
+                );
+                for (file, why) in &r.skipped {
+                    eprintln!("  skipped {file}: {why}");
+                }
+                for name in &r.unregistered {
+                    eprintln!("  not registered: {name}");
+                }
+                for w in &out.written {
+                    eprintln!("  wrote {}", w.display());
+                }
+            }
+            Ok(())
+        }
         Command::Synth(a) => {
             prepare_output(&a.output)?;
             let options = SynthOptions {

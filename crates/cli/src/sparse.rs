@@ -43,6 +43,10 @@ pub struct SparseOptions {
     pub verify: VerifyOptions,
     /// The mapper.
     pub mapper: MapperOptions,
+    /// Re-match each verified pair along its epipolar geometry and verify again (default false, as in
+    /// COLMAP: on the 20-view room walk it adds about 10 % inliers and moves the median rotation error from
+    /// 0.048 to 0.039 degrees, for three times the verification time; `examples/bench_sparse --guided`).
+    pub guided_matching: bool,
 }
 
 /// Features of every image, in order (rayon over images).
@@ -123,8 +127,8 @@ pub fn verify_matches(
                 return None;
             }
             let mut inliers = g.inliers;
-            if let (Some(f), TwoViewModel::Calibrated | TwoViewModel::Uncalibrated) =
-                (g.fundamental, g.model)
+            if let (true, Some(f), TwoViewModel::Calibrated | TwoViewModel::Uncalibrated) =
+                (options.guided_matching, g.fundamental, g.model)
             {
                 let guided = match_guided(
                     &features[i].keypoints,
@@ -137,7 +141,8 @@ pub fn verify_matches(
                 );
                 if guided.len() > inliers.len() {
                     let again = verify_pair(c1, &kps[i], c2, &kps[j], &guided, &options.verify);
-                    if again.model != TwoViewModel::Degenerate && again.inliers.len() > inliers.len()
+                    if again.model != TwoViewModel::Degenerate
+                        && again.inliers.len() > inliers.len()
                     {
                         inliers = again.inliers;
                     }
@@ -160,7 +165,11 @@ fn keypoint_colors(image: &ImageF32, f: &Features) -> Vec<[u8; 3]> {
         .map(|k| {
             let c = |ch: u32| {
                 let v = image
-                    .sample_bilinear(f64::from(k.x) - 0.5, f64::from(k.y) - 0.5, ch.min(image.channels - 1))
+                    .sample_bilinear(
+                        f64::from(k.x) - 0.5,
+                        f64::from(k.y) - 0.5,
+                        ch.min(image.channels - 1),
+                    )
                     .unwrap_or(0.5);
                 (v.clamp(0.0, 1.0) * 255.0).round() as u8
             };

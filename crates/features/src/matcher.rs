@@ -53,14 +53,31 @@ struct Best {
     cols: Vec<(u32, f32)>,
 }
 
+/// The candidates guided matching allows: keypoint j of image 2 within `max_px` of the epipolar line of
+/// keypoint i of image 1 (lines normalised so that `a x + b y + c` is the distance in pixels).
+struct EpipolarBand {
+    lines: Vec<[f32; 3]>,
+    x2: Vec<f32>,
+    y2: Vec<f32>,
+    max_px: f32,
+}
+
+impl EpipolarBand {
+    /// Sets the similarities of the candidates of query `i` outside the band to -inf (a plain loop over
+    /// arrays, which vectorises).
+    fn mask(&self, i: usize, similarities: &mut [f32]) {
+        let [a, b, c] = self.lines[i];
+        for ((s, &x), &y) in similarities.iter_mut().zip(&self.x2).zip(&self.y2) {
+            if (a * x + b * y + c).abs() > self.max_px {
+                *s = f32::NEG_INFINITY;
+            }
+        }
+    }
+}
+
 /// For every row of `a`, the best and second-best similarities in `b` among allowed candidates, and for
 /// every row of `b` its best row of `a`.
-fn best_neighbours(
-    a: &[f32],
-    b: &[f32],
-    dim: usize,
-    allowed: Option<&(dyn Fn(usize, usize) -> bool + Sync)>,
-) -> Best {
+fn best_neighbours(a: &[f32], b: &[f32], dim: usize, allowed: Option<&EpipolarBand>) -> Best {
     let (na, nb) = (a.len() / dim, b.len() / dim);
     let bt = DMatrix::from_row_slice(nb, dim, b);
     let blocks: Vec<Best> = (0..na.div_ceil(BLOCK))
@@ -76,12 +93,8 @@ fn best_neighbours(
             for i in 0..m {
                 let mut col = sim.column_mut(i);
                 let col = col.as_mut_slice();
-                if let Some(allowed) = allowed {
-                    for (j, s) in col.iter_mut().enumerate() {
-                        if !allowed(start + i, j) {
-                            *s = f32::NEG_INFINITY;
-                        }
-                    }
+                if let Some(band) = allowed {
+                    band.mask(start + i, col);
                 }
                 let best = max_of(col);
                 let bi = col.iter().position(|&s| s == best);
@@ -197,13 +210,17 @@ pub fn match_guided(
             l / l.x.hypot(l.y).max(1e-12)
         })
         .collect();
-    let allowed = |i: usize, j: usize| {
-        let k = &keypoints2[j];
-        let l = &lines[i];
-        (l.x * f64::from(k.x) + l.y * f64::from(k.y) + l.z).abs() <= max_epipolar_error_px
+    let band = EpipolarBand {
+        lines: lines
+            .iter()
+            .map(|l| [l.x as f32, l.y as f32, l.z as f32])
+            .collect(),
+        x2: keypoints2.iter().map(|k| k.x).collect(),
+        y2: keypoints2.iter().map(|k| k.y).collect(),
+        max_px: max_epipolar_error_px as f32,
     };
     let (na, nb) = (normalized(a), normalized(b));
-    select(&best_neighbours(&na, &nb, a.dim, Some(&allowed)), options)
+    select(&best_neighbours(&na, &nb, a.dim, Some(&band)), options)
 }
 
 #[cfg(test)]

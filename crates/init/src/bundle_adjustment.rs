@@ -19,6 +19,7 @@ use nalgebra::{
     Matrix2x3, Matrix2x6, Matrix3, Matrix3x6, Matrix6, Point2, UnitQuaternion, Vector2, Vector3,
     Vector6,
 };
+use rayon::prelude::*;
 use sfm_core::{Camera, Rigid3};
 
 /// One observation: view `view` sees point `point` at pixel `xy`.
@@ -235,7 +236,8 @@ impl BundleProblem {
 
     fn robust_cost(&self, huber: f64) -> f64 {
         self.observations
-            .iter()
+            .par_iter()
+            .with_min_len(1024)
             .map(|o| {
                 let e = self.residual(o).map_or(100.0, |r| r.norm());
                 if e <= huber {
@@ -264,11 +266,35 @@ struct Group {
     free: Vec<usize>,
 }
 
+/// FxHash-style hasher for the block map (keys are small integer pairs; SipHash would dominate the Schur
+/// loop's lookups).
+#[derive(Default, Clone, Copy)]
+struct PairHasher(u64);
+
+impl std::hash::Hasher for PairHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+    fn write_u64(&mut self, i: u64) {
+        self.0 = (self.0.rotate_left(5) ^ i).wrapping_mul(0x517c_c1b7_2722_0a95);
+    }
+    fn write_usize(&mut self, i: usize) {
+        self.write_u64(i as u64);
+    }
+}
+
+type BlockMap = HashMap<(usize, usize), usize, std::hash::BuildHasherDefault<PairHasher>>;
+
 /// The reduced camera system stored as 6x6 blocks (row group >= column group), with the scalar pattern of
 /// its lower triangle built once.
 struct ReducedSystem {
     n: usize,
-    block_of: HashMap<(usize, usize), usize>,
+    block_of: BlockMap,
     values: Vec<f64>,
     /// Scalar entries of the lower triangle: (row, col, index into `values`).
     entries: Vec<(usize, usize, usize)>,
@@ -288,7 +314,7 @@ impl ReducedSystem {
         sparse: bool,
     ) -> Option<Self> {
         let n = groups.iter().map(|g| g.free.len()).sum();
-        let mut block_of = HashMap::new();
+        let mut block_of = BlockMap::default();
         for (a, b) in pairs {
             let key = (a.max(b), a.min(b));
             let next = block_of.len();
@@ -334,10 +360,24 @@ impl ReducedSystem {
 
     /// Adds `m` to block (a, b); blocks with a < b are stored transposed.
     fn add(&mut self, a: usize, b: usize, m: &Matrix6<f64>, sign: f64) {
-        let Some(&k) = self.block_of.get(&(a.max(b), a.min(b))) else {
+        add_block(&self.block_of, &mut self.values, a, b, m, sign);
+    }
+}
+
+/// Adds `sign * m` to block (a, b) of `values` laid out per `block_of` (a < b stored transposed).
+fn add_block(
+    block_of: &BlockMap,
+    values: &mut [f64],
+    a: usize,
+    b: usize,
+    m: &Matrix6<f64>,
+    sign: f64,
+) {
+    {
+        let Some(&k) = block_of.get(&(a.max(b), a.min(b))) else {
             return;
         };
-        let dst = &mut self.values[36 * k..36 * k + 36];
+        let dst = &mut values[36 * k..36 * k + 36];
         for i in 0..6 {
             for j in 0..6 {
                 let v = if a >= b { m[(i, j)] } else { m[(j, i)] };
@@ -345,7 +385,9 @@ impl ReducedSystem {
             }
         }
     }
+}
 
+impl ReducedSystem {
     /// Solves `S x = b` in place; `None` when S is not positive definite.
     fn solve(&self, b: &mut Mat<f64>) -> Option<()> {
         match &self.sparse {
@@ -492,7 +534,8 @@ pub fn bundle_adjust(
         iterations += 1;
         let lin: Vec<Option<Linearized>> = problem
             .observations
-            .iter()
+            .par_iter()
+            .with_min_len(1024)
             .map(|o| linearize(problem, o, &free_pose, config, &groups, options.huber_px))
             .collect();
         // Camera-camera blocks and gradients without damping.
@@ -526,21 +569,46 @@ pub fn bundle_adjust(
             let mut b = Mat::<f64>::from_fn(n, 1, |i, _| -grad[i]);
             let mut v_inv = vec![Matrix3::<f64>::zeros(); np];
             if !config.constant_points {
-                for p in 0..np {
-                    let mut vp = v[p];
+                v_inv.par_iter_mut().zip(&v).for_each(|(vi, vp)| {
+                    let mut vp = *vp;
                     for k in 0..3 {
                         vp[(k, k)] += lambda * vp[(k, k)].max(1e-9);
                     }
-                    v_inv[p] = vp.try_inverse().unwrap_or_else(Matrix3::zeros);
-                    schur_point(
-                        &mut system,
-                        &mut b,
-                        &lin,
-                        &by_point[p],
-                        &v_inv[p],
-                        &gp[p],
-                        &groups,
+                    *vi = vp.try_inverse().unwrap_or_else(Matrix3::zeros);
+                });
+                // Each thread accumulates its points' contributions into its own copy (the reduced system is
+                // small next to the points), then the copies are summed.
+                let nvals = system.values.len();
+                let (dv, db) = (0..np)
+                    .into_par_iter()
+                    .with_min_len(256)
+                    .fold(
+                        || (vec![0.0; nvals], vec![0.0; n]),
+                        |(mut dv, mut db), p| {
+                            schur_point(
+                                &system.block_of,
+                                &mut dv,
+                                &mut db,
+                                &lin,
+                                &by_point[p],
+                                &v_inv[p],
+                                &gp[p],
+                                &groups,
+                            );
+                            (dv, db)
+                        },
+                    )
+                    .reduce(
+                        || (vec![0.0; nvals], vec![0.0; n]),
+                        |(mut a, mut ab), (b2, bb)| {
+                            a.iter_mut().zip(&b2).for_each(|(x, y)| *x += y);
+                            ab.iter_mut().zip(&bb).for_each(|(x, y)| *x += y);
+                            (a, ab)
+                        },
                     );
+                system.values.iter_mut().zip(&dv).for_each(|(x, y)| *x += y);
+                for (i, y) in db.iter().enumerate() {
+                    b[(i, 0)] += y;
                 }
             }
             if system.solve(&mut b).is_none() {
@@ -667,9 +735,11 @@ fn linearize(
 
 /// Subtracts point `p`'s contribution `W^T V^-1 W` from the reduced system and adds `W^T V^-1 g_p` to the
 /// right-hand side.
+#[allow(clippy::too_many_arguments)]
 fn schur_point(
-    system: &mut ReducedSystem,
-    b: &mut Mat<f64>,
+    block_of: &BlockMap,
+    values: &mut [f64],
+    b: &mut [f64],
     lin: &[Option<Linearized>],
     obs: &[usize],
     v_inv: &Matrix3<f64>,
@@ -689,15 +759,15 @@ fn schur_point(
         let wv = wa.transpose() * v_inv;
         let rhs = wv * gp;
         for (ii, &i) in groups[*ga].free.iter().enumerate() {
-            b[(groups[*ga].first + ii, 0)] += rhs[i];
+            b[groups[*ga].first + ii] += rhs[i];
         }
         for (bi, (gb, wb)) in w[..=a].iter().enumerate() {
             let blk = wv * wb;
             if ga == gb && bi != a {
                 // Two parts of the same group (two views of one camera): both orders of the pair.
-                system.add(*ga, *gb, &(blk + blk.transpose()), -1.0);
+                add_block(block_of, values, *ga, *gb, &(blk + blk.transpose()), -1.0);
             } else {
-                system.add(*ga, *gb, &blk, -1.0);
+                add_block(block_of, values, *ga, *gb, &blk, -1.0);
             }
         }
     }
@@ -881,7 +951,6 @@ mod tests {
             &BundleConfig::default(),
             &BundleOptions::default(),
         );
-        eprintln!("refined {p:?} {r:?}; fixed {rf:?}");
         assert!(rf.final_rmse_px > 1.05 * r.final_rmse_px, "{rf:?} vs {r:?}");
     }
 }

@@ -73,7 +73,9 @@ pub struct MapperOptions {
     pub local_ba_num_views: usize,
     /// Global bundle adjustment whenever the number of registered views has grown by this ratio (default 1.2).
     pub global_ba_ratio: f64,
-    /// Bundle-adjustment solver options (the local adjustments run at most 15 iterations).
+    /// Bundle-adjustment solver options (default: stop when an iteration lowers the cost by less than
+    /// 1e-4 of it — past that the Huber reweighting only crawls, ~2e-5 per iteration on the room walk, and
+    /// the poses no longer move; the local adjustments run at most 15 iterations).
     pub ba: BundleOptions,
     /// Intrinsics refined by the global adjustments (default none: known intrinsics).
     pub refine_intrinsics: IntrinsicsRefinement,
@@ -94,7 +96,10 @@ impl Default for MapperOptions {
             min_tri_angle_deg: 1.5,
             local_ba_num_views: 6,
             global_ba_ratio: 1.2,
-            ba: BundleOptions::default(),
+            ba: BundleOptions {
+                function_tolerance: 1e-4,
+                ..BundleOptions::default()
+            },
             refine_intrinsics: IntrinsicsRefinement::default(),
             seed: 0,
         }

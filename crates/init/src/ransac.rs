@@ -121,6 +121,9 @@ pub fn ransac<E: Estimator>(estimator: &E, options: &RansacOptions) -> RansacRep
     }
     let mut rng = Rng::new(options.seed);
     let mut best: Option<(E::Model, usize, f64)> = None;
+    // Largest unpolished support among the samples polished so far: only a sample that beats it is worth
+    // polishing again, which bounds local optimisation to a few runs (Chum et al., LO-RANSAC, 2003).
+    let mut polished_raw_count = 0usize;
     let mut needed = options.max_iterations;
     let mut it = 0;
     while it
@@ -133,10 +136,14 @@ pub fn ransac<E: Estimator>(estimator: &E, options: &RansacOptions) -> RansacRep
         for model in estimator.fit(&sample) {
             let (count, cost) = score(estimator, &model, max_sq);
             let mut cand = (model, count, cost);
-            // Minimal samples of noisy points give rough models; one with at least half the best support is
-            // polished before the comparison, so a rough correct model is not lost to a lucky wrong one.
-            let promising = best.as_ref().is_none_or(|b| cost < b.2 || 2 * count >= b.1);
+            // Minimal samples of noisy points give rough models; one with at least half the best support (and
+            // more raw support than any polished before) is polished before the comparison, so a rough
+            // correct model is not lost to a lucky wrong one.
+            let promising = best
+                .as_ref()
+                .is_none_or(|b| cost < b.2 || (2 * count >= b.1 && count > polished_raw_count));
             if options.local_optimization && promising && count >= 3 * s {
+                polished_raw_count = polished_raw_count.max(count);
                 cand = local_optimize(estimator, cand, max_sq);
             }
             if best.as_ref().is_none_or(|b| cand.2 < b.2) {

@@ -4,6 +4,7 @@
 mod atomic;
 pub mod colmap;
 pub mod depth_png;
+pub mod exif;
 pub mod features;
 pub mod npy;
 

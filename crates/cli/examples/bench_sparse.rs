@@ -1,0 +1,97 @@
+//! Sparse reconstruction on a rendered data set (`sfm synth` layout): per-step wall time and pose accuracy
+//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided]`
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use sfm::photos::{
+    assign_cameras, list_photos, load_photos, CameraModel, CameraOptions, Intrinsics,
+};
+use sfm::progress::Progress;
+use sfm::sparse::{
+    extract_features, mapper_input, match_features, verify_matches, SparseOptions, WorkingImage,
+};
+use sfm_core::alignment::{max, median, pose_errors};
+use sfm_core::io::colmap::read_text_model;
+use sfm_init::{reconstruct_sparse, IntrinsicsRefinement};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let dir = PathBuf::from(
+        args.get(1)
+            .ok_or("usage: bench_sparse DATASET [--unknown-focal] [--guided]")?,
+    );
+    let unknown = args.iter().any(|a| a == "--unknown-focal");
+    let guided = args.iter().any(|a| a == "--guided");
+    let truth = read_text_model(&dir.join("sparse"))?;
+    let cam = truth.cameras.values().next().ok_or("no camera")?.pinhole();
+    let progress = Progress::none();
+    let t0 = Instant::now();
+    let paths = list_photos(&dir.join("images"), false)?;
+    let (photos, _) = load_photos(&dir.join("images"), &paths, 4096, &progress);
+    let options = CameraOptions {
+        intrinsics: (!unknown).then_some(Intrinsics {
+            fx: cam.fx,
+            fy: cam.fy,
+            cx: cam.cx,
+            cy: cam.cy,
+        }),
+        model: CameraModel::Pinhole,
+        single_camera: true,
+    };
+    let (cameras, camera_of) = assign_cameras(&photos, &options)?;
+    let images: Vec<WorkingImage> = photos
+        .iter()
+        .zip(&camera_of)
+        .map(|(p, &c)| WorkingImage {
+            name: p.name.clone(),
+            camera_id: c,
+            rgb: p.rgb.clone(),
+        })
+        .collect();
+    let mut so = SparseOptions {
+        guided_matching: guided,
+        ..Default::default()
+    };
+    if unknown {
+        so.mapper.refine_intrinsics = IntrinsicsRefinement::focal_and_distortion();
+    }
+    let t_load = t0.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let features = extract_features(&images, &so.features, &progress)?;
+    let t_feat = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let putative = match_features(&features, &so, &progress);
+    let t_match = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let verified = verify_matches(&cameras, &camera_of, &features, &putative, &so, &progress);
+    let t_verify = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let input = mapper_input(&images, &cameras, &features, verified.clone());
+    let report = reconstruct_sparse(&input, &so.mapper);
+    let t_map = t.elapsed().as_secs_f64();
+    let e = pose_errors(&report.reconstruction, &truth);
+    let _: BTreeMap<u32, u32> = BTreeMap::new();
+    println!(
+        "{}: {} images; load {t_load:.2} s, features {t_feat:.2} s, match {t_match:.2} s ({} pairs), verify {t_verify:.2} s ({} verified), map {t_map:.2} s; total (features..map) {:.2} s",
+        dir.display(),
+        images.len(),
+        putative.len(),
+        verified.len(),
+        t_feat + t_match + t_verify + t_map
+    );
+    println!(
+        "registered {}/{}; rotation error median {:.3} max {:.3} deg; pair translation-direction median {:.3} max {:.3} deg; RMSE {:.3} px; {} points; focal {:?}",
+        e.num_registered,
+        e.num_views,
+        median(&e.rotation_deg),
+        max(&e.rotation_deg),
+        median(&e.pair_translation_deg),
+        max(&e.pair_translation_deg),
+        report.reconstruction.reprojection_rmse_px().unwrap_or(f64::NAN),
+        report.reconstruction.points.len(),
+        report.reconstruction.cameras.values().next().map(|c| c.params()[0])
+    );
+    Ok(())
+}

@@ -1,0 +1,344 @@
+//! The photo folder: listing, loading (EXIF orientation applied, downscaled to the working size), content
+//! hashes for the workspace, and the cameras: one per distinct (size, EXIF camera) unless a single camera is
+//! asked for, with intrinsics from the user, from the EXIF 35 mm-equivalent focal length, or COLMAP's prior
+//! f = 1.2 max(width, height).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+use sfm_core::hash::hash_hex;
+use sfm_core::image::size_within;
+use sfm_core::io::exif::{read_exif_camera, ExifCamera};
+use sfm_core::{
+    default_focal_length_px, Camera, CameraId, ImageF32, PinholeCamera, SimpleRadialCamera,
+};
+
+use crate::error::{Error, Result};
+use crate::progress::Progress;
+
+/// A photo loaded at the working resolution.
+#[derive(Clone, Debug)]
+pub struct Photo {
+    /// Path of the file.
+    pub path: PathBuf,
+    /// File name (the view's name); relative path when listed recursively.
+    pub name: String,
+    /// File size, bytes.
+    pub bytes: u64,
+    /// Content hash (FNV-1a 64, hex).
+    pub hash: String,
+    /// Size after EXIF orientation, before downscaling.
+    pub original_size: (u32, u32),
+    /// RGB in [0, 1] at the working resolution.
+    pub rgb: ImageF32,
+    /// EXIF camera facts.
+    pub exif: Option<ExifCamera>,
+}
+
+/// The camera model to estimate.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CameraModel {
+    /// No distortion.
+    Pinhole,
+    /// One radial coefficient (COLMAP's SIMPLE_RADIAL); the default for photos.
+    #[default]
+    SimpleRadial,
+}
+
+impl std::str::FromStr for CameraModel {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "pinhole" => Ok(Self::Pinhole),
+            "simple-radial" | "simple_radial" => Ok(Self::SimpleRadial),
+            _ => Err(format!(
+                "unknown camera model {s:?} (pinhole or simple-radial)"
+            )),
+        }
+    }
+}
+
+/// Known pinhole intrinsics of the original images, pixels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Intrinsics {
+    /// Focal length x.
+    pub fx: f64,
+    /// Focal length y.
+    pub fy: f64,
+    /// Principal point x.
+    pub cx: f64,
+    /// Principal point y.
+    pub cy: f64,
+}
+
+impl std::str::FromStr for Intrinsics {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let v: Vec<f64> = s
+            .split(',')
+            .map(|p| p.trim().parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| format!("intrinsics {s:?}: expected four numbers fx,fy,cx,cy"))?;
+        let [fx, fy, cx, cy] = v[..] else {
+            return Err(format!(
+                "intrinsics {s:?}: expected four numbers fx,fy,cx,cy, got {}",
+                v.len()
+            ));
+        };
+        if !(fx > 0.0
+            && fy > 0.0
+            && fx.is_finite()
+            && fy.is_finite()
+            && cx.is_finite()
+            && cy.is_finite())
+        {
+            return Err(format!(
+                "intrinsics {s:?}: focal lengths must be positive and finite"
+            ));
+        }
+        if fx / fy > 4.0 || fy / fx > 4.0 {
+            return Err(format!(
+                "intrinsics {s:?}: fx and fy differ by more than 4x"
+            ));
+        }
+        Ok(Self { fx, fy, cx, cy })
+    }
+}
+
+/// How cameras are assigned.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CameraOptions {
+    /// Known intrinsics of the original images (then held fixed), if any.
+    pub intrinsics: Option<Intrinsics>,
+    /// Model to estimate when intrinsics are unknown.
+    pub model: CameraModel,
+    /// One camera for all images.
+    pub single_camera: bool,
+}
+
+const EXTENSIONS: [&str; 4] = ["jpg", "jpeg", "png", "tif"];
+
+/// Image files of `dir` (by extension, sorted by name; subfolders when `recursive`).
+///
+/// # Errors
+/// [`Error::Input`] when the folder is missing, not a folder, unreadable, or has fewer than two images.
+pub fn list_photos(dir: &Path, recursive: bool) -> Result<Vec<PathBuf>> {
+    let bad = |reason: String| Error::Input {
+        path: dir.to_path_buf(),
+        reason,
+    };
+    if !dir.exists() {
+        return Err(bad("no such folder".into()));
+    }
+    if !dir.is_dir() {
+        return Err(bad("not a folder".into()));
+    }
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let entries = std::fs::read_dir(&d).map_err(|e| bad(format!("cannot read folder: {e}")))?;
+        for entry in entries.flatten() {
+            let p = entry.path();
+            if p.is_dir() {
+                if recursive {
+                    stack.push(p);
+                }
+                continue;
+            }
+            let ext = p
+                .extension()
+                .and_then(|e| e.to_str())
+                .map(str::to_ascii_lowercase)
+                .unwrap_or_default();
+            if EXTENSIONS.contains(&ext.as_str()) {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    match out.len() {
+        0 => Err(bad(
+            "no images (.jpg, .jpeg, .png, .tif) in the folder".into()
+        )),
+        1 => Err(bad(format!(
+            "only one image ({}); structure from motion needs at least two overlapping photos",
+            out[0].display()
+        ))),
+        _ => Ok(out),
+    }
+}
+
+/// Loads every file, skipping (with the reason) those that cannot be decoded; downscales to `max_size`.
+pub fn load_photos(
+    root: &Path,
+    paths: &[PathBuf],
+    max_size: u32,
+    progress: &Progress,
+) -> (Vec<Photo>, Vec<(PathBuf, String)>) {
+    let task = progress.stage("load", paths.len());
+    let results: Vec<std::result::Result<Photo, (PathBuf, String)>> = paths
+        .par_iter()
+        .map(|p| {
+            let r = load_one(root, p, max_size);
+            task.inc();
+            r.map_err(|e| (p.clone(), e))
+        })
+        .collect();
+    let mut photos = Vec::new();
+    let mut skipped = Vec::new();
+    let mut stems = std::collections::HashSet::new();
+    for r in results {
+        match r {
+            Ok(photo) => {
+                let stem = view_stem(&photo.name);
+                if stems.insert(stem.clone()) {
+                    photos.push(photo);
+                } else {
+                    skipped.push((
+                        photo.path.clone(),
+                        format!(
+                            "another image is also named {stem} (depth maps are named by the stem)"
+                        ),
+                    ));
+                }
+            }
+            Err(e) => skipped.push(e),
+        }
+    }
+    (photos, skipped)
+}
+
+/// The image name without extension (`NAME` of `depth/NAME.npy`); subfolders joined with `_`.
+pub fn view_stem(name: &str) -> String {
+    let p = Path::new(name);
+    let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or(name);
+    match p
+        .parent()
+        .and_then(|d| d.to_str())
+        .filter(|d| !d.is_empty())
+    {
+        Some(dir) => format!("{}_{stem}", dir.replace(['/', '\\'], "_")),
+        None => stem.to_string(),
+    }
+}
+
+fn load_one(root: &Path, path: &Path, max_size: u32) -> std::result::Result<Photo, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read: {e}"))?;
+    let img = sfm_core::image::load_image(path).map_err(|e| match e {
+        sfm_core::Error::Image { source, .. } => format!("not a readable image ({source})"),
+        other => other.to_string(),
+    })?;
+    let (w, h) = (img.width(), img.height());
+    if w < 16 || h < 16 {
+        return Err(format!("image too small ({w}x{h})"));
+    }
+    let rgb = ImageF32::rgb_from_dynamic(&img);
+    drop(img);
+    let (tw, th) = size_within(w, h, max_size);
+    let rgb = if (tw, th) != (w, h) {
+        rgb.resized(tw, th)
+    } else {
+        rgb
+    };
+    let name = path
+        .strip_prefix(root)
+        .unwrap_or(path)
+        .to_string_lossy()
+        .replace('\\', "/");
+    Ok(Photo {
+        path: path.to_path_buf(),
+        name,
+        bytes: bytes.len() as u64,
+        hash: hash_hex(&bytes),
+        original_size: (w, h),
+        rgb,
+        exif: read_exif_camera(path),
+    })
+}
+
+/// Cameras for the photos (at their working resolution) and the camera id of each photo.
+///
+/// # Errors
+/// [`Error::Input`] when given intrinsics do not fit an image (principal point outside it).
+pub fn assign_cameras(
+    photos: &[Photo],
+    options: &CameraOptions,
+) -> Result<(BTreeMap<CameraId, Camera>, Vec<CameraId>)> {
+    let mut keys: Vec<(u32, u32, String)> = Vec::new();
+    let mut ids = Vec::with_capacity(photos.len());
+    let mut cameras = BTreeMap::new();
+    for p in photos {
+        let make = p
+            .exif
+            .as_ref()
+            .map(|e| e.make_model.clone())
+            .unwrap_or_default();
+        let key = if options.single_camera {
+            (0, 0, String::new())
+        } else {
+            (p.original_size.0, p.original_size.1, make)
+        };
+        let idx = match keys.iter().position(|k| *k == key) {
+            Some(i) => i,
+            None => {
+                keys.push(key);
+                let id = keys.len() as CameraId;
+                cameras.insert(id, camera_for(p, options)?);
+                keys.len() - 1
+            }
+        };
+        ids.push(idx as CameraId + 1);
+    }
+    Ok((cameras, ids))
+}
+
+fn camera_for(p: &Photo, options: &CameraOptions) -> Result<Camera> {
+    let (w0, h0) = p.original_size;
+    let (w, h) = (p.rgb.width, p.rgb.height);
+    let (sx, sy) = (f64::from(w) / f64::from(w0), f64::from(h) / f64::from(h0));
+    if let Some(k) = options.intrinsics {
+        if !(k.cx > 0.0 && k.cx < f64::from(w0) && k.cy > 0.0 && k.cy < f64::from(h0)) {
+            return Err(Error::Input {
+                path: p.path.clone(),
+                reason: format!(
+                    "--intrinsics principal point ({}, {}) lies outside this {w0}x{h0} image",
+                    k.cx, k.cy
+                ),
+            });
+        }
+        return Ok(Camera::Pinhole(PinholeCamera {
+            width: w,
+            height: h,
+            fx: k.fx * sx,
+            fy: k.fy * sy,
+            cx: k.cx * sx,
+            cy: k.cy * sy,
+        }));
+    }
+    let f0 = p
+        .exif
+        .as_ref()
+        .and_then(|e| e.focal_px(w0, h0))
+        .unwrap_or_else(|| default_focal_length_px(w0, h0));
+    let f = f0 * 0.5 * (sx + sy);
+    let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
+    Ok(match options.model {
+        CameraModel::Pinhole => Camera::Pinhole(PinholeCamera {
+            width: w,
+            height: h,
+            fx: f,
+            fy: f,
+            cx,
+            cy,
+        }),
+        CameraModel::SimpleRadial => Camera::SimpleRadial(SimpleRadialCamera {
+            width: w,
+            height: h,
+            f,
+            cx,
+            cy,
+            k1: 0.0,
+        }),
+    })
+}

@@ -1,0 +1,743 @@
+//! `sfm::reconstruct`: photos to poses, depth maps, a fused point cloud and a mesh, through a resumable
+//! workspace. Stages: load → features → match (putative + verified) → init (incremental SfM, or
+//! triangulation of known poses) → refine (plane sweep + DeepSFM-style iterations) → fuse → mesh → export.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+use sfm_core::io::colmap::{read_text_model, write_text_model};
+use sfm_core::io::depth_png::write_depth_preview;
+use sfm_core::io::features::{read_features, read_matches, write_features, write_matches};
+use sfm_core::io::npy::{read_npy_f32, write_npy_f32};
+use sfm_core::{Camera, DepthMap, Features, ImageF32, PairMatches, Reconstruction, ViewId};
+use sfm_deepsfm::{refine, Frame, IterationReport, RefineOptions};
+use sfm_fusion::{
+    fuse_depth_maps, mesh_depth_maps, write_gltf_mesh, write_ply, FusionOptions, FusionView,
+    PlyFormat, TsdfOptions,
+};
+use sfm_init::{triangulate_known_poses, IntrinsicsRefinement, MapperOptions};
+
+use crate::error::{Error, Result};
+use crate::photos::{assign_cameras, list_photos, load_photos, view_stem, CameraOptions, Photo};
+use crate::progress::{Progress, ProgressMode};
+use crate::sparse::{
+    extract_features, mapper_input, match_features, verify_matches, SparseOptions, WorkingImage,
+};
+use crate::workspace::{check_writable, stage_key, InputRecord, Workspace};
+
+/// Presets of resolution, depth planes and iterations.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub enum Quality {
+    /// Fast preview: features at 640 px, depth at 256 px, 48 planes, 1 iteration.
+    Draft,
+    /// Default: features at 1024 px, depth at 320 px, 64 planes, 2 iterations.
+    #[default]
+    Medium,
+    /// Features at 1600 px, depth at 640 px, 96 planes, 3 iterations.
+    High,
+}
+
+impl std::str::FromStr for Quality {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "draft" => Ok(Self::Draft),
+            "medium" => Ok(Self::Medium),
+            "high" => Ok(Self::High),
+            _ => Err(format!("unknown quality {s:?} (draft, medium or high)")),
+        }
+    }
+}
+
+impl Quality {
+    fn feature_size(self) -> u32 {
+        match self {
+            Self::Draft => 640,
+            Self::Medium => 1024,
+            Self::High => 1600,
+        }
+    }
+    fn depth_size(self) -> u32 {
+        match self {
+            Self::Draft => 256,
+            Self::Medium => 320,
+            Self::High => 640,
+        }
+    }
+    fn planes(self) -> usize {
+        match self {
+            Self::Draft => 48,
+            Self::Medium => 64,
+            Self::High => 96,
+        }
+    }
+    fn iterations(self) -> usize {
+        match self {
+            Self::Draft => 1,
+            Self::Medium => 2,
+            Self::High => 3,
+        }
+    }
+}
+
+/// The refinement stage's aggregator.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub enum Refiner {
+    /// Fixed ZNCC features and the geometric-consistency term (no weights).
+    #[default]
+    Classical,
+    /// The learned DeepSFM network (not available in this build yet).
+    Learned,
+}
+
+impl std::str::FromStr for Refiner {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "classical" => Ok(Self::Classical),
+            "learned" => Ok(Self::Learned),
+            _ => Err(format!("unknown refiner {s:?} (learned or classical)")),
+        }
+    }
+}
+
+/// Options of [`reconstruct`]. `Default` is what `sfm reconstruct PHOTOS -o OUT` uses.
+#[derive(Clone, Debug, Default)]
+pub struct ReconstructOptions {
+    /// Outputs, by extension: `.ply` point cloud, `.glb`/`.gltf` mesh (none: only the workspace).
+    pub outputs: Vec<PathBuf>,
+    /// Workspace folder (default: the first output without extension + `.sfm`, else `PHOTOS.sfm`).
+    pub workspace: Option<PathBuf>,
+    /// Redo every stage.
+    pub force: bool,
+    /// Include subfolders of the photo folder.
+    pub recursive: bool,
+    /// Cameras and intrinsics.
+    pub cameras: CameraOptions,
+    /// Known poses: a COLMAP text model folder; SfM is skipped and the poses only refined.
+    pub poses: Option<PathBuf>,
+    /// Largest image side for features and SfM (default: the quality preset's).
+    pub max_image_size: Option<u32>,
+    /// Quality preset.
+    pub quality: Quality,
+    /// Refinement iterations (default: the preset's; 0 keeps the plane-sweep depth).
+    pub iterations: Option<usize>,
+    /// Refiner.
+    pub refiner: Refiner,
+    /// Weights for the learned refiner.
+    pub weights: Option<PathBuf>,
+    /// Seed of every randomised step.
+    pub seed: u64,
+    /// Progress display.
+    pub progress: ProgressMode,
+}
+
+/// One stage in the report.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct StageReport {
+    /// Stage name.
+    pub name: String,
+    /// Wall time of this run, seconds (near zero when reused).
+    pub seconds: f64,
+    /// Reused from an earlier run.
+    pub reused: bool,
+}
+
+/// `report.json`: timings and counts.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Report {
+    /// Stages in order.
+    pub stages: Vec<StageReport>,
+    /// Images used.
+    pub images: usize,
+    /// Files skipped, with the reason.
+    pub skipped: Vec<(String, String)>,
+    /// Keypoints over all images.
+    pub keypoints: usize,
+    /// Pairs matched.
+    pub putative_pairs: usize,
+    /// Pairs that passed verification.
+    pub verified_pairs: usize,
+    /// Registered images.
+    pub registered: usize,
+    /// Images that could not be registered.
+    pub unregistered: Vec<String>,
+    /// Sparse points.
+    pub sparse_points: usize,
+    /// Reprojection RMSE of the sparse model, pixels.
+    pub reprojection_rmse_px: Option<f64>,
+    /// Refinement iterations (the initial sweep first).
+    pub refinement: Vec<IterationReport>,
+    /// Fused points.
+    pub fused_points: usize,
+    /// Mesh triangles.
+    pub mesh_triangles: usize,
+    /// Total wall time, seconds.
+    pub total_seconds: f64,
+}
+
+/// What a run produced.
+#[derive(Clone, Debug)]
+pub struct Outputs {
+    /// The workspace folder.
+    pub workspace: PathBuf,
+    /// The report (also in `report.json`).
+    pub report: Report,
+    /// The sparse model (initial SfM).
+    pub sparse: Reconstruction,
+    /// The output files written.
+    pub written: Vec<PathBuf>,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum OutputKind {
+    Cloud,
+    Mesh,
+}
+
+fn output_kind(path: &Path) -> Result<OutputKind> {
+    match path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .as_deref()
+    {
+        Some("ply") => Ok(OutputKind::Cloud),
+        Some("glb" | "gltf") => Ok(OutputKind::Mesh),
+        _ => Err(Error::Input {
+            path: path.to_path_buf(),
+            reason: "output must end in .ply (point cloud) or .glb/.gltf (mesh)".into(),
+        }),
+    }
+}
+
+/// Checks the outputs before any work: known extension, an existing writable folder.
+fn check_outputs(outputs: &[PathBuf]) -> Result<Vec<OutputKind>> {
+    outputs
+        .iter()
+        .map(|o| {
+            let kind = output_kind(o)?;
+            let dir = o
+                .parent()
+                .filter(|d| !d.as_os_str().is_empty())
+                .unwrap_or(Path::new("."));
+            if !dir.is_dir() {
+                return Err(Error::Output {
+                    path: o.clone(),
+                    reason: format!("folder {} does not exist", dir.display()),
+                });
+            }
+            check_writable(dir).map_err(|_| Error::Output {
+                path: o.clone(),
+                reason: format!("folder {} is not writable", dir.display()),
+            })?;
+            Ok(kind)
+        })
+        .collect()
+}
+
+/// The default workspace for `photos` and the outputs.
+pub fn default_workspace(photos: &Path, outputs: &[PathBuf]) -> PathBuf {
+    match outputs.first() {
+        Some(o) => o.with_extension("sfm"),
+        None => {
+            let mut p = photos.as_os_str().to_owned();
+            p.push(".sfm");
+            PathBuf::from(p)
+        }
+    }
+}
+
+struct Timer<'a> {
+    report: &'a mut Report,
+}
+
+impl Timer<'_> {
+    fn record(&mut self, name: &str, start: Instant, reused: bool) -> f64 {
+        let seconds = start.elapsed().as_secs_f64();
+        self.report.stages.push(StageReport {
+            name: name.into(),
+            seconds,
+            reused,
+        });
+        seconds
+    }
+}
+
+/// Runs the whole pipeline on the photo folder `photos`.
+///
+/// # Errors
+/// [`Error::Input`] for a bad folder, images, intrinsics or poses file; [`Error::Output`] for an output that
+/// cannot be written (checked first); [`Error::Stage`] when SfM finds no overlapping pair; I/O errors.
+pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Outputs> {
+    let start = Instant::now();
+    let kinds = check_outputs(&options.outputs)?;
+    if options.refiner == Refiner::Learned {
+        return Err(Error::Input {
+            path: options
+                .weights
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("--refiner learned")),
+            reason:
+                "the learned refiner is not available in this build yet; use --refiner classical"
+                    .into(),
+        });
+    }
+    let progress = Progress::new(options.progress);
+    let paths = list_photos(photos, options.recursive)?;
+    let ws_dir = options
+        .workspace
+        .clone()
+        .unwrap_or_else(|| default_workspace(photos, &options.outputs));
+    let mut ws = Workspace::open(&ws_dir, options.force)?;
+    let mut report = Report::default();
+
+    // Load.
+    let t = Instant::now();
+    let feature_size = options
+        .max_image_size
+        .unwrap_or(options.quality.feature_size());
+    let (photos_loaded, skipped) = load_photos(photos, &paths, feature_size, &progress);
+    for (p, why) in &skipped {
+        tracing::warn!("skipping {}: {why}", p.display());
+    }
+    report.skipped = skipped
+        .iter()
+        .map(|(p, w)| (p.display().to_string(), w.clone()))
+        .collect();
+    if photos_loaded.len() < 2 {
+        return Err(Error::Input {
+            path: photos.to_path_buf(),
+            reason: format!(
+                "fewer than two readable images ({} of {} files could be read)",
+                photos_loaded.len(),
+                paths.len()
+            ),
+        });
+    }
+    report.images = photos_loaded.len();
+    let (cameras, camera_of) = assign_cameras(&photos_loaded, &options.cameras)?;
+    ws.manifest.inputs = photos_loaded
+        .iter()
+        .map(|p| InputRecord {
+            name: p.name.clone(),
+            bytes: p.bytes,
+            hash: p.hash.clone(),
+        })
+        .collect();
+    ws.manifest.options = serde_json::json!({
+        "max_image_size": feature_size,
+        "quality": options.quality,
+        "refiner": options.refiner,
+        "seed": options.seed,
+        "camera_model": format!("{:?}", options.cameras.model),
+        "intrinsics": options.cameras.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]),
+        "single_camera": options.cameras.single_camera,
+        "poses": options.poses.as_ref().map(|p| p.display().to_string()),
+    });
+    Timer {
+        report: &mut report,
+    }
+    .record("load", t, false);
+    let images: Vec<WorkingImage> = photos_loaded
+        .iter()
+        .zip(&camera_of)
+        .map(|(p, &c)| WorkingImage {
+            name: p.name.clone(),
+            camera_id: c,
+            rgb: p.rgb.clone(),
+        })
+        .collect();
+    let sparse_options = SparseOptions {
+        mapper: MapperOptions {
+            seed: options.seed,
+            refine_intrinsics: if options.cameras.intrinsics.is_some() {
+                IntrinsicsRefinement::default()
+            } else {
+                IntrinsicsRefinement::focal_and_distortion()
+            },
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+
+    // Features.
+    let inputs_text = ws
+        .manifest
+        .inputs
+        .iter()
+        .map(|i| format!("{}:{}", i.name, i.hash))
+        .collect::<Vec<_>>()
+        .join(",");
+    let features_key = stage_key(
+        &inputs_text,
+        &format!(
+            "{feature_size} {:?} {:?}",
+            sparse_options.features, options.cameras
+        ),
+    );
+    let t = Instant::now();
+    let cached = ws.is_done("features", &features_key);
+    let features: Vec<Features> = match cached
+        .then(|| read_all_features(&ws, &photos_loaded))
+        .flatten()
+    {
+        Some(f) => f,
+        None => {
+            let f = extract_features(&images, &sparse_options.features, &progress)?;
+            for (p, feat) in photos_loaded.iter().zip(&f) {
+                write_features(
+                    &ws.path("features", &format!("{}.sift", view_stem(&p.name)))?,
+                    feat,
+                )?;
+            }
+            f
+        }
+    };
+    report.keypoints = features.iter().map(|f| f.keypoints.len()).sum();
+    let secs = Timer {
+        report: &mut report,
+    }
+    .record("features", t, cached);
+    ws.finish("features", &features_key, secs)?;
+
+    // Match and verify.
+    let match_key = stage_key(
+        &features_key,
+        &format!(
+            "{:?} {:?} {:?}",
+            sparse_options.pairs, sparse_options.matching, sparse_options.verify
+        ),
+    );
+    let t = Instant::now();
+    let cached = ws.is_done("match", &match_key);
+    let verified: Vec<PairMatches> = match cached
+        .then(|| read_matches(&ws.dir.join("matches/verified.bin")).ok())
+        .flatten()
+    {
+        Some(v) => v,
+        None => {
+            let putative = match_features(&features, &sparse_options, &progress);
+            report.putative_pairs = putative.len();
+            let v = verify_matches(
+                &cameras,
+                &camera_of,
+                &features,
+                &putative,
+                &sparse_options,
+                &progress,
+            );
+            write_matches(&ws.path("matches", "verified.bin")?, &v)?;
+            v
+        }
+    };
+    report.verified_pairs = verified.len();
+    let secs = Timer {
+        report: &mut report,
+    }
+    .record("match", t, cached);
+    ws.finish("match", &match_key, secs)?;
+    if verified.is_empty() {
+        return Err(Error::Stage {
+            stage: "match",
+            reason: format!(
+                "no two of the {} images overlap (no pair passed geometric verification)",
+                images.len()
+            ),
+        });
+    }
+
+    // Init.
+    let known = match &options.poses {
+        Some(p) => Some(read_known_poses(p, &photos_loaded)?),
+        None => None,
+    };
+    let init_key = stage_key(
+        &match_key,
+        &format!(
+            "{:?} {:?}",
+            sparse_options.mapper,
+            known.as_ref().map(|k| k
+                .iter()
+                .map(|(v, p)| (*v, p.to_matrix3x4()))
+                .collect::<Vec<_>>())
+        ),
+    );
+    let t = Instant::now();
+    let cached = ws.is_done("init", &init_key);
+    let sparse: Reconstruction = match cached
+        .then(|| read_text_model(&ws.dir.join("sparse")).ok())
+        .flatten()
+    {
+        Some(r) => r,
+        None => {
+            let input = mapper_input(&images, &cameras, &features, verified);
+            let task = progress.stage("init", images.len());
+            let sr = match &known {
+                Some(poses) => {
+                    triangulate_known_poses(&input, poses, false, &sparse_options.mapper)
+                }
+                None => sfm_init::reconstruct_sparse(&input, &sparse_options.mapper),
+            };
+            task.set(sr.reconstruction.num_registered());
+            drop(task);
+            if sr.reconstruction.num_registered() < 2 {
+                return Err(Error::Stage {
+                    stage: "init",
+                    reason: "no image pair could be reconstructed (too little overlap or parallax)"
+                        .into(),
+                });
+            }
+            write_text_model(&sr.reconstruction, &ws.dir.join("sparse"))?;
+            sr.reconstruction
+        }
+    };
+    report.registered = sparse.num_registered();
+    report.unregistered = photos_loaded
+        .iter()
+        .filter(|p| {
+            sparse
+                .view_by_name(&p.name)
+                .is_none_or(|(_, v)| v.cam_from_world.is_none())
+        })
+        .map(|p| p.name.clone())
+        .collect();
+    for name in &report.unregistered {
+        tracing::warn!("{name}: could not be registered (shares too little with the other images)");
+    }
+    report.sparse_points = sparse.points.len();
+    report.reprojection_rmse_px = sparse.reprojection_rmse_px();
+    let secs = Timer {
+        report: &mut report,
+    }
+    .record("init", t, cached);
+    ws.finish("init", &init_key, secs)?;
+
+    // Refine.
+    let refine_options = RefineOptions {
+        max_size: options.quality.depth_size(),
+        iterations: options.iterations.unwrap_or(options.quality.iterations()),
+        sweep: sfm_deepsfm::SweepOptions {
+            num_planes: options.quality.planes(),
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let refine_key = stage_key(
+        &init_key,
+        &format!("{refine_options:?} {:?}", options.refiner),
+    );
+    let t = Instant::now();
+    let by_name: BTreeMap<&str, &Photo> =
+        photos_loaded.iter().map(|p| (p.name.as_str(), p)).collect();
+    let view_images: BTreeMap<ViewId, ImageF32> = sparse
+        .views
+        .iter()
+        .filter_map(|(&id, v)| by_name.get(v.name.as_str()).map(|p| (id, p.rgb.clone())))
+        .collect();
+    let cached = ws.is_done("refine", &refine_key);
+    let (frames, depths) = match cached
+        .then(|| read_refined(&ws, &view_images, &refine_options))
+        .flatten()
+    {
+        Some(x) => x,
+        None => {
+            let task = progress.stage("refine", refine_options.iterations + 1);
+            let out = refine(&sparse, &view_images, &refine_options)?;
+            task.set(refine_options.iterations + 1);
+            drop(task);
+            write_text_model(&out.reconstruction, &ws.dir.join("refined"))?;
+            for (f, d) in out.frames.iter().zip(&out.depths) {
+                let stem = view_stem(&f.name);
+                write_npy_f32(
+                    &ws.path("depth", &format!("{stem}.npy"))?,
+                    d.height as usize,
+                    d.width as usize,
+                    &d.depth,
+                )?;
+                write_depth_preview(d, &ws.path("depth", &format!("{stem}.png"))?)?;
+            }
+            report.refinement = out.iterations.clone();
+            (out.frames, out.depths)
+        }
+    };
+    ws.manifest.working = serde_json::json!({
+        "depth_max_size": refine_options.max_size,
+        "depth_cameras": frames.iter().map(|f| serde_json::json!({
+            "name": f.name,
+            "width": f.camera.width, "height": f.camera.height,
+            "fx": f.camera.fx, "fy": f.camera.fy, "cx": f.camera.cx, "cy": f.camera.cy,
+        })).collect::<Vec<_>>(),
+    });
+    let secs = Timer {
+        report: &mut report,
+    }
+    .record("refine", t, cached);
+    ws.finish("refine", &refine_key, secs)?;
+
+    // Fuse and mesh.
+    let views: Vec<FusionView<'_>> = frames
+        .iter()
+        .zip(&depths)
+        .map(|(f, d)| FusionView {
+            camera: Camera::Pinhole(f.camera),
+            cam_from_world: f.cam_from_world,
+            depth: d,
+            image: Some(&f.rgb),
+        })
+        .collect();
+    let fusion_options = FusionOptions {
+        min_views: 3.min(views.len()).max(2),
+        ..Default::default()
+    };
+    let fuse_key = stage_key(&refine_key, &format!("{fusion_options:?}"));
+    let t = Instant::now();
+    let ply_path = ws.dir.join("points.ply");
+    let cached = ws.is_done("fuse", &fuse_key) && ply_path.is_file();
+    if !cached {
+        let task = progress.stage("fuse", 1);
+        let cloud = fuse_depth_maps(&views, &fusion_options)?;
+        report.fused_points = cloud.len();
+        write_ply(&ply_path, &cloud, PlyFormat::BinaryLittleEndian)?;
+        task.set(1);
+    }
+    let secs = Timer {
+        report: &mut report,
+    }
+    .record("fuse", t, cached);
+    ws.finish("fuse", &fuse_key, secs)?;
+    let mut written = Vec::new();
+    let mesh_path = ws.dir.join("mesh.glb");
+    if kinds.contains(&OutputKind::Mesh) {
+        let tsdf = TsdfOptions::default();
+        let mesh_key = stage_key(&refine_key, &format!("{tsdf:?}"));
+        let t = Instant::now();
+        let cached = ws.is_done("mesh", &mesh_key) && mesh_path.is_file();
+        if !cached {
+            let task = progress.stage("mesh", 1);
+            let mesh = mesh_depth_maps(&views, &tsdf)?;
+            report.mesh_triangles = mesh.triangle_count();
+            write_gltf_mesh(&mesh_path, &mesh)?;
+            task.set(1);
+        }
+        let secs = Timer {
+            report: &mut report,
+        }
+        .record("mesh", t, cached);
+        ws.finish("mesh", &mesh_key, secs)?;
+    }
+    for (o, kind) in options.outputs.iter().zip(&kinds) {
+        let src = match kind {
+            OutputKind::Cloud => &ply_path,
+            OutputKind::Mesh => &mesh_path,
+        };
+        if *kind == OutputKind::Mesh
+            && o.extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("gltf"))
+        {
+            // .gltf wants its own buffer file beside it: write it directly.
+            let mesh = mesh_depth_maps(&views, &TsdfOptions::default())?;
+            write_gltf_mesh(o, &mesh)?;
+        } else {
+            let bytes = std::fs::read(src).map_err(|e| sfm_core::Error::io(src, e))?;
+            sfm_core::io::write_atomic(o, &bytes)?;
+        }
+        written.push(o.clone());
+    }
+    report.total_seconds = start.elapsed().as_secs_f64();
+    let bytes = serde_json::to_vec_pretty(&report).map_err(|e| Error::Output {
+        path: ws.dir.join("report.json"),
+        reason: e.to_string(),
+    })?;
+    sfm_core::io::write_atomic(&ws.dir.join("report.json"), &bytes)?;
+    ws.save()?;
+    Ok(Outputs {
+        workspace: ws.dir.clone(),
+        report,
+        sparse,
+        written,
+    })
+}
+
+fn read_all_features(ws: &Workspace, photos: &[Photo]) -> Option<Vec<Features>> {
+    photos
+        .iter()
+        .map(|p| {
+            read_features(
+                &ws.dir
+                    .join("features")
+                    .join(format!("{}.sift", view_stem(&p.name))),
+            )
+            .ok()
+        })
+        .collect()
+}
+
+/// Frames rebuilt from `refined/` and the images, with the depth maps read back; `None` if anything is
+/// missing or does not fit.
+fn read_refined(
+    ws: &Workspace,
+    images: &BTreeMap<ViewId, ImageF32>,
+    options: &RefineOptions,
+) -> Option<(Vec<Frame>, Vec<DepthMap>)> {
+    let model = read_text_model(&ws.dir.join("refined")).ok()?;
+    // The refined model's view ids are the sparse model's (both written from the same reconstruction).
+    let frames = sfm_deepsfm::frames_from_reconstruction(&model, images, options.max_size).ok()?;
+    let depths: Option<Vec<DepthMap>> = frames
+        .iter()
+        .map(|f| {
+            let a = read_npy_f32(
+                &ws.dir
+                    .join("depth")
+                    .join(format!("{}.npy", view_stem(&f.name))),
+            )
+            .ok()?;
+            DepthMap::from_vec(a.cols as u32, a.rows as u32, a.data)
+                .ok()
+                .filter(|d| d.width == f.camera.width && d.height == f.camera.height)
+        })
+        .collect();
+    Some((frames, depths?))
+}
+
+/// Poses of a COLMAP text model, keyed by the view id each image name has in this run.
+///
+/// # Errors
+/// [`Error::Input`] for an unreadable model or one naming images that are not in the photo folder.
+fn read_known_poses(dir: &Path, photos: &[Photo]) -> Result<BTreeMap<ViewId, sfm_core::Rigid3>> {
+    let model = read_text_model(dir).map_err(|e| Error::Input {
+        path: dir.to_path_buf(),
+        reason: format!("not a readable COLMAP text model ({e})"),
+    })?;
+    let mut poses = BTreeMap::new();
+    let mut missing = Vec::new();
+    for v in model.views.values() {
+        let Some(pose) = v.cam_from_world else {
+            continue;
+        };
+        match photos.iter().position(|p| p.name == v.name) {
+            Some(i) => {
+                poses.insert(i as ViewId + 1, pose);
+            }
+            None => missing.push(v.name.clone()),
+        }
+    }
+    if !missing.is_empty() {
+        return Err(Error::Input {
+            path: dir.join("images.txt"),
+            reason: format!(
+                "names images that are not in the photo folder: {}",
+                missing.join(", ")
+            ),
+        });
+    }
+    if poses.len() < 2 {
+        return Err(Error::Input {
+            path: dir.join("images.txt"),
+            reason: "fewer than two posed images".into(),
+        });
+    }
+    Ok(poses)
+}
