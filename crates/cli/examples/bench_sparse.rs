@@ -67,6 +67,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t = Instant::now();
     let verified = verify_matches(&cameras, &camera_of, &features, &putative, &so, &progress);
     let t_verify = t.elapsed().as_secs_f64();
+    if args.iter().any(|a| a == "--pairs") {
+        for (p, v) in putative.iter().filter_map(|p| {
+            verified
+                .iter()
+                .find(|v| v.view1 == p.view1 && v.view2 == p.view2)
+                .map(|v| (p, v))
+        }) {
+            println!(
+                "pair {} {} putative {} verified {}",
+                p.view1,
+                p.view2,
+                p.matches.len(),
+                v.matches.len()
+            );
+        }
+    }
     let t = Instant::now();
     let input = mapper_input(&images, &cameras, &features, verified.clone());
     let report = reconstruct_sparse(&input, &so.mapper);

@@ -29,6 +29,30 @@ pub enum Command {
     Reconstruct(ReconstructArgs),
     /// Render a synthetic multi-view data set with exact depth and poses.
     Synth(SynthArgs),
+    /// Score a workspace (or a COLMAP text model folder) against a synthetic ground truth.
+    Eval(EvalArgs),
+    /// Copy a workspace's model out as a COLMAP text model.
+    Export(ExportArgs),
+}
+
+/// `sfm eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Workspace (its refined/ or sparse/ model and depth/ maps), or a model folder.
+    pub workspace: PathBuf,
+    /// Ground truth in the `sfm synth` layout.
+    #[arg(long)]
+    pub gt: PathBuf,
+}
+
+/// `sfm export`.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Workspace.
+    pub workspace: PathBuf,
+    /// Output folder for cameras.txt, images.txt, points3D.txt.
+    #[arg(long)]
+    pub colmap: PathBuf,
 }
 
 /// `sfm reconstruct`.

@@ -5,6 +5,7 @@
 
 pub mod args;
 pub mod error;
+pub mod eval;
 pub mod photos;
 pub mod progress;
 pub mod reconstruct;

@@ -68,6 +68,34 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Eval(a) => {
+            let e = crate::eval::evaluate(&a.workspace, &a.gt)?;
+            let json = serde_json::to_string_pretty(&e).map_err(|err| crate::Error::Output {
+                path: "stdout".into(),
+                reason: err.to_string(),
+            })?;
+            println!("{json}");
+            Ok(())
+        }
+        Command::Export(a) => {
+            let dir = crate::eval::model_dir(&a.workspace);
+            let model =
+                sfm_core::io::colmap::read_text_model(&dir).map_err(|e| crate::Error::Input {
+                    path: dir.clone(),
+                    reason: format!("no readable model in the workspace ({e})"),
+                })?;
+            sfm_core::io::colmap::write_text_model(&model, &a.colmap)?;
+            if !cli.quiet {
+                eprintln!(
+                    "sfm export: {} images, {} points from {} to {}",
+                    model.num_registered(),
+                    model.points.len(),
+                    dir.display(),
+                    a.colmap.display()
+                );
+            }
+            Ok(())
+        }
         Command::Synth(a) => {
             prepare_output(&a.output)?;
             let options = SynthOptions {

@@ -6,11 +6,13 @@
 #![deny(missing_docs)]
 
 pub mod box_filter;
+pub mod consistency;
 pub mod cost_volume;
 pub mod error;
 pub mod frame;
 pub mod refine;
 
+pub use consistency::{consistent_depth, ConsistencyOptions};
 pub use cost_volume::{
     depth_cost_volume, depth_from_volume, inverse_depth_planes, CostVolume, ReadoutOptions,
     SweepOptions,

@@ -10,6 +10,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use sfm_core::{DepthMap, ImageF32, Reconstruction, ViewId};
 
+use crate::consistency::{consistent_depth, ConsistencyOptions};
 use crate::cost_volume::{
     depth_cost_volume, depth_from_volume, inverse_depth_planes, ReadoutOptions, SweepOptions,
 };
@@ -31,6 +32,9 @@ pub struct RefineOptions {
     pub initial_readout: ReadoutOptions,
     /// Readout of the iterations (soft-argmax around the best plane).
     pub refine_readout: ReadoutOptions,
+    /// Multi-view consistency check applied to every frame's depth after each sweep (`None` keeps every
+    /// pixel).
+    pub consistency: Option<ConsistencyOptions>,
 }
 
 impl Default for RefineOptions {
@@ -46,6 +50,7 @@ impl Default for RefineOptions {
                 soft_temperature: Some(0.05),
                 ..ReadoutOptions::default()
             },
+            consistency: Some(ConsistencyOptions::default()),
         }
     }
 }
@@ -105,8 +110,8 @@ pub fn refine(
         .collect();
     let mut reports = Vec::new();
     let t = std::time::Instant::now();
-    let (mut depths, scores) =
-        sweep_all(&frames, &sources, None, options, &options.initial_readout);
+    let (depths, scores) = sweep_all(&frames, &sources, None, options, &options.initial_readout);
+    let mut depths = filter_all(&frames, &depths, &sources, options);
     reports.push(report(0, &depths, None, &scores, t.elapsed().as_secs_f64()));
     for k in 1..=options.iterations {
         let t = std::time::Instant::now();
@@ -117,6 +122,7 @@ pub fn refine(
             options,
             &options.refine_readout,
         );
+        let next = filter_all(&frames, &next, &sources, options);
         reports.push(report(
             k,
             &next,
@@ -132,6 +138,20 @@ pub fn refine(
         reconstruction: reconstruction.clone(),
         iterations: reports,
     })
+}
+
+fn filter_all(
+    frames: &[Frame],
+    depths: &[DepthMap],
+    sources: &[Vec<usize>],
+    options: &RefineOptions,
+) -> Vec<DepthMap> {
+    match &options.consistency {
+        Some(c) => (0..frames.len())
+            .map(|i| consistent_depth(frames, depths, i, &sources[i], c))
+            .collect(),
+        None => depths.to_vec(),
+    }
 }
 
 /// One depth update of every frame (frames one after another, planes in parallel inside, so memory holds

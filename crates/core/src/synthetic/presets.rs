@@ -443,14 +443,6 @@ fn orbit_scene(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> 
         ..Scene::default()
     };
     let grass = photo(&mut s, Photo::Grass)?;
-    let hall = tex(
-        &mut s,
-        TextureKind::Bricks {
-            brick: jittered_color([0.55, 0.5, 0.45], rng, 0.1),
-            mortar: [0.3, 0.3, 0.3],
-        },
-        rng,
-    )?;
     let wood = tex(
         &mut s,
         TextureKind::Noise {
@@ -460,22 +452,77 @@ fn orbit_scene(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> 
         },
         rng,
     )?;
+    // Grass in 5 m tiles: smaller tiles repeat within one view and give consistent false matches.
     s.meshes.push(Mesh::quad(
         Vector3::new(-9.0, -9.0, 0.0),
         Vector3::new(18.0, 0.0, 0.0),
         Vector3::new(0.0, 18.0, 0.0),
-        1.5,
+        5.0,
         grass,
     ));
-    // The hall's floor sits 1 cm below the grass so the two never fight in the z-buffer.
-    s.meshes.push(Mesh::cuboid(
-        Vector3::new(0.0, 0.0, 2.99),
-        Vector3::new(9.0, 9.0, 3.0),
-        0.0,
-        2.0,
-        hall,
-        true,
-    ));
+    // Four different walls with a poster each, so that views from opposite sides do not look alike (a
+    // hall with four identical walls is symmetric, and no SfM can tell its sides apart).
+    let walls = [
+        photo(&mut s, Photo::Brick)?,
+        tex(
+            &mut s,
+            TextureKind::Bricks {
+                brick: jittered_color([0.55, 0.5, 0.45], rng, 0.1),
+                mortar: [0.3, 0.3, 0.3],
+            },
+            rng,
+        )?,
+        tex(
+            &mut s,
+            TextureKind::Noise {
+                a: [0.55, 0.6, 0.5],
+                b: [0.8, 0.82, 0.75],
+                frequency: 6.0,
+            },
+            rng,
+        )?,
+        tex(
+            &mut s,
+            TextureKind::Marble {
+                vein: [0.35, 0.3, 0.4],
+                base: [0.8, 0.78, 0.85],
+            },
+            rng,
+        )?,
+    ];
+    let posters = [
+        photo(&mut s, Photo::Coffee)?,
+        photo(&mut s, Photo::Gravel)?,
+        photo(&mut s, Photo::Chelsea)?,
+        photo(&mut s, Photo::Astronaut)?,
+    ];
+    // (corner, edge along the wall) with the wall facing inward: edge x up (z) points into the hall.
+    let sides = [
+        (Vector3::new(-9.0, 9.0, 0.0), Vector3::new(18.0, 0.0, 0.0)),
+        (Vector3::new(9.0, -9.0, 0.0), Vector3::new(-18.0, 0.0, 0.0)),
+        (Vector3::new(9.0, 9.0, 0.0), Vector3::new(0.0, -18.0, 0.0)),
+        (Vector3::new(-9.0, -9.0, 0.0), Vector3::new(0.0, 18.0, 0.0)),
+    ];
+    let up = Vector3::new(0.0, 0.0, 6.0);
+    for (k, (corner, edge)) in sides.iter().enumerate() {
+        s.meshes.push(Mesh::quad(
+            *corner,
+            *edge,
+            up,
+            2.5 + 0.5 * k as f64,
+            walls[k],
+        ));
+        let inward = edge.normalize().cross(&up.normalize()) * 0.01;
+        let along = edge.normalize();
+        let start = corner + edge * (0.25 + 0.15 * k as f64) + inward + Vector3::new(0.0, 0.0, 0.8);
+        s.meshes.push(Mesh::quad(
+            start,
+            along * 3.0,
+            Vector3::new(0.0, 0.0, 2.2),
+            3.0,
+            posters[k],
+        ));
+    }
     s.meshes.push(Mesh::cuboid(
         Vector3::new(0.0, 0.0, 0.35),
         Vector3::new(0.9, 0.9, 0.35),
@@ -538,7 +585,7 @@ fn orbit_scene(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> 
     Ok((s, poses))
 }
 
-/// A 12 m brick front with protruding window frames, recessed dark windows, a door and a bench; cameras
+/// A 12 m street front (four house fronts in brick, plaster and stone) with protruding window frames, recessed dark windows, a door and a bench; cameras
 /// walk sideways 7 m in front of it.
 fn facade(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> {
     let mut s = Scene {
@@ -573,13 +620,54 @@ fn facade(o: &SceneOptions, rng: &mut Rng) -> Result<(Scene, Vec<Rigid3>)> {
         },
         rng,
     )?;
-    s.meshes.push(Mesh::quad(
-        Vector3::new(-6.0, 0.0, 0.0),
-        Vector3::new(12.0, 0.0, 0.0),
-        Vector3::new(0.0, 0.0, 7.0),
-        1.2,
-        bricks,
-    ));
+    // A row of four house fronts, 3 m each, in different materials: one material tiled over the whole 12 m
+    // repeats every metre or two, and a wall of exact repeats is ambiguous for any matcher.
+    let panels = [
+        (bricks, 1.8),
+        (
+            tex(
+                &mut s,
+                TextureKind::Bricks {
+                    brick: jittered_color([0.62, 0.32, 0.22], rng, 0.05),
+                    mortar: [0.75, 0.72, 0.68],
+                },
+                rng,
+            )?,
+            2.5,
+        ),
+        (
+            tex(
+                &mut s,
+                TextureKind::Noise {
+                    a: [0.78, 0.72, 0.6],
+                    b: [0.92, 0.88, 0.78],
+                    frequency: 5.0,
+                },
+                rng,
+            )?,
+            3.0,
+        ),
+        (
+            tex(
+                &mut s,
+                TextureKind::Bricks {
+                    brick: jittered_color([0.7, 0.66, 0.5], rng, 0.05),
+                    mortar: [0.35, 0.33, 0.3],
+                },
+                rng,
+            )?,
+            2.0,
+        ),
+    ];
+    for (k, (texture, tile_m)) in panels.into_iter().enumerate() {
+        s.meshes.push(Mesh::quad(
+            Vector3::new(-6.0 + 3.0 * k as f64, 0.0, 0.0),
+            Vector3::new(3.0, 0.0, 0.0),
+            Vector3::new(0.0, 0.0, 7.0),
+            tile_m,
+            texture,
+        ));
+    }
     s.meshes.push(Mesh::quad(
         Vector3::new(-8.0, -12.0, 0.0),
         Vector3::new(16.0, 0.0, 0.0),
