@@ -1,3 +1,4 @@
 //! Integration tests: whole stages through the `sfm` library, on synthetic scenes.
 
+mod reconstruct;
 mod synth;

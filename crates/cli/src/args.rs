@@ -73,12 +73,12 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub recursive: bool,
     /// Known pinhole intrinsics of the original images, pixels: fx,fy,cx,cy.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub intrinsics: Option<crate::photos::Intrinsics>,
     /// Camera model when intrinsics are estimated: pinhole or simple-radial.
     #[arg(long, default_value = "simple-radial")]
     pub camera_model: crate::photos::CameraModel,
-    /// One camera (shared intrinsics) for all images.
+    /// One camera (shared intrinsics) for all images of the same size.
     #[arg(long)]
     pub single_camera: bool,
     /// Known poses: a COLMAP text model folder (cameras.txt, images.txt); SfM is skipped.

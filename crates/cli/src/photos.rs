@@ -113,7 +113,7 @@ pub struct CameraOptions {
     pub intrinsics: Option<Intrinsics>,
     /// Model to estimate when intrinsics are unknown.
     pub model: CameraModel,
-    /// One camera for all images.
+    /// One camera for all images of the same size, whatever their EXIF camera.
     pub single_camera: bool,
 }
 
@@ -274,8 +274,9 @@ pub fn assign_cameras(
             .as_ref()
             .map(|e| e.make_model.clone())
             .unwrap_or_default();
+        // One camera per image size at least: intrinsics in pixels cannot be shared across sizes.
         let key = if options.single_camera {
-            (0, 0, String::new())
+            (p.original_size.0, p.original_size.1, String::new())
         } else {
             (p.original_size.0, p.original_size.1, make)
         };

@@ -13,6 +13,22 @@ use sfm_core::synthetic::SceneOptions;
 /// # Errors
 /// The command's error; the binary prints it once and exits with [`crate::Error::exit_code`].
 pub fn run(cli: Cli) -> Result<()> {
+    let level = if cli.quiet {
+        tracing::Level::ERROR
+    } else {
+        match cli.verbose {
+            0 => tracing::Level::WARN,
+            1 => tracing::Level::INFO,
+            _ => tracing::Level::DEBUG,
+        }
+    };
+    // Fails only when a subscriber is already installed (tests calling `run` twice): keep that one.
+    let _ = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_max_level(level)
+        .with_target(false)
+        .without_time()
+        .try_init();
     if let Some(n) = cli.threads {
         // Fails only if a pool was already built (e.g. twice in one process); the first one stays.
         let _ = rayon::ThreadPoolBuilder::new()
@@ -56,11 +72,12 @@ pub fn run(cli: Cli) -> Result<()> {
                     r.total_seconds,
                     out.workspace.display()
                 );
-                for (file, why) in &r.skipped {
-                    eprintln!("  skipped {file}: {why}");
-                }
-                for name in &r.unregistered {
-                    eprintln!("  not registered: {name}");
+                if !r.skipped.is_empty() || !r.unregistered.is_empty() {
+                    eprintln!(
+                        "  {} files skipped, {} images not registered (warnings above; report.json lists them)",
+                        r.skipped.len(),
+                        r.unregistered.len()
+                    );
                 }
                 for w in &out.written {
                     eprintln!("  wrote {}", w.display());

@@ -1,5 +1,6 @@
 //! Similarity alignment of two reconstructions (Umeyama, "Least-squares estimation of transformation
-//! parameters between two point patterns", PAMI 1991) and the pose-error measures used to score SfM against
+//! parameters between two point patterns", PAMI 1991, for point sets; orientations plus centres for
+//! poses) and the pose-error measures used to score SfM against
 //! ground truth: absolute rotation error after a global rotation alignment, and relative rotation and
 //! translation-direction errors over all view pairs (scale-free, so no alignment is needed for them), with
 //! the area under the cumulative error curve (AUC) used by recent SfM benchmarks.
@@ -71,8 +72,8 @@ pub struct PoseErrors {
     pub pair_rotation_deg: Vec<f64>,
     /// Relative translation-direction error of every registered pair, degrees.
     pub pair_translation_deg: Vec<f64>,
-    /// The similarity estimate -> truth from the camera centres (`None` with fewer than three registered
-    /// views).
+    /// The similarity estimate -> truth from the poses ([`pose_alignment`]; `None` with fewer than two
+    /// registered views).
     pub alignment: Option<Similarity>,
 }
 
@@ -160,9 +161,7 @@ pub fn pose_errors(estimate: &Reconstruction, truth: &Reconstruction) -> PoseErr
                 .push(angle_between_deg(&rel_e.translation, &rel_g.translation));
         }
     }
-    let src: Vec<Vector3<f64>> = pairs.iter().map(|(e, _)| e.camera_center()).collect();
-    let dst: Vec<Vector3<f64>> = pairs.iter().map(|(_, g)| g.camera_center()).collect();
-    errors.alignment = umeyama(&src, &dst);
+    errors.alignment = pose_alignment(&pairs);
     if let Some(align) = rotation_alignment(&pairs) {
         for (e, g) in &pairs {
             let aligned = e.rotation * align.inverse();
@@ -174,11 +173,44 @@ pub fn pose_errors(estimate: &Reconstruction, truth: &Reconstruction) -> PoseErr
     errors
 }
 
+/// The similarity estimate -> truth from poses: the rotation from the orientations ([`rotation_alignment`]),
+/// then scale and translation from the camera centres by least squares. Unlike [`umeyama`] on the centres
+/// alone it is well determined when the centres are nearly collinear (a walk along a line), where the
+/// rotation about the line is free.
+pub fn pose_alignment(pairs: &[(Rigid3, Rigid3)]) -> Option<Similarity> {
+    if pairs.len() < 2 {
+        return None;
+    }
+    let rotation = rotation_alignment(pairs)?;
+    let n = pairs.len() as f64;
+    let ce: Vec<Vector3<f64>> = pairs
+        .iter()
+        .map(|(e, _)| rotation * e.camera_center())
+        .collect();
+    let cg: Vec<Vector3<f64>> = pairs.iter().map(|(_, g)| g.camera_center()).collect();
+    let me = ce.iter().sum::<Vector3<f64>>() / n;
+    let mg = cg.iter().sum::<Vector3<f64>>() / n;
+    let den: f64 = ce.iter().map(|c| (c - me).norm_squared()).sum();
+    if den < 1e-18 {
+        return None;
+    }
+    let scale = ce
+        .iter()
+        .zip(&cg)
+        .map(|(e, g)| (e - me).dot(&(g - mg)))
+        .sum::<f64>()
+        / den;
+    Some(Similarity {
+        scale,
+        rigid: Rigid3::new(rotation, mg - me * scale),
+    })
+}
+
 /// The world rotation `A` that best aligns the orientations (`R_est A^T ~ R_gt` for every view): the
-/// chordal mean of `R_gt^T R_est` (quaternions averaged with consistent signs), `None` with fewer than three
-/// views. Camera centres alone align orientations poorly when the centres lie on a short arc.
+/// chordal mean of `R_gt^T R_est` (quaternions averaged with consistent signs), `None` without views.
+/// Camera centres alone align orientations poorly when the centres lie on a short arc.
 fn rotation_alignment(pairs: &[(Rigid3, Rigid3)]) -> Option<UnitQuaternion<f64>> {
-    if pairs.len() < 3 {
+    if pairs.is_empty() {
         return None;
     }
     let qs: Vec<UnitQuaternion<f64>> = pairs
@@ -264,6 +296,12 @@ mod tests {
         );
         let e = pose_errors(&moved, &truth);
         assert_eq!((e.num_views, e.num_registered), (6, 6));
+        let a = e.alignment.unwrap();
+        assert!((a.scale - 1.0 / 0.3).abs() < 1e-9, "{a:?}");
+        for (v, w) in moved.views.values().zip(truth.views.values()) {
+            let c = a.apply(&v.cam_from_world.unwrap().camera_center());
+            assert!((c - w.cam_from_world.unwrap().camera_center()).norm() < 1e-9);
+        }
         assert!(max(&e.rotation_deg) < 1e-6, "{e:?}");
         assert!(max(&e.pair_rotation_deg) < 1e-6 && max(&e.pair_translation_deg) < 1e-6);
         assert!((e.auc(5.0) - 1.0).abs() < 1e-6);

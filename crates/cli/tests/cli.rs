@@ -1,0 +1,301 @@
+//! The `sfm` binary: progress as JSON lines, exit codes and one-line errors for bad input, and a folder
+//! with junk, mixed sizes, a huge image and an unrelated image still reconstructed. (These tests live
+//! beside the binary: cargo builds it for the tests of its own package only.)
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use sfm_core::synthetic::{write_dataset, SceneKind, SceneOptions, SyntheticScene};
+
+fn sfm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sfm"))
+        .args(args)
+        .output()
+        .expect("run sfm")
+}
+
+/// Six views of the room at 320x240 (f = 262.5), rendered once per test process.
+fn room() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("cli-room-{}", std::process::id()));
+        let scene = SyntheticScene::preset(
+            SceneKind::Room,
+            &SceneOptions {
+                views: 8,
+                width: 320,
+                height: 240,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        write_dataset(&scene, &dir).unwrap();
+        dir
+    })
+}
+
+const K: &str = "262.5,262.5,160,120";
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn copy_images(dst: &Path, count: usize) {
+    std::fs::create_dir_all(dst).unwrap();
+    for i in 0..count {
+        let name = format!("frame_{i:04}.png");
+        std::fs::copy(room().join("images").join(&name), dst.join(&name)).unwrap();
+    }
+}
+
+#[test]
+fn progress_json_lines_cover_every_stage_and_finish() {
+    let out = tempfile::tempdir().unwrap();
+    let ply = out.path().join("scene.ply");
+    let images = room().join("images");
+    let o = sfm(&[
+        "reconstruct",
+        images.to_str().unwrap(),
+        "-o",
+        ply.to_str().unwrap(),
+        "--intrinsics",
+        K,
+        "--quality",
+        "draft",
+        "--progress",
+        "json",
+    ]);
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    let mut last: std::collections::BTreeMap<String, (u64, u64)> = Default::default();
+    for line in err.lines().filter(|l| l.starts_with('{')) {
+        let v: serde_json::Value =
+            serde_json::from_str(line).unwrap_or_else(|e| panic!("{line}: {e}"));
+        let stage = v["stage"].as_str().unwrap().to_string();
+        let done = v["done"].as_u64().unwrap();
+        let total = v["total"].as_u64().unwrap();
+        assert!(done <= total, "{line}");
+        assert!(v.get("eta_s").is_some(), "{line}");
+        last.insert(stage, (done, total));
+    }
+    for stage in [
+        "load", "features", "match", "verify", "init", "refine", "fuse",
+    ] {
+        let (done, total) = last
+            .get(stage)
+            .copied()
+            .unwrap_or_else(|| panic!("no {stage} in {err}"));
+        assert_eq!(done, total, "{stage} unfinished");
+    }
+    assert!(ply.is_file());
+    // A pipe without --progress json stays quiet apart from the summary.
+    let o = sfm(&[
+        "reconstruct",
+        images.to_str().unwrap(),
+        "-o",
+        ply.to_str().unwrap(),
+        "--intrinsics",
+        K,
+        "--quality",
+        "draft",
+    ]);
+    assert!(o.status.success());
+    assert!(!stderr(&o).contains("\"stage\""), "{}", stderr(&o));
+}
+
+#[test]
+fn bad_input_gets_one_clear_line_and_the_documented_exit_code() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let out = t.join("scene.ply");
+    let out_s = out.to_str().unwrap();
+    let check = |args: &[&str], code: i32, needle: &str| {
+        let o = sfm(args);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(code), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err:?} lacks {needle:?}");
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(!out.exists(), "no output after a failure");
+    };
+    // Missing folder, empty folder, one image.
+    let missing = t.join("nope");
+    check(
+        &["reconstruct", missing.to_str().unwrap(), "-o", out_s],
+        2,
+        "no such folder",
+    );
+    let empty = t.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    check(
+        &["reconstruct", empty.to_str().unwrap(), "-o", out_s],
+        2,
+        "no images",
+    );
+    let one = t.join("one");
+    copy_images(&one, 1);
+    check(
+        &["reconstruct", one.to_str().unwrap(), "-o", out_s],
+        2,
+        "only one image",
+    );
+    let good = t.join("good");
+    copy_images(&good, 3);
+    let good_s = good.to_str().unwrap();
+    // Unwritable output, checked before any work; unknown extension.
+    check(
+        &["reconstruct", good_s, "-o", "/nonexistent-dir/scene.ply"],
+        2,
+        "/nonexistent-dir",
+    );
+    check(
+        &[
+            "reconstruct",
+            good_s,
+            "-o",
+            t.join("scene.xyz").to_str().unwrap(),
+        ],
+        2,
+        ".ply",
+    );
+    // Nonsense intrinsics.
+    check(
+        &["reconstruct", good_s, "-o", out_s, "--intrinsics", "1,2,3"],
+        2,
+        "four numbers",
+    );
+    check(
+        &[
+            "reconstruct",
+            good_s,
+            "-o",
+            out_s,
+            "--intrinsics",
+            "-5,5,1,1",
+        ],
+        2,
+        "positive",
+    );
+    check(
+        &[
+            "reconstruct",
+            good_s,
+            "-o",
+            out_s,
+            "--intrinsics",
+            "100,100,5000,120",
+        ],
+        2,
+        "principal point",
+    );
+    // A poses file naming images that are not in the folder.
+    let poses = t.join("poses");
+    std::fs::create_dir_all(&poses).unwrap();
+    std::fs::write(
+        poses.join("cameras.txt"),
+        "1 PINHOLE 320 240 262.5 262.5 160 120\n",
+    )
+    .unwrap();
+    std::fs::write(
+        poses.join("images.txt"),
+        "1 1 0 0 0 0 0 0 1 frame_0000.png\n\n2 1 0 0 0 1 0 0 1 ghost.png\n\n",
+    )
+    .unwrap();
+    std::fs::write(poses.join("points3D.txt"), "").unwrap();
+    check(
+        &[
+            "reconstruct",
+            good_s,
+            "-o",
+            out_s,
+            "--poses",
+            poses.to_str().unwrap(),
+        ],
+        2,
+        "ghost.png",
+    );
+    // All images unrelated: noise images share nothing.
+    let noise = t.join("noise");
+    std::fs::create_dir_all(&noise).unwrap();
+    let mut rng = sfm_core::rng::Rng::new(3);
+    for i in 0..3 {
+        let img = image::RgbImage::from_fn(320, 240, |_, _| {
+            image::Rgb([
+                rng.below(256) as u8,
+                rng.below(256) as u8,
+                rng.below(256) as u8,
+            ])
+        });
+        img.save(noise.join(format!("n{i}.png"))).unwrap();
+    }
+    check(
+        &[
+            "reconstruct",
+            noise.to_str().unwrap(),
+            "-o",
+            out_s,
+            "--intrinsics",
+            K,
+        ],
+        3,
+        "overlap",
+    );
+}
+
+#[test]
+fn junk_mixed_sizes_a_huge_image_and_an_unrelated_one_are_handled() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("photos");
+    copy_images(&dir, 6);
+    // Junk: a text file with an image extension and a truncated PNG.
+    std::fs::write(dir.join("notes.jpg"), b"this is not a jpeg").unwrap();
+    let png = std::fs::read(room().join("images/frame_0006.png")).unwrap();
+    std::fs::write(dir.join("truncated.png"), &png[..png.len() / 3]).unwrap();
+    // Mixed size (view 7 at 240x180) and a huge one (view 6 upscaled to 1600x1200).
+    let v7 = image::open(room().join("images/frame_0007.png")).unwrap();
+    v7.resize_exact(240, 180, image::imageops::FilterType::Triangle)
+        .save(dir.join("small.png"))
+        .unwrap();
+    image::open(room().join("images/frame_0006.png"))
+        .unwrap()
+        .resize_exact(1600, 1200, image::imageops::FilterType::Triangle)
+        .save(dir.join("huge.png"))
+        .unwrap();
+    // An unrelated image: noise.
+    let mut rng = sfm_core::rng::Rng::new(9);
+    image::RgbImage::from_fn(320, 240, |_, _| image::Rgb([rng.below(256) as u8; 3]))
+        .save(dir.join("unrelated.png"))
+        .unwrap();
+    let out = tmp.path().join("scene.ply");
+    let o = sfm(&[
+        "reconstruct",
+        dir.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--quality",
+        "draft",
+        "--max-image-size",
+        "320",
+        "--camera-model",
+        "pinhole",
+    ]);
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("notes.jpg") && err.contains("truncated.png"),
+        "{err}"
+    );
+    assert!(err.contains("unrelated.png"), "{err}");
+    assert!(out.is_file());
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tmp.path().join("scene.sfm/report.json")).unwrap())
+            .unwrap();
+    assert_eq!(report["skipped"].as_array().unwrap().len(), 2, "{report}");
+    assert_eq!(
+        report["unregistered"],
+        serde_json::json!(["unrelated.png"]),
+        "{report}"
+    );
+    assert_eq!(report["registered"], 8, "{report}");
+}
