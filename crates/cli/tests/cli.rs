@@ -2,6 +2,8 @@
 //! with junk, mixed sizes, a huge image and an unrelated image still reconstructed. (These tests live
 //! beside the binary: cargo builds it for the tests of its own package only.)
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // test helpers fail loudly
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
