@@ -1,7 +1,6 @@
 //! Sparse reconstruction on a rendered data set (`sfm synth` layout): per-step wall time and pose accuracy
-//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided]`
+//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided] [--pairs] [--out MODEL_DIR]`
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -88,7 +87,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let report = reconstruct_sparse(&input, &so.mapper);
     let t_map = t.elapsed().as_secs_f64();
     let e = pose_errors(&report.reconstruction, &truth);
-    let _: BTreeMap<u32, u32> = BTreeMap::new();
+    if let Some(i) = args.iter().position(|a| a == "--out") {
+        let out = PathBuf::from(args.get(i + 1).ok_or("--out needs a folder")?);
+        sfm_core::io::colmap::write_text_model(&report.reconstruction, &out)?;
+    }
     println!(
         "{}: {} images; load {t_load:.2} s, features {t_feat:.2} s, match {t_match:.2} s ({} pairs), verify {t_verify:.2} s ({} verified), map {t_map:.2} s; total (features..map) {:.2} s",
         dir.display(),

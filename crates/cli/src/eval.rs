@@ -116,8 +116,20 @@ pub fn evaluate(estimate: &Path, gt: &Path) -> Result<Evaluation> {
             reason: format!("not a readable COLMAP text model ({e})"),
         })
     };
-    let est = read(&model_dir(estimate))?;
+    let mut est = read(&model_dir(estimate))?;
     let truth = read(&gt.join("sparse"))?;
+    // Views are matched by name; an estimate made from converted copies (frame_0001.jpg for the truth's
+    // frame_0001.png) is matched by the name without extension.
+    let truth_by_stem: std::collections::HashMap<String, String> = truth
+        .views
+        .values()
+        .map(|v| (view_stem(&v.name), v.name.clone()))
+        .collect();
+    for v in est.views.values_mut() {
+        if let Some(name) = truth_by_stem.get(&view_stem(&v.name)) {
+            v.name = name.clone();
+        }
+    }
     let e = pose_errors(&est, &truth);
     let poses = PoseScores {
         views: e.num_views,
@@ -256,9 +268,7 @@ fn evaluate_depth(
     est: &Reconstruction,
     scale: f64,
 ) -> Option<DepthEvaluation> {
-    let mut med = Accumulator::default();
-    let mut ali = Accumulator::default();
-    let (mut frames, mut covered, mut total) = (0usize, 0usize, 0usize);
+    let mut pairs = Vec::new();
     for v in est.views.values() {
         let stem = view_stem(&v.name);
         let Some(d) = read_depth(&workspace.join("depth").join(format!("{stem}.npy"))) else {
@@ -267,6 +277,23 @@ fn evaluate_depth(
         let Some(g) = read_depth(&gt.join("depth").join(format!("{stem}.npy"))) else {
             continue;
         };
+        pairs.push((d, g));
+    }
+    let (est, truth): (Vec<DepthMap>, Vec<DepthMap>) = pairs.into_iter().unzip();
+    depth_scores(&est, &truth, scale)
+}
+
+/// Depth scores of `estimates[i]` against `truths[i]` (resampled to the estimate's size by nearest
+/// neighbour), per-image median scaled and scaled by `scale`; `None` when no pixel is comparable.
+pub fn depth_scores(
+    estimates: &[DepthMap],
+    truths: &[DepthMap],
+    scale: f64,
+) -> Option<DepthEvaluation> {
+    let mut med = Accumulator::default();
+    let mut ali = Accumulator::default();
+    let (mut frames, mut covered, mut total) = (0usize, 0usize, 0usize);
+    for (d, g) in estimates.iter().zip(truths) {
         let g = g.resized_nearest(d.width, d.height);
         let pairs: Vec<(f64, f64)> = d
             .depth

@@ -588,8 +588,10 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
             image: Some(&f.rgb),
         })
         .collect();
+    // Two agreeing views suffice: every depth map already passed the multi-view consistency check. Measured
+    // on the example orbit: F-score 0.69 with three views, 0.83 with two (precision 0.99 -> 0.92).
     let fusion_options = FusionOptions {
-        min_views: 3.min(views.len()).max(2),
+        min_views: 2,
         ..Default::default()
     };
     let fuse_key = stage_key(&refine_key, &format!("{fusion_options:?}"));
@@ -611,7 +613,10 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let mut written = Vec::new();
     let mesh_path = ws.dir.join("mesh.glb");
     if kinds.contains(&OutputKind::Mesh) {
-        let tsdf = TsdfOptions::default();
+        let tsdf = TsdfOptions {
+            voxel_size: mesh_voxel_size(&views),
+            ..TsdfOptions::default()
+        };
         let mesh_key = stage_key(&refine_key, &format!("{tsdf:?}"));
         let t = Instant::now();
         let cached = ws.is_done("mesh", &mesh_key) && mesh_path.is_file();
@@ -619,6 +624,11 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
             let task = progress.stage("mesh", 1);
             let mesh = mesh_depth_maps(&views, &tsdf)?;
             report.mesh_triangles = mesh.triangle_count();
+            tracing::info!(
+                "mesh: {} triangles at voxel {:?}",
+                mesh.triangle_count(),
+                tsdf.voxel_size
+            );
             write_gltf_mesh(&mesh_path, &mesh)?;
             task.set(1);
         }
@@ -638,8 +648,11 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 .is_some_and(|e| e.eq_ignore_ascii_case("gltf"))
         {
             // .gltf wants its own buffer file beside it: write it directly.
-            let mesh = mesh_depth_maps(&views, &TsdfOptions::default())?;
-            write_gltf_mesh(o, &mesh)?;
+            let tsdf = TsdfOptions {
+                voxel_size: mesh_voxel_size(&views),
+                ..TsdfOptions::default()
+            };
+            write_gltf_mesh(o, &mesh_depth_maps(&views, &tsdf)?)?;
         } else {
             let bytes = std::fs::read(src).map_err(|e| sfm_core::Error::io(src, e))?;
             sfm_core::io::write_atomic(o, &bytes)?;
@@ -659,6 +672,45 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         sparse,
         written,
     })
+}
+
+/// Voxel side of the mesh: twice the median pixel footprint (the TSDF's own choice), but at least 1/512 of
+/// the diagonal of the scene's robust bounding box (2nd-98th percentile of the depth maps' points), which
+/// bounds the mesh of a scene with far background (walls, ground) to a few million triangles at most.
+fn mesh_voxel_size(views: &[FusionView<'_>]) -> Option<f32> {
+    let mut footprints = Vec::new();
+    let mut axes: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+    for v in views {
+        let world_from_cam = v.cam_from_world.inverse();
+        let (fx, _) = v.camera.focal_lengths();
+        let mut depths = Vec::new();
+        for y in (0..v.depth.height).step_by(8) {
+            for x in (0..v.depth.width).step_by(8) {
+                if let Some(p) = v.depth.point_in_cam(x, y, &v.camera) {
+                    depths.push(p.z);
+                    let w = world_from_cam.transform_vector_point(&p);
+                    for k in 0..3 {
+                        axes[k].push(w[k] as f32);
+                    }
+                }
+            }
+        }
+        if !depths.is_empty() {
+            footprints.push(sfm_core::alignment::median(&depths) * 2.0 / fx);
+        }
+    }
+    if footprints.is_empty() {
+        return None;
+    }
+    let mut diag2 = 0.0f32;
+    for a in &mut axes {
+        a.sort_by(f32::total_cmp);
+        let lo = a[a.len() * 2 / 100];
+        let hi = a[(a.len() * 98 / 100).min(a.len() - 1)];
+        diag2 += (hi - lo).powi(2);
+    }
+    let auto = sfm_core::alignment::median(&footprints) as f32;
+    Some(auto.max(diag2.sqrt() / 512.0))
 }
 
 fn read_all_features(ws: &Workspace, photos: &[Photo]) -> Option<Vec<Features>> {

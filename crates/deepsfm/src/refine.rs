@@ -35,6 +35,8 @@ pub struct RefineOptions {
     /// Multi-view consistency check applied to every frame's depth after each sweep (`None` keeps every
     /// pixel).
     pub consistency: Option<ConsistencyOptions>,
+    /// Keep every iteration's depth maps in [`RefineOutput::history`] (default false; for benchmarks).
+    pub keep_history: bool,
 }
 
 impl Default for RefineOptions {
@@ -46,11 +48,12 @@ impl Default for RefineOptions {
             sweep: SweepOptions::default(),
             initial_readout: ReadoutOptions::default(),
             refine_readout: ReadoutOptions {
-                min_score: 0.3,
+                min_score: 0.5,
                 soft_temperature: Some(0.05),
                 ..ReadoutOptions::default()
             },
             consistency: Some(ConsistencyOptions::default()),
+            keep_history: false,
         }
     }
 }
@@ -82,6 +85,8 @@ pub struct RefineOutput {
     pub reconstruction: Reconstruction,
     /// One entry per iteration, the initial sweep first.
     pub iterations: Vec<IterationReport>,
+    /// With `keep_history`: the depth maps after the initial sweep and after each iteration.
+    pub history: Vec<Vec<DepthMap>>,
 }
 
 /// Refines every registered view of `reconstruction` that has an image in `images` (RGB, any resolution).
@@ -112,6 +117,10 @@ pub fn refine(
     let t = std::time::Instant::now();
     let (depths, scores) = sweep_all(&frames, &sources, None, options, &options.initial_readout);
     let mut depths = filter_all(&frames, &depths, &sources, options);
+    let mut history = Vec::new();
+    if options.keep_history {
+        history.push(depths.clone());
+    }
     reports.push(report(0, &depths, None, &scores, t.elapsed().as_secs_f64()));
     for k in 1..=options.iterations {
         let t = std::time::Instant::now();
@@ -131,12 +140,16 @@ pub fn refine(
             t.elapsed().as_secs_f64(),
         ));
         depths = next;
+        if options.keep_history {
+            history.push(depths.clone());
+        }
     }
     Ok(RefineOutput {
         frames,
         depths,
         reconstruction: reconstruction.clone(),
         iterations: reports,
+        history,
     })
 }
 

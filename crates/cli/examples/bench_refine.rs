@@ -1,0 +1,155 @@
+//! Refinement per iteration on a rendered data set (`sfm synth` layout): depth abs_rel, log-RMSE and
+//! delta < 1.25 (per-image median scaling) with coverage, after the initial plane sweep (iteration 0) and
+//! after iterations 1, 2, 4 and 6, plus seconds per frame per iteration. The initial poses come from our
+//! SfM (`--init sfm`, default) or from the truth perturbed by 1 degree and 5 % of the baseline per view
+//! (`--init noisy`, like the paper's noisy ground-truth initialisation), with sparse points triangulated from
+//! our matches in both cases.
+//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2]`
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use sfm::photos::{
+    assign_cameras, list_photos, load_photos, CameraModel, CameraOptions, Intrinsics,
+};
+use sfm::progress::Progress;
+use sfm::sparse::{
+    extract_features, mapper_input, match_features, verify_matches, SparseOptions, WorkingImage,
+};
+use sfm_core::io::colmap::read_text_model;
+use sfm_core::io::npy::read_npy_f32;
+use sfm_core::rng::Rng;
+use sfm_core::{DepthMap, ImageF32, Rigid3, ViewId};
+use sfm_deepsfm::{refine, RefineOptions};
+use sfm_init::{reconstruct_sparse, triangulate_known_poses};
+
+fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let dir = PathBuf::from(
+        args.get(1)
+            .ok_or("usage: bench_refine DATASET [--init sfm|noisy]")?,
+    );
+    let init: String = arg(&args, "--init", "sfm".to_string());
+    let size: u32 = arg(&args, "--size", 320);
+    let sources: usize = arg(&args, "--sources", 2);
+    let truth = read_text_model(&dir.join("sparse"))?;
+    let cam = truth.cameras.values().next().ok_or("no camera")?.pinhole();
+    let progress = Progress::none();
+    let paths = list_photos(&dir.join("images"), false)?;
+    let (photos, _) = load_photos(&dir.join("images"), &paths, 4096, &progress);
+    let (cameras, camera_of) = assign_cameras(
+        &photos,
+        &CameraOptions {
+            intrinsics: Some(Intrinsics {
+                fx: cam.fx,
+                fy: cam.fy,
+                cx: cam.cx,
+                cy: cam.cy,
+            }),
+            model: CameraModel::Pinhole,
+            single_camera: true,
+        },
+    )?;
+    let images: Vec<WorkingImage> = photos
+        .iter()
+        .zip(&camera_of)
+        .map(|(p, &c)| WorkingImage {
+            name: p.name.clone(),
+            camera_id: c,
+            rgb: p.rgb.clone(),
+        })
+        .collect();
+    let so = SparseOptions::default();
+    let features = extract_features(&images, &so.features, &progress)?;
+    let putative = match_features(&features, &so, &progress);
+    let verified = verify_matches(&cameras, &camera_of, &features, &putative, &so, &progress);
+    let input = mapper_input(&images, &cameras, &features, verified);
+    let sparse = if init == "noisy" {
+        let mut rng = Rng::new(7);
+        let poses: BTreeMap<ViewId, Rigid3> = input
+            .views
+            .iter()
+            .filter_map(|(&id, v)| {
+                let gt = truth.view_by_name(&v.name)?.1.cam_from_world?;
+                let r = UnitQuaternion::from_scaled_axis(
+                    Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 1f64.to_radians()
+                        / 3f64.sqrt(),
+                );
+                let t = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.05 * 0.17
+                    / 3f64.sqrt();
+                Some((id, Rigid3::new(r * gt.rotation, gt.translation + t)))
+            })
+            .collect();
+        triangulate_known_poses(&input, &poses, false, &so.mapper).reconstruction
+    } else {
+        reconstruct_sparse(&input, &so.mapper).reconstruction
+    };
+    let view_images: BTreeMap<ViewId, ImageF32> = sparse
+        .views
+        .iter()
+        .filter_map(|(&id, v)| {
+            photos
+                .iter()
+                .find(|p| p.name == v.name)
+                .map(|p| (id, p.rgb.clone()))
+        })
+        .collect();
+    let options = RefineOptions {
+        max_size: size,
+        num_sources: sources,
+        iterations: 6,
+        keep_history: true,
+        ..Default::default()
+    };
+    let t = Instant::now();
+    let out = refine(&sparse, &view_images, &options)?;
+    let secs = t.elapsed().as_secs_f64();
+    let truths: Vec<DepthMap> = out
+        .frames
+        .iter()
+        .map(|f| {
+            let stem = f.name.trim_end_matches(".png");
+            let a = read_npy_f32(&dir.join("depth").join(format!("{stem}.npy")))?;
+            Ok(DepthMap::from_vec(a.cols as u32, a.rows as u32, a.data)?)
+        })
+        .collect::<Result<_, Box<dyn std::error::Error>>>()?;
+    let n = out.frames.len();
+    println!(
+        "{} ({n} frames at {}x{}, {sources} sources, init {init}): {:.3} s per frame per iteration",
+        dir.display(),
+        out.frames[0].camera.width,
+        out.frames[0].camera.height,
+        secs / (n as f64 * 7.0)
+    );
+    println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage |");
+    println!("|---|---|---|---|---|");
+    for k in [0usize, 1, 2, 4, 6] {
+        let Some(d) = sfm::eval::depth_scores(&out.history[k], &truths, 1.0) else {
+            continue;
+        };
+        let s = &d.median_scaled;
+        println!(
+            "| {} | {:.4} | {:.4} | {:.4} | {:.3} |",
+            if k == 0 {
+                "initial sweep".to_string()
+            } else {
+                k.to_string()
+            },
+            s.abs_rel,
+            s.log_rmse,
+            s.delta[0],
+            d.coverage
+        );
+    }
+    Ok(())
+}
