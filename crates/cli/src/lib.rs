@@ -1,6 +1,17 @@
 //! `sfm`: structure from motion with learned refinement. This crate composes the stage crates
 //! (sfm-features, sfm-init, sfm-deepsfm, sfm-fusion over sfm-core) and holds the `sfm` command's logic;
 //! `main.rs` only parses arguments and maps errors to exit codes.
+//!
+//! ```no_run
+//! use sfm::{reconstruct, ReconstructOptions};
+//!
+//! let out = reconstruct("photos".as_ref(), &ReconstructOptions {
+//!     outputs: vec!["scene.ply".into(), "scene.glb".into()],
+//!     ..Default::default()
+//! })?;
+//! println!("{} of {} images registered", out.report.registered, out.report.images);
+//! # Ok::<(), sfm::Error>(())
+//! ```
 #![deny(missing_docs)]
 
 pub mod args;
