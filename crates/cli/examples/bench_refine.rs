@@ -4,7 +4,7 @@
 //! SfM (`--init sfm`, default) or from the truth perturbed by 1 degree and 5 % of the baseline per view
 //! (`--init noisy`, like the paper's noisy ground-truth initialisation), with sparse points triangulated from
 //! our matches in both cases.
-//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2]`
+//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses [--pose-temperature T]]`
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -109,6 +109,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         num_sources: sources,
         iterations: 6,
         keep_history: true,
+        pose: args
+            .iter()
+            .any(|a| a == "--poses")
+            .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
     let t = Instant::now();
@@ -131,6 +135,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         out.frames[0].camera.height,
         secs / (n as f64 * 7.0)
     );
+    let e0 = sfm_core::alignment::pose_errors(&sparse, &truth);
+    let e1 = sfm_core::alignment::pose_errors(&out.reconstruction, &truth);
+    use sfm_core::alignment::median;
+    println!(
+        "poses: rotation median {:.3} -> {:.3} deg, pair rotation median {:.3} -> {:.3}, translation-direction median {:.3} -> {:.3} deg",
+        median(&e0.rotation_deg),
+        median(&e1.rotation_deg),
+        median(&e0.pair_rotation_deg),
+        median(&e1.pair_rotation_deg),
+        median(&e0.pair_translation_deg),
+        median(&e1.pair_translation_deg)
+    );
+    for it in &out.iterations {
+        println!("iteration {}: {:?}", it.iteration, it);
+    }
     println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage |");
     println!("|---|---|---|---|---|");
     for k in [0usize, 1, 2, 4, 6] {

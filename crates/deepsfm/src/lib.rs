@@ -10,6 +10,7 @@ pub mod consistency;
 pub mod cost_volume;
 pub mod error;
 pub mod frame;
+pub mod pose_volume;
 pub mod refine;
 
 pub use consistency::{consistent_depth, ConsistencyOptions};
@@ -19,4 +20,5 @@ pub use cost_volume::{
 };
 pub use error::{Error, Result};
 pub use frame::{depth_range, frames_from_reconstruction, select_sources, undistort_resize, Frame};
+pub use pose_volume::{refine_pose, PoseSearchOptions, PoseUpdate};
 pub use refine::{refine, IterationReport, RefineOptions, RefineOutput};

@@ -16,6 +16,7 @@ use crate::cost_volume::{
 };
 use crate::error::Result;
 use crate::frame::{frames_from_reconstruction, select_sources, Frame};
+use crate::pose_volume::{refine_pose, PoseSearchOptions, PoseUpdate};
 
 /// Refinement options.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -37,6 +38,9 @@ pub struct RefineOptions {
     pub consistency: Option<ConsistencyOptions>,
     /// Keep every iteration's depth maps in [`RefineOutput::history`] (default false; for benchmarks).
     pub keep_history: bool,
+    /// Pose update of every frame after its depth update in each iteration (the P-CV step); `None` keeps
+    /// the input poses (default).
+    pub pose: Option<PoseSearchOptions>,
 }
 
 impl Default for RefineOptions {
@@ -54,6 +58,7 @@ impl Default for RefineOptions {
             },
             consistency: Some(ConsistencyOptions::default()),
             keep_history: false,
+            pose: None,
         }
     }
 }
@@ -69,6 +74,10 @@ pub struct IterationReport {
     pub median_relative_change: f64,
     /// Mean best score (ZNCC scale) over valid pixels.
     pub mean_score: f64,
+    /// Median over frames of the rotation change of the pose update, degrees (0 without pose updates).
+    pub median_rotation_change_deg: f64,
+    /// Mean relative decrease of the pose cost over frames.
+    pub mean_pose_cost_decrease: f64,
     /// Wall time, seconds.
     pub seconds: f64,
 }
@@ -98,7 +107,7 @@ pub fn refine(
     images: &BTreeMap<ViewId, ImageF32>,
     options: &RefineOptions,
 ) -> Result<RefineOutput> {
-    let frames = frames_from_reconstruction(reconstruction, images, options.max_size)?;
+    let mut frames = frames_from_reconstruction(reconstruction, images, options.max_size)?;
     let index: BTreeMap<ViewId, usize> = frames
         .iter()
         .enumerate()
@@ -132,25 +141,65 @@ pub fn refine(
             &options.refine_readout,
         );
         let next = filter_all(&frames, &next, &sources, options);
-        reports.push(report(
-            k,
-            &next,
-            Some(&depths),
-            &scores,
-            t.elapsed().as_secs_f64(),
-        ));
+        let (rot_change, cost_decrease) = match &options.pose {
+            Some(p) => update_poses(&mut frames, &next, &sources, p),
+            None => (0.0, 0.0),
+        };
+        let mut r = report(k, &next, Some(&depths), &scores, t.elapsed().as_secs_f64());
+        r.median_rotation_change_deg = rot_change;
+        r.mean_pose_cost_decrease = cost_decrease;
+        reports.push(r);
         depths = next;
         if options.keep_history {
             history.push(depths.clone());
         }
     }
+    let mut refined = reconstruction.clone();
+    for f in &frames {
+        if let Some(v) = refined.views.get_mut(&f.view_id) {
+            v.cam_from_world = Some(f.cam_from_world);
+        }
+    }
     Ok(RefineOutput {
         frames,
         depths,
-        reconstruction: reconstruction.clone(),
+        reconstruction: refined,
         iterations: reports,
         history,
     })
+}
+
+/// Pose update of every frame against its sources, all from the same (previous) poses; returns the median
+/// rotation change (degrees) and the mean relative cost decrease.
+fn update_poses(
+    frames: &mut [Frame],
+    depths: &[DepthMap],
+    sources: &[Vec<usize>],
+    options: &PoseSearchOptions,
+) -> (f64, f64) {
+    let updates: Vec<PoseUpdate> = (0..frames.len())
+        .into_par_iter()
+        .map(|i| {
+            let src: Vec<(&Frame, &DepthMap)> = sources[i]
+                .iter()
+                .map(|&j| (&frames[j], &depths[j]))
+                .collect();
+            refine_pose(&frames[i], &depths[i], &src, options)
+        })
+        .collect();
+    let mut changes = Vec::new();
+    let mut decrease = 0.0;
+    for (f, u) in frames.iter_mut().zip(&updates) {
+        changes.push(f.cam_from_world.rotation_angle_deg_to(&u.cam_from_world));
+        if u.cost_before > 0.0 && u.cost_before.is_finite() {
+            decrease += (u.cost_before - u.cost_after) / u.cost_before;
+        }
+        f.cam_from_world = u.cam_from_world;
+    }
+    (
+        sfm_core::alignment::median(&changes),
+        decrease / frames.len().max(1) as f64,
+    )
 }
 
 fn filter_all(
@@ -239,6 +288,7 @@ fn report(
         median_relative_change: sfm_core::alignment::median(&changes),
         mean_score: ssum / scount.max(1) as f64,
         seconds,
+        ..Default::default()
     }
 }
 

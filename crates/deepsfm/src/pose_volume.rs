@@ -1,0 +1,274 @@
+//! The pose cost volume with fixed features, for the classical aggregator (after DeepSFM's P-CV, Wei et al.,
+//! ECCV 2020, §3.3): hypotheses of the reference's pose around its current estimate — rotations within
+//! +-`rotation_range_deg` about each axis, translations within +-`translation_range` of the baseline to the
+//! nearest source along each axis — each scored by warping the sources into the reference with the
+//! reference's current depth: photometric cost `1 - ZNCC` of small patches at sampled pixels plus the
+//! geometric term `|z_source(X) - D_source(x)| / z` as in the D-CV. Instead of the paper's full 6-D grid
+//! (P hypotheses scored by a network), the classical search scores one axis at a time (a 1-D slice of the
+//! volume), takes the soft-argmin over the slice, and repeats with shrinking ranges; the result is kept only if
+//! it lowers the total cost.
+
+use nalgebra::{Vector3, Vector6};
+use sfm_core::{DepthMap, Rigid3};
+
+use crate::frame::Frame;
+
+/// Pose-search options.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PoseSearchOptions {
+    /// Half-range of the rotation hypotheses per axis, degrees (default 1).
+    pub rotation_range_deg: f64,
+    /// Half-range of the translation hypotheses per axis, as a fraction of the baseline (default 0.1).
+    pub translation_range: f64,
+    /// Hypotheses per axis and round (odd; default 7).
+    pub hypotheses: usize,
+    /// Rounds; each shrinks the ranges by 1/3 (default 3).
+    pub rounds: usize,
+    /// Patch centres sampled from pixels with a valid depth (default 1500).
+    pub samples: usize,
+    /// Patch radius (default 2: 5x5).
+    pub patch_radius: usize,
+    /// Soft-argmin temperature on the cost (default 0.005).
+    pub temperature: f64,
+    /// Weight of the geometric term (default 0.5).
+    pub geometric_weight: f64,
+    /// Relative depth difference at which the geometric term saturates (default 0.05).
+    pub geometric_tau: f64,
+}
+
+impl Default for PoseSearchOptions {
+    fn default() -> Self {
+        Self {
+            rotation_range_deg: 1.0,
+            translation_range: 0.1,
+            hypotheses: 7,
+            rounds: 3,
+            samples: 1500,
+            patch_radius: 2,
+            temperature: 0.005,
+            geometric_weight: 0.5,
+            geometric_tau: 0.05,
+        }
+    }
+}
+
+/// Patch centres of the reference: pixels with a valid depth whose neighbourhood is textured.
+struct Samples {
+    centers: Vec<(usize, usize)>,
+}
+
+fn pick_samples(frame: &Frame, depth: &DepthMap, options: &PoseSearchOptions) -> Samples {
+    let (w, h) = (depth.width as usize, depth.height as usize);
+    let r = options.patch_radius;
+    let mut candidates = Vec::new();
+    for y in r..h.saturating_sub(r) {
+        for x in r..w.saturating_sub(r) {
+            if depth.depth[y * w + x] > 0.0 {
+                candidates.push((x, y));
+            }
+        }
+    }
+    let step = (candidates.len() / options.samples.max(1)).max(1);
+    let g = &frame.gray.data;
+    let centers = candidates
+        .into_iter()
+        .step_by(step)
+        .filter(|&(x, y)| {
+            let (mut s, mut s2, mut n) = (0.0f32, 0.0f32, 0.0f32);
+            for yy in y - r..=y + r {
+                for xx in x - r..=x + r {
+                    let v = g[yy * w + xx];
+                    s += v;
+                    s2 += v * v;
+                    n += 1.0;
+                }
+            }
+            (s2 / n - (s / n).powi(2)).max(0.0).sqrt() > 0.01
+        })
+        .collect();
+    Samples { centers }
+}
+
+#[inline]
+fn sample(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> Option<f32> {
+    let x = u - 0.5;
+    let y = v - 0.5;
+    if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f64 && y <= (h - 1) as f64) {
+        return None;
+    }
+    let x0 = (x as usize).min(w.saturating_sub(2));
+    let y0 = (y as usize).min(h.saturating_sub(2));
+    let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+    let i = y0 * w + x0;
+    Some(
+        (data[i] * (1.0 - fx) + data[i + 1] * fx) * (1.0 - fy)
+            + (data[i + w] * (1.0 - fx) + data[i + w + 1] * fx) * fy,
+    )
+}
+
+/// Mean cost of the reference posed at `cam_from_world` against the sources.
+fn cost(
+    reference: &Frame,
+    depth: &DepthMap,
+    cam_from_world: &Rigid3,
+    sources: &[(&Frame, &DepthMap)],
+    samples: &Samples,
+    options: &PoseSearchOptions,
+) -> f64 {
+    let c = reference.camera;
+    let w = depth.width as usize;
+    let r = options.patch_radius as i64;
+    let world_from_ref = cam_from_world.inverse();
+    let mut total = 0.0;
+    let mut count = 0.0;
+    for (src, src_depth) in sources {
+        let rel = src.cam_from_world * world_from_ref;
+        let rm = rel.rotation_matrix();
+        let t = rel.translation;
+        let cs = src.camera;
+        let (sw, sh) = (src.gray.width as usize, src.gray.height as usize);
+        for &(x, y) in &samples.centers {
+            let mut a = Vec::with_capacity(25);
+            let mut b = Vec::with_capacity(25);
+            let mut geo = None;
+            for dy in -r..=r {
+                for dx in -r..=r {
+                    let (xx, yy) = ((x as i64 + dx) as usize, (y as i64 + dy) as usize);
+                    let d = f64::from(depth.depth[yy * w + xx]);
+                    if d <= 0.0 {
+                        continue;
+                    }
+                    let p = Vector3::new(
+                        (xx as f64 + 0.5 - c.cx) / c.fx * d,
+                        (yy as f64 + 0.5 - c.cy) / c.fy * d,
+                        d,
+                    );
+                    let q = rm * p + t;
+                    if q.z <= 1e-9 {
+                        continue;
+                    }
+                    let (u, v) = (cs.fx * q.x / q.z + cs.cx, cs.fy * q.y / q.z + cs.cy);
+                    let Some(val) = sample(&src.gray.data, sw, sh, u, v) else {
+                        continue;
+                    };
+                    a.push(reference.gray.data[yy * w + xx]);
+                    b.push(val);
+                    if dx == 0 && dy == 0 {
+                        let (ui, vi) = (u as u32, v as u32);
+                        if ui < src_depth.width && vi < src_depth.height {
+                            if let Some(zs) = src_depth.get(ui, vi) {
+                                let rel_err =
+                                    (q.z - f64::from(zs)).abs() / q.z / options.geometric_tau;
+                                geo = Some(rel_err.min(1.0));
+                            }
+                        }
+                    }
+                }
+            }
+            let photometric = if a.len() >= 9 {
+                let n = a.len() as f32;
+                let (ma, mb) = (a.iter().sum::<f32>() / n, b.iter().sum::<f32>() / n);
+                let (mut sab, mut saa, mut sbb) = (0.0f32, 0.0f32, 0.0f32);
+                for (p, q) in a.iter().zip(&b) {
+                    sab += (p - ma) * (q - mb);
+                    saa += (p - ma) * (p - ma);
+                    sbb += (q - mb) * (q - mb);
+                }
+                1.0 - f64::from(sab / (saa * sbb + 1e-12).sqrt())
+            } else {
+                2.0
+            };
+            total += photometric + options.geometric_weight * geo.unwrap_or(1.0);
+            count += 1.0;
+        }
+    }
+    if count == 0.0 {
+        f64::INFINITY
+    } else {
+        total / count
+    }
+}
+
+/// What the pose search did for one frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PoseUpdate {
+    /// The refined pose (the input pose when the search did not lower the cost).
+    pub cam_from_world: Rigid3,
+    /// Cost before.
+    pub cost_before: f64,
+    /// Cost after.
+    pub cost_after: f64,
+}
+
+/// Searches the reference's pose over its pose cost volume against `sources` (with their depths).
+pub fn refine_pose(
+    reference: &Frame,
+    depth: &DepthMap,
+    sources: &[(&Frame, &DepthMap)],
+    options: &PoseSearchOptions,
+) -> PoseUpdate {
+    let start = reference.cam_from_world;
+    let samples = pick_samples(reference, depth, options);
+    let c0 = cost(reference, depth, &start, sources, &samples, options);
+    let unchanged = PoseUpdate {
+        cam_from_world: start,
+        cost_before: c0,
+        cost_after: c0,
+    };
+    if sources.is_empty() || samples.centers.len() < 50 || !c0.is_finite() {
+        return unchanged;
+    }
+    let baseline = sources
+        .iter()
+        .map(|(s, _)| (s.cam_from_world.camera_center() - start.camera_center()).norm())
+        .fold(f64::INFINITY, f64::min);
+    let mut pose = start;
+    let mut rot = options.rotation_range_deg.to_radians();
+    let mut trans = options.translation_range * baseline;
+    let m = options.hypotheses.max(3) | 1;
+    for _ in 0..options.rounds {
+        for axis in 0..6 {
+            let range = if axis < 3 { rot } else { trans };
+            let steps: Vec<f64> = (0..m)
+                .map(|k| range * (2.0 * k as f64 / (m - 1) as f64 - 1.0))
+                .collect();
+            let hyp = |s: f64| {
+                let mut d = Vector6::zeros();
+                d[axis] = s;
+                // Perturbation in the reference camera's frame: rotation about its axes, translation along them.
+                let delta = Rigid3::new(
+                    nalgebra::UnitQuaternion::from_scaled_axis(Vector3::new(d[0], d[1], d[2])),
+                    Vector3::new(d[3], d[4], d[5]),
+                );
+                delta * pose
+            };
+            let costs: Vec<f64> = steps
+                .iter()
+                .map(|&s| cost(reference, depth, &hyp(s), sources, &samples, options))
+                .collect();
+            let best = costs.iter().copied().fold(f64::INFINITY, f64::min);
+            if !best.is_finite() {
+                continue;
+            }
+            let weights: Vec<f64> = costs
+                .iter()
+                .map(|c| (-(c - best) / options.temperature).exp())
+                .collect();
+            let wsum: f64 = weights.iter().sum();
+            let s = steps.iter().zip(&weights).map(|(s, w)| s * w).sum::<f64>() / wsum;
+            pose = hyp(s);
+        }
+        rot /= 3.0;
+        trans /= 3.0;
+    }
+    let c1 = cost(reference, depth, &pose, sources, &samples, options);
+    if c1 < c0 {
+        PoseUpdate {
+            cam_from_world: pose,
+            cost_before: c0,
+            cost_after: c1,
+        }
+    } else {
+        unchanged
+    }
+}
