@@ -272,3 +272,60 @@ pub fn refine_pose(
         unchanged
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::frames_from_reconstruction;
+    use crate::refine::tests::scene_with_points;
+    use sfm_core::synthetic::SceneKind;
+    use sfm_core::{ImageF32, ViewId};
+    use std::collections::BTreeMap;
+
+    #[test]
+    fn the_true_pose_has_the_lowest_cost_and_a_perturbed_pose_moves_back() {
+        let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
+        let images: BTreeMap<ViewId, ImageF32> = rendered
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (i as u32 + 1, r.image.clone()))
+            .collect();
+        let frames = frames_from_reconstruction(&rec, &images, 320).unwrap();
+        // True depth at the working resolution (the renders are 320x240 already).
+        let depths: Vec<DepthMap> = rendered.iter().map(|r| r.depth.clone()).collect();
+        let options = PoseSearchOptions::default();
+        let sources = [(&frames[0], &depths[0]), (&frames[2], &depths[2])];
+        let truth = frames[1].cam_from_world;
+        let samples = pick_samples(&frames[1], &depths[1], &options);
+        let at = |pose: &Rigid3| cost(&frames[1], &depths[1], pose, &sources, &samples, &options);
+        let c_true = at(&truth);
+        for axis in 0..3 {
+            let mut w = Vector3::zeros();
+            w[axis] = 0.4f64.to_radians();
+            let off = Rigid3::new(
+                nalgebra::UnitQuaternion::from_scaled_axis(w),
+                Vector3::zeros(),
+            ) * truth;
+            assert!(
+                at(&off) > c_true + 0.01,
+                "axis {axis}: {} vs {c_true}",
+                at(&off)
+            );
+        }
+        // A 0.54 degree, 3 cm perturbation is partly undone in one call (measured 0.54 -> 0.34 degrees: the
+        // axis-wise search crawls along the rotation/translation valley, so the loop calls it every iteration).
+        let mut perturbed = frames[1].clone();
+        perturbed.cam_from_world = Rigid3::new(
+            nalgebra::UnitQuaternion::from_euler_angles(0.004, -0.008, 0.003),
+            Vector3::new(0.02, -0.01, 0.02),
+        ) * truth;
+        let before = perturbed.cam_from_world.rotation_angle_deg_to(&truth);
+        let u = refine_pose(&perturbed, &depths[1], &sources, &options);
+        let after = u.cam_from_world.rotation_angle_deg_to(&truth);
+        assert!(u.cost_after < u.cost_before);
+        assert!(
+            after < 0.7 * before,
+            "rotation error {before} -> {after} deg"
+        );
+    }
+}
