@@ -27,6 +27,18 @@ pub struct Cli {
 pub enum Command {
     /// Reconstruct a folder of photos: poses, depth maps, a fused point cloud (.ply) and a mesh (.glb).
     Reconstruct(ReconstructArgs),
+    /// Workspace stage: keypoints and descriptors (features/).
+    Features(StageArgs),
+    /// Workspace stage: putative and verified matches (matches/), after features.
+    Match(StageArgs),
+    /// Workspace stage: incremental SfM (sparse/), after match.
+    Init(StageArgs),
+    /// Workspace stage: depth maps and refined poses (depth/, refined/), after init.
+    Refine(StageArgs),
+    /// Workspace stage: fused point cloud (points.ply), after refine.
+    Fuse(StageArgs),
+    /// Workspace stage: mesh (mesh.glb), after refine.
+    Mesh(StageArgs),
     /// Render a synthetic multi-view data set with exact depth and poses.
     Synth(SynthArgs),
     /// Score a workspace (or a COLMAP text model folder) against a synthetic ground truth.
@@ -66,6 +78,28 @@ pub struct ReconstructArgs {
     /// Workspace folder (default: the first output without extension + .sfm).
     #[arg(long)]
     pub workspace: Option<PathBuf>,
+    /// Pipeline options.
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
+}
+
+/// A stage subcommand (`sfm features|match|init|refine|fuse|mesh`): runs the pipeline on a workspace up to
+/// and including that stage, reusing the finished stages whose inputs and options are unchanged.
+#[derive(Debug, Args)]
+pub struct StageArgs {
+    /// Workspace folder.
+    pub workspace: PathBuf,
+    /// Folder of photos (default: the one recorded in the workspace's manifest).
+    #[arg(long)]
+    pub photos: Option<PathBuf>,
+    /// Pipeline options (use the same as the run that made the workspace to reuse its stages).
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
+}
+
+/// Options shared by `reconstruct` and the stage subcommands.
+#[derive(Debug, Args)]
+pub struct PipelineArgs {
     /// Redo every stage instead of resuming.
     #[arg(long)]
     pub force: bool,

@@ -26,5 +26,5 @@ pub mod synth;
 pub mod workspace;
 
 pub use error::{Error, Result};
-pub use reconstruct::{reconstruct, Outputs, Quality, ReconstructOptions, Refiner, Report};
+pub use reconstruct::{reconstruct, Outputs, Quality, ReconstructOptions, Refiner, Report, Stage};
 pub use sfm_core as core;

@@ -103,6 +103,37 @@ impl std::str::FromStr for Refiner {
     }
 }
 
+/// The stages, in order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+pub enum Stage {
+    /// Keypoints and descriptors.
+    Features,
+    /// Putative matching and verification.
+    Match,
+    /// Incremental SfM.
+    Init,
+    /// Depth maps (and refined poses).
+    Refine,
+    /// Fused point cloud.
+    Fuse,
+    /// Mesh.
+    Mesh,
+}
+
+impl Stage {
+    /// The stage's name (as in `report.json` and the subcommands).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Features => "features",
+            Self::Match => "match",
+            Self::Init => "init",
+            Self::Refine => "refine",
+            Self::Fuse => "fuse",
+            Self::Mesh => "mesh",
+        }
+    }
+}
+
 /// Options of [`reconstruct`]. `Default` is what `sfm reconstruct PHOTOS -o OUT` uses.
 #[derive(Clone, Debug, Default)]
 pub struct ReconstructOptions {
@@ -132,6 +163,8 @@ pub struct ReconstructOptions {
     pub seed: u64,
     /// Progress display.
     pub progress: ProgressMode,
+    /// Stop after this stage (the stage subcommands); `None` runs everything asked by the outputs.
+    pub until: Option<Stage>,
 }
 
 /// One stage in the report.
@@ -336,6 +369,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         "intrinsics": options.cameras.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]),
         "single_camera": options.cameras.single_camera,
         "poses": options.poses.as_ref().map(|p| p.display().to_string()),
+        "photos_dir": std::path::absolute(photos).unwrap_or_else(|_| photos.to_path_buf()).display().to_string(),
     });
     Timer {
         report: &mut report,
@@ -402,6 +436,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     .record("features", t, cached);
     ws.finish("features", &features_key, secs)?;
+    if options.until == Some(Stage::Features) {
+        return finish_run(ws, report, start, Reconstruction::default(), Vec::new());
+    }
 
     // Match and verify.
     let match_key = stage_key(
@@ -439,6 +476,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     .record("match", t, cached);
     ws.finish("match", &match_key, secs)?;
+    if options.until == Some(Stage::Match) {
+        return finish_run(ws, report, start, Reconstruction::default(), Vec::new());
+    }
     if verified.is_empty() {
         return Err(Error::Stage {
             stage: "match",
@@ -514,6 +554,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     .record("init", t, cached);
     ws.finish("init", &init_key, secs)?;
+    if options.until == Some(Stage::Init) {
+        return finish_run(ws, report, start, sparse, Vec::new());
+    }
 
     // Refine.
     let refine_options = RefineOptions {
@@ -576,6 +619,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     .record("refine", t, cached);
     ws.finish("refine", &refine_key, secs)?;
+    if options.until == Some(Stage::Refine) {
+        return finish_run(ws, report, start, sparse, Vec::new());
+    }
 
     // Fuse and mesh.
     let views: Vec<FusionView<'_>> = frames
@@ -610,9 +656,12 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     .record("fuse", t, cached);
     ws.finish("fuse", &fuse_key, secs)?;
+    if options.until == Some(Stage::Fuse) {
+        return finish_run(ws, report, start, sparse, Vec::new());
+    }
     let mut written = Vec::new();
     let mesh_path = ws.dir.join("mesh.glb");
-    if kinds.contains(&OutputKind::Mesh) {
+    if kinds.contains(&OutputKind::Mesh) || options.until == Some(Stage::Mesh) {
         let tsdf = TsdfOptions {
             voxel_size: mesh_voxel_size(&views),
             ..TsdfOptions::default()
@@ -659,6 +708,17 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         }
         written.push(o.clone());
     }
+    finish_run(ws, report, start, sparse, written)
+}
+
+/// Writes `report.json` and the manifest, and returns the outputs.
+fn finish_run(
+    mut ws: Workspace,
+    mut report: Report,
+    start: Instant,
+    sparse: Reconstruction,
+    written: Vec<PathBuf>,
+) -> Result<Outputs> {
     report.total_seconds = start.elapsed().as_secs_f64();
     let bytes = serde_json::to_vec_pretty(&report).map_err(|e| Error::Output {
         path: ws.dir.join("report.json"),

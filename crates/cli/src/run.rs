@@ -1,10 +1,10 @@
 //! Runs a parsed command line: sets up threads and logging, dispatches to the library, prints summaries.
 
-use crate::args::{Cli, Command};
+use crate::args::{Cli, Command, PipelineArgs, StageArgs};
 use crate::error::Result;
 use crate::photos::CameraOptions;
 use crate::progress::ProgressMode;
-use crate::reconstruct::{reconstruct, ReconstructOptions};
+use crate::reconstruct::{reconstruct, ReconstructOptions, Stage};
 use crate::synth::{prepare_output, render_options, synth, SynthOptions};
 use sfm_core::synthetic::SceneOptions;
 
@@ -37,29 +37,9 @@ pub fn run(cli: Cli) -> Result<()> {
     }
     match cli.command {
         Command::Reconstruct(a) => {
-            let options = ReconstructOptions {
-                outputs: a.output,
-                workspace: a.workspace,
-                force: a.force,
-                recursive: a.recursive,
-                cameras: CameraOptions {
-                    intrinsics: a.intrinsics,
-                    model: a.camera_model,
-                    single_camera: a.single_camera,
-                },
-                poses: a.poses,
-                max_image_size: a.max_image_size,
-                quality: a.quality,
-                iterations: a.iterations,
-                refiner: a.refiner,
-                weights: a.weights,
-                seed: a.seed,
-                progress: if cli.quiet && a.progress == ProgressMode::Auto {
-                    ProgressMode::None
-                } else {
-                    a.progress
-                },
-            };
+            let mut options = pipeline_options(&a.pipeline, cli.quiet);
+            options.outputs = a.output;
+            options.workspace = a.workspace;
             let out = reconstruct(&a.photos, &options)?;
             if !cli.quiet {
                 let r = &out.report;
@@ -85,6 +65,12 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Features(a) => stage(a, Stage::Features, cli.quiet),
+        Command::Match(a) => stage(a, Stage::Match, cli.quiet),
+        Command::Init(a) => stage(a, Stage::Init, cli.quiet),
+        Command::Refine(a) => stage(a, Stage::Refine, cli.quiet),
+        Command::Fuse(a) => stage(a, Stage::Fuse, cli.quiet),
+        Command::Mesh(a) => stage(a, Stage::Mesh, cli.quiet),
         Command::Eval(a) => {
             let e = crate::eval::evaluate(&a.workspace, &a.gt)?;
             let json = serde_json::to_string_pretty(&e).map_err(|err| crate::Error::Output {
@@ -142,4 +128,56 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn pipeline_options(a: &PipelineArgs, quiet: bool) -> ReconstructOptions {
+    ReconstructOptions {
+        force: a.force,
+        recursive: a.recursive,
+        cameras: CameraOptions {
+            intrinsics: a.intrinsics,
+            model: a.camera_model,
+            single_camera: a.single_camera,
+        },
+        poses: a.poses.clone(),
+        max_image_size: a.max_image_size,
+        quality: a.quality,
+        iterations: a.iterations,
+        refiner: a.refiner,
+        weights: a.weights.clone(),
+        seed: a.seed,
+        progress: if quiet && a.progress == ProgressMode::Auto {
+            ProgressMode::None
+        } else {
+            a.progress
+        },
+        ..Default::default()
+    }
+}
+
+/// Runs a stage subcommand: the pipeline on the workspace up to `until`.
+fn stage(a: StageArgs, until: Stage, quiet: bool) -> Result<()> {
+    let photos = match a.photos {
+        Some(p) => p,
+        None => crate::workspace::recorded_photos(&a.workspace)?,
+    };
+    let mut options = pipeline_options(&a.pipeline, quiet);
+    options.workspace = Some(a.workspace.clone());
+    options.until = Some(until);
+    let out = reconstruct(&photos, &options)?;
+    if !quiet {
+        let done: Vec<String> = out
+            .report
+            .stages
+            .iter()
+            .map(|s| format!("{}{}", s.name, if s.reused { " (reused)" } else { "" }))
+            .collect();
+        eprintln!(
+            "sfm {}: {} in {}",
+            until.name(),
+            done.join(", "),
+            out.workspace.display()
+        );
+    }
+    Ok(())
 }

@@ -160,3 +160,22 @@ pub fn check_writable(dir: &Path) -> Result<()> {
     let _ = std::fs::remove_file(&probe);
     Ok(())
 }
+
+/// The photo folder recorded in a workspace's manifest (by an earlier `reconstruct` or stage command).
+///
+/// # Errors
+/// [`Error::Input`] when the workspace has no readable manifest or it records no folder.
+pub fn recorded_photos(workspace: &Path) -> Result<PathBuf> {
+    let path = workspace.join("manifest.json");
+    let bad = |reason: &str| Error::Input {
+        path: path.clone(),
+        reason: format!("{reason}; pass --photos DIR"),
+    };
+    let bytes = std::fs::read(&path).map_err(|_| bad("no manifest (not a workspace yet)"))?;
+    let m: Manifest = serde_json::from_slice(&bytes).map_err(|_| bad("unreadable manifest"))?;
+    m.options
+        .get("photos_dir")
+        .and_then(|v| v.as_str())
+        .map(PathBuf::from)
+        .ok_or_else(|| bad("the manifest records no photo folder"))
+}

@@ -301,3 +301,54 @@ fn junk_mixed_sizes_a_huge_image_and_an_unrelated_one_are_handled() {
     );
     assert_eq!(report["registered"], 8, "{report}");
 }
+
+#[test]
+fn stage_subcommands_run_the_pipeline_stage_by_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ws = tmp.path().join("ws");
+    let ws_s = ws.to_str().unwrap();
+    let images = room().join("images");
+    let common = ["--intrinsics", K, "--quality", "draft"];
+    let run = |cmd: &str, extra: &[&str]| {
+        let mut args = vec![cmd, ws_s];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&common);
+        let o = sfm(&args);
+        assert!(o.status.success(), "{cmd}: {}", stderr(&o));
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(ws.join("report.json")).unwrap()).unwrap();
+        report["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| {
+                (
+                    s["name"].as_str().unwrap().to_string(),
+                    s["reused"].as_bool().unwrap(),
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    let names = |v: &[(String, bool)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    let f = run("features", &["--photos", images.to_str().unwrap()]);
+    assert_eq!(names(&f), ["load", "features"]);
+    assert!(ws.join("features/frame_0000.sift").is_file());
+    assert!(!ws.join("sparse").exists());
+    // The photo folder comes from the manifest from now on.
+    let i = run("init", &[]);
+    assert_eq!(names(&i), ["load", "features", "match", "init"]);
+    assert!(i[1].1, "features reused: {i:?}");
+    assert!(ws.join("sparse/images.txt").is_file());
+    let m = run("mesh", &[]);
+    assert_eq!(
+        names(&m),
+        ["load", "features", "match", "init", "refine", "fuse", "mesh"]
+    );
+    assert!(m[1].1 && m[2].1 && m[3].1, "{m:?}");
+    assert!(ws.join("mesh.glb").is_file() && ws.join("points.ply").is_file());
+    assert!(ws.join("depth/frame_0000.npy").is_file() && ws.join("refined/images.txt").is_file());
+    // Without a workspace manifest the photo folder must be given.
+    let o = sfm(&["match", tmp.path().join("nothing").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--photos"), "{}", stderr(&o));
+}
