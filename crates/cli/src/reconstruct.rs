@@ -12,7 +12,7 @@ use sfm_core::io::depth_png::write_depth_preview;
 use sfm_core::io::features::{read_features, read_matches, write_features, write_matches};
 use sfm_core::io::npy::{read_npy_f32, write_npy_f32};
 use sfm_core::{Camera, DepthMap, Features, ImageF32, PairMatches, Reconstruction, ViewId};
-use sfm_deepsfm::{refine, Frame, IterationReport, RefineOptions};
+use sfm_deepsfm::{refine_with_progress, Frame, IterationReport, RefineOptions};
 use sfm_fusion::{
     fuse_depth_maps, mesh_depth_maps, write_gltf_mesh, write_ply, FusionOptions, FusionView,
     PlyFormat, TsdfOptions,
@@ -587,9 +587,12 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     {
         Some(x) => x,
         None => {
-            let task = progress.stage("refine", refine_options.iterations + 1);
-            let out = refine(&sparse, &view_images, &refine_options)?;
-            task.set(refine_options.iterations + 1);
+            let frames_count = sparse
+                .registered_views()
+                .filter(|(id, _, _)| view_images.contains_key(id))
+                .count();
+            let task = progress.stage("refine", frames_count * (refine_options.iterations + 1));
+            let out = refine_with_progress(&sparse, &view_images, &refine_options, &|| task.inc())?;
             drop(task);
             write_text_model(&out.reconstruction, &ws.dir.join("refined"))?;
             for (f, d) in out.frames.iter().zip(&out.depths) {

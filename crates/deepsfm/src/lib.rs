@@ -21,4 +21,4 @@ pub use cost_volume::{
 pub use error::{Error, Result};
 pub use frame::{depth_range, frames_from_reconstruction, select_sources, undistort_resize, Frame};
 pub use pose_volume::{refine_pose, PoseSearchOptions, PoseUpdate};
-pub use refine::{refine, IterationReport, RefineOptions, RefineOutput};
+pub use refine::{refine, refine_with_progress, IterationReport, RefineOptions, RefineOutput};

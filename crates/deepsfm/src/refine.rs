@@ -107,6 +107,19 @@ pub fn refine(
     images: &BTreeMap<ViewId, ImageF32>,
     options: &RefineOptions,
 ) -> Result<RefineOutput> {
+    refine_with_progress(reconstruction, images, options, &|| {})
+}
+
+/// [`refine`], calling `tick` once per frame and sweep (frames x (iterations + 1) times in all).
+///
+/// # Errors
+/// As [`refine`].
+pub fn refine_with_progress(
+    reconstruction: &Reconstruction,
+    images: &BTreeMap<ViewId, ImageF32>,
+    options: &RefineOptions,
+    tick: &(dyn Fn() + Sync),
+) -> Result<RefineOutput> {
     let mut frames = frames_from_reconstruction(reconstruction, images, options.max_size)?;
     let index: BTreeMap<ViewId, usize> = frames
         .iter()
@@ -124,7 +137,14 @@ pub fn refine(
         .collect();
     let mut reports = Vec::new();
     let t = std::time::Instant::now();
-    let (depths, scores) = sweep_all(&frames, &sources, None, options, &options.initial_readout);
+    let (depths, scores) = sweep_all(
+        &frames,
+        &sources,
+        None,
+        options,
+        &options.initial_readout,
+        tick,
+    );
     let mut depths = filter_all(&frames, &depths, &sources, options);
     let mut history = Vec::new();
     if options.keep_history {
@@ -139,6 +159,7 @@ pub fn refine(
             Some(&depths),
             options,
             &options.refine_readout,
+            tick,
         );
         let next = filter_all(&frames, &next, &sources, options);
         let (rot_change, cost_decrease) = match &options.pose {
@@ -224,24 +245,32 @@ fn sweep_all(
     previous: Option<&[DepthMap]>,
     options: &RefineOptions,
     readout: &ReadoutOptions,
+    tick: &(dyn Fn() + Sync),
 ) -> (Vec<DepthMap>, Vec<Vec<f32>>) {
     frames
         .iter()
         .enumerate()
         .map(|(i, f)| {
             let src: Vec<&Frame> = sources[i].iter().map(|&j| &frames[j]).collect();
-            if src.is_empty() {
-                return (
+            let out = if src.is_empty() {
+                (
                     DepthMap::invalid(f.gray.width, f.gray.height),
                     vec![0.0; (f.gray.width * f.gray.height) as usize],
+                )
+            } else {
+                let planes = inverse_depth_planes(
+                    f.depth_range.0,
+                    f.depth_range.1,
+                    options.sweep.num_planes,
                 );
-            }
-            let planes =
-                inverse_depth_planes(f.depth_range.0, f.depth_range.1, options.sweep.num_planes);
-            let src_depths: Option<Vec<&DepthMap>> =
-                previous.map(|p| sources[i].iter().map(|&j| &p[j]).collect());
-            let volume = depth_cost_volume(f, &src, src_depths.as_deref(), &planes, &options.sweep);
-            depth_from_volume(&volume, readout)
+                let src_depths: Option<Vec<&DepthMap>> =
+                    previous.map(|p| sources[i].iter().map(|&j| &p[j]).collect());
+                let volume =
+                    depth_cost_volume(f, &src, src_depths.as_deref(), &planes, &options.sweep);
+                depth_from_volume(&volume, readout)
+            };
+            tick();
+            out
         })
         .collect()
 }
