@@ -1,5 +1,5 @@
 //! Sparse reconstruction on a rendered data set (`sfm synth` layout): per-step wall time and pose accuracy
-//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided] [--pairs] [--out MODEL_DIR]`
+//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided] [--pairs] [--out MODEL_DIR] [--seed S]`
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -53,6 +53,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         guided_matching: guided,
         ..Default::default()
     };
+    if let Some(seed) = args
+        .iter()
+        .position(|a| a == "--seed")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+    {
+        so.mapper.seed = seed;
+        so.verify.ransac.seed = seed;
+    }
     if unknown {
         so.mapper.refine_intrinsics = IntrinsicsRefinement::focal_and_distortion();
     }
