@@ -109,6 +109,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         t_feat + t_match + t_verify + t_map
     );
     println!(
+        "initial pair {:?}, unregistered {:?}",
+        report.initial_pair, report.unregistered
+    );
+    println!(
         "registered {}/{}; rotation error median {:.3} max {:.3} deg; pair translation-direction median {:.3} max {:.3} deg; RMSE {:.3} px; {} points; focal {:?}",
         e.num_registered,
         e.num_views,

@@ -531,7 +531,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 });
             }
             write_text_model(&sr.reconstruction, &ws.dir.join("sparse"))?;
-            sr.reconstruction
+            // Continue from the file, as a resumed run does, so both give bit-identical results (the text
+            // round trip renormalises quaternions).
+            read_text_model(&ws.dir.join("sparse"))?
         }
     };
     report.registered = sparse.num_registered();
@@ -606,7 +608,11 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 write_depth_preview(d, &ws.path("depth", &format!("{stem}.png"))?)?;
             }
             report.refinement = out.iterations.clone();
-            (out.frames, out.depths)
+            // Continue from the files, as a resumed run does.
+            read_refined(&ws, &view_images, &refine_options).ok_or_else(|| Error::Stage {
+                stage: "refine",
+                reason: format!("cannot read back {}", ws.dir.join("refined").display()),
+            })?
         }
     };
     ws.manifest.working = serde_json::json!({

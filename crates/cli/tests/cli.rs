@@ -352,3 +352,65 @@ fn stage_subcommands_run_the_pipeline_stage_by_stage() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("--photos"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_killed_run_resumes_to_the_same_result() {
+    let tmp = tempfile::tempdir().unwrap();
+    let images = room().join("images");
+    let args = |ws: &Path| -> Vec<String> {
+        [
+            "reconstruct",
+            images.to_str().unwrap(),
+            "-o",
+            ws.with_extension("ply").to_str().unwrap(),
+            "--workspace",
+            ws.to_str().unwrap(),
+            "--intrinsics",
+            K,
+            "--quality",
+            "draft",
+            "-q",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let clean = tmp.path().join("clean");
+    let o = Command::new(env!("CARGO_BIN_EXE_sfm"))
+        .args(args(&clean))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Kill a run twice at different moments (SIGKILL: no cleanup), then let it finish.
+    let killed = tmp.path().join("killed");
+    for wait_ms in [1500u64, 4000] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_sfm"))
+            .args(args(&killed))
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(wait_ms));
+        let _ = child.kill();
+        let _ = child.wait();
+        // Whatever exists is a complete file: the manifest, if written, parses.
+        if let Ok(bytes) = std::fs::read(killed.join("manifest.json")) {
+            serde_json::from_slice::<serde_json::Value>(&bytes).unwrap();
+        }
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_sfm"))
+        .args(args(&killed))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let a = std::fs::read(clean.with_extension("ply")).unwrap();
+    let b = std::fs::read(killed.with_extension("ply")).unwrap();
+    assert!(
+        a == b,
+        "fused clouds differ after resuming ({} vs {} bytes)",
+        a.len(),
+        b.len()
+    );
+    assert_eq!(
+        std::fs::read(clean.join("sparse/images.txt")).unwrap(),
+        std::fs::read(killed.join("sparse/images.txt")).unwrap()
+    );
+}

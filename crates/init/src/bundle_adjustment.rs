@@ -235,18 +235,26 @@ impl BundleProblem {
     }
 
     fn robust_cost(&self, huber: f64) -> f64 {
-        self.observations
-            .par_iter()
-            .with_min_len(1024)
-            .map(|o| {
-                let e = self.residual(o).map_or(100.0, |r| r.norm());
-                if e <= huber {
-                    e * e
-                } else {
-                    2.0 * huber * e - huber * huber
-                }
+        // Fixed chunks summed in order: the same cost whatever the thread scheduling, so runs are
+        // reproducible bit for bit.
+        let partial: Vec<f64> = self
+            .observations
+            .par_chunks(1024)
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .map(|o| {
+                        let e = self.residual(o).map_or(100.0, |r| r.norm());
+                        if e <= huber {
+                            e * e
+                        } else {
+                            2.0 * huber * e - huber * huber
+                        }
+                    })
+                    .sum::<f64>()
             })
-            .sum()
+            .collect();
+        partial.iter().sum()
     }
 
     fn is_consistent(&self) -> bool {
@@ -576,15 +584,17 @@ pub fn bundle_adjust(
                     }
                     *vi = vp.try_inverse().unwrap_or_else(Matrix3::zeros);
                 });
-                // Each thread accumulates its points' contributions into its own copy (the reduced system is
-                // small next to the points), then the copies are summed.
+                // Points in fixed chunks, each accumulated into its own copy of the (small) reduced system,
+                // the copies summed in chunk order: parallel, and deterministic whatever the scheduling and thread count.
                 let nvals = system.values.len();
-                let (dv, db) = (0..np)
+                let chunk = np
+                    .div_ceil(4 * rayon::current_num_threads().max(1))
+                    .max(256);
+                let parts: Vec<(Vec<f64>, Vec<f64>)> = (0..np.div_ceil(chunk))
                     .into_par_iter()
-                    .with_min_len(256)
-                    .fold(
-                        || (vec![0.0; nvals], vec![0.0; n]),
-                        |(mut dv, mut db), p| {
+                    .map(|c| {
+                        let (mut dv, mut db) = (vec![0.0; nvals], vec![0.0; n]);
+                        for p in c * chunk..((c + 1) * chunk).min(np) {
                             schur_point(
                                 &system.block_of,
                                 &mut dv,
@@ -595,17 +605,15 @@ pub fn bundle_adjust(
                                 &gp[p],
                                 &groups,
                             );
-                            (dv, db)
-                        },
-                    )
-                    .reduce(
-                        || (vec![0.0; nvals], vec![0.0; n]),
-                        |(mut a, mut ab), (b2, bb)| {
-                            a.iter_mut().zip(&b2).for_each(|(x, y)| *x += y);
-                            ab.iter_mut().zip(&bb).for_each(|(x, y)| *x += y);
-                            (a, ab)
-                        },
-                    );
+                        }
+                        (dv, db)
+                    })
+                    .collect();
+                let (mut dv, mut db) = (vec![0.0; nvals], vec![0.0; n]);
+                for (a, b) in &parts {
+                    dv.iter_mut().zip(a).for_each(|(x, y)| *x += y);
+                    db.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+                }
                 system.values.iter_mut().zip(&dv).for_each(|(x, y)| *x += y);
                 for (i, y) in db.iter().enumerate() {
                     b[(i, 0)] += y;
