@@ -16,10 +16,10 @@ use sfm::photos::{
 };
 use sfm::progress::Progress;
 use sfm::sparse::{
-    extract_features, mapper_input, match_features, verify_matches, SparseOptions, WorkingImage,
+    extract_features, mapper_input, match_features, verify_matches, working_images, SparseOptions,
 };
 use sfm_core::io::colmap::read_text_model;
-use sfm_core::io::npy::read_npy_f32;
+use sfm_core::io::npy::read_depth_npy;
 use sfm_core::rng::Rng;
 use sfm_core::{DepthMap, ImageF32, Rigid3, ViewId};
 use sfm_deepsfm::{refine, RefineOptions};
@@ -60,15 +60,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             single_camera: true,
         },
     )?;
-    let images: Vec<WorkingImage> = photos
-        .iter()
-        .zip(&camera_of)
-        .map(|(p, &c)| WorkingImage {
-            name: p.name.clone(),
-            camera_id: c,
-            rgb: p.rgb.clone(),
-        })
-        .collect();
+    let images = working_images(&photos, &camera_of);
     let so = SparseOptions::default();
     let features = extract_features(&images, &so.features, &progress)?;
     let putative = match_features(&features, &so, &progress);
@@ -123,8 +115,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .iter()
         .map(|f| {
             let stem = f.name.trim_end_matches(".png");
-            let a = read_npy_f32(&dir.join("depth").join(format!("{stem}.npy")))?;
-            Ok(DepthMap::from_vec(a.cols as u32, a.rows as u32, a.data)?)
+            Ok(read_depth_npy(
+                &dir.join("depth").join(format!("{stem}.npy")),
+            )?)
         })
         .collect::<Result<_, Box<dyn std::error::Error>>>()?;
     let n = out.frames.len();

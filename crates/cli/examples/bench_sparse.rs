@@ -9,7 +9,7 @@ use sfm::photos::{
 };
 use sfm::progress::Progress;
 use sfm::sparse::{
-    extract_features, mapper_input, match_features, verify_matches, SparseOptions, WorkingImage,
+    extract_features, mapper_input, match_features, verify_matches, working_images, SparseOptions,
 };
 use sfm_core::alignment::{max, median, pose_errors};
 use sfm_core::io::colmap::read_text_model;
@@ -40,15 +40,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         single_camera: true,
     };
     let (cameras, camera_of) = assign_cameras(&photos, &options)?;
-    let images: Vec<WorkingImage> = photos
-        .iter()
-        .zip(&camera_of)
-        .map(|(p, &c)| WorkingImage {
-            name: p.name.clone(),
-            camera_id: c,
-            rgb: p.rgb.clone(),
-        })
-        .collect();
+    let images = working_images(&photos, &camera_of);
     let mut so = SparseOptions {
         guided_matching: guided,
         ..Default::default()

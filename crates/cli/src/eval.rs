@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 use sfm_core::alignment::{max, median, pose_errors};
 use sfm_core::io::colmap::read_text_model;
-use sfm_core::io::npy::read_npy_f32;
+use sfm_core::io::npy::read_depth_npy;
 use sfm_core::{DepthMap, Reconstruction};
 
 use crate::error::{Error, Result};
@@ -221,8 +221,7 @@ fn evaluate_cloud(
 }
 
 fn read_depth(path: &Path) -> Option<DepthMap> {
-    let a = read_npy_f32(path).ok()?;
-    DepthMap::from_vec(a.cols as u32, a.rows as u32, a.data).ok()
+    read_depth_npy(path).ok()
 }
 
 #[derive(Default)]

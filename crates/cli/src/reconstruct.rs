@@ -10,7 +10,7 @@ use serde::Serialize;
 use sfm_core::io::colmap::{read_text_model, write_text_model};
 use sfm_core::io::depth_png::write_depth_preview;
 use sfm_core::io::features::{read_features, read_matches, write_features, write_matches};
-use sfm_core::io::npy::{read_npy_f32, write_npy_f32};
+use sfm_core::io::npy::{read_depth_npy, write_npy_f32};
 use sfm_core::{Camera, DepthMap, Features, ImageF32, PairMatches, Reconstruction, ViewId};
 use sfm_deepsfm::{refine_with_progress, Frame, IterationReport, RefineOptions};
 use sfm_fusion::{
@@ -23,7 +23,7 @@ use crate::error::{Error, Result};
 use crate::photos::{assign_cameras, list_photos, load_photos, view_stem, CameraOptions, Photo};
 use crate::progress::{Progress, ProgressMode};
 use crate::sparse::{
-    extract_features, mapper_input, match_features, verify_matches, SparseOptions, WorkingImage,
+    extract_features, mapper_input, match_features, verify_matches, working_images, SparseOptions,
 };
 use crate::workspace::{check_writable, stage_key, InputRecord, Workspace};
 
@@ -375,15 +375,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         report: &mut report,
     }
     .record("load", t, false);
-    let images: Vec<WorkingImage> = photos_loaded
-        .iter()
-        .zip(&camera_of)
-        .map(|(p, &c)| WorkingImage {
-            name: p.name.clone(),
-            camera_id: c,
-            rgb: p.rgb.clone(),
-        })
-        .collect();
+    let images = working_images(&photos_loaded, &camera_of);
     let sparse_options = SparseOptions {
         mapper: MapperOptions {
             seed: options.seed,
@@ -670,11 +662,13 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     let mut written = Vec::new();
     let mesh_path = ws.dir.join("mesh.glb");
+    let tsdf = TsdfOptions {
+        voxel_size: mesh_voxel_size(&views),
+        ..TsdfOptions::default()
+    };
+    // The mesh of this run, kept for a `.gltf` output (which needs its own buffer file, not a copy).
+    let mut mesh_built = None;
     if kinds.contains(&OutputKind::Mesh) || options.until == Some(Stage::Mesh) {
-        let tsdf = TsdfOptions {
-            voxel_size: mesh_voxel_size(&views),
-            ..TsdfOptions::default()
-        };
         let mesh_key = stage_key(&refine_key, &format!("{tsdf:?}"));
         let t = Instant::now();
         let cached = ws.is_done("mesh", &mesh_key) && mesh_path.is_file();
@@ -688,6 +682,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 tsdf.voxel_size
             );
             write_gltf_mesh(&mesh_path, &mesh)?;
+            mesh_built = Some(mesh);
             task.set(1);
         }
         let secs = Timer {
@@ -705,12 +700,14 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
             && o.extension()
                 .is_some_and(|e| e.eq_ignore_ascii_case("gltf"))
         {
-            // .gltf wants its own buffer file beside it: write it directly.
-            let tsdf = TsdfOptions {
-                voxel_size: mesh_voxel_size(&views),
-                ..TsdfOptions::default()
-            };
-            write_gltf_mesh(o, &mesh_depth_maps(&views, &tsdf)?)?;
+            // .gltf wants its own buffer file beside it: write it directly (meshing again only when the
+            // mesh stage was reused from an earlier run).
+            if mesh_built.is_none() {
+                mesh_built = Some(mesh_depth_maps(&views, &tsdf)?);
+            }
+            if let Some(mesh) = &mesh_built {
+                write_gltf_mesh(o, mesh)?;
+            }
         } else {
             let bytes = std::fs::read(src).map_err(|e| sfm_core::Error::io(src, e))?;
             sfm_core::io::write_atomic(o, &bytes)?;
@@ -809,15 +806,13 @@ fn read_refined(
     let depths: Option<Vec<DepthMap>> = frames
         .iter()
         .map(|f| {
-            let a = read_npy_f32(
+            read_depth_npy(
                 &ws.dir
                     .join("depth")
                     .join(format!("{}.npy", view_stem(&f.name))),
             )
-            .ok()?;
-            DepthMap::from_vec(a.cols as u32, a.rows as u32, a.data)
-                .ok()
-                .filter(|d| d.width == f.camera.width && d.height == f.camera.height)
+            .ok()
+            .filter(|d| d.width == f.camera.width && d.height == f.camera.height)
         })
         .collect();
     Some((frames, depths?))

@@ -30,6 +30,22 @@ pub struct WorkingImage {
     pub rgb: ImageF32,
 }
 
+/// The working images of loaded photos, with the camera id of each (from [`crate::photos::assign_cameras`]).
+pub fn working_images(
+    photos: &[crate::photos::Photo],
+    camera_of: &[CameraId],
+) -> Vec<WorkingImage> {
+    photos
+        .iter()
+        .zip(camera_of)
+        .map(|(p, &c)| WorkingImage {
+            name: p.name.clone(),
+            camera_id: c,
+            rgb: p.rgb.clone(),
+        })
+        .collect()
+}
+
 /// Options of the sparse stages.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct SparseOptions {

@@ -93,13 +93,18 @@ pub fn undistort_resize(
 pub fn depth_range(reconstruction: &Reconstruction, view: ViewId) -> Option<(f32, f32)> {
     let v = reconstruction.views.get(&view)?;
     let pose = v.cam_from_world?;
-    let mut depths: Vec<f64> = v
+    let depths: Vec<f64> = v
         .observations
         .iter()
         .filter_map(|o| reconstruction.points.get(&o.point_id?))
         .map(|p| pose.transform_vector_point(&p.position).z)
         .filter(|z| *z > 0.0)
         .collect();
+    widened_percentile_range(depths)
+}
+
+/// The 2nd to 98th percentile of positive depths, widened by 20 % on both sides; `None` below 5 depths.
+fn widened_percentile_range(mut depths: Vec<f64>) -> Option<(f32, f32)> {
     if depths.len() < 5 {
         return None;
     }
@@ -197,18 +202,11 @@ pub fn frames_from_reconstruction(
 
 /// Depth range of all points in front of `pose` (fallback for a view that observes few points).
 fn global_depth_range(reconstruction: &Reconstruction, pose: &Rigid3) -> Option<(f32, f32)> {
-    let mut depths: Vec<f64> = reconstruction
+    let depths: Vec<f64> = reconstruction
         .points
         .values()
         .map(|p| pose.transform_vector_point(&p.position).z)
         .filter(|z| *z > 0.0)
         .collect();
-    if depths.len() < 5 {
-        return None;
-    }
-    depths.sort_by(f64::total_cmp);
-    Some((
-        (depths[depths.len() / 50] * 0.8) as f32,
-        (depths[depths.len() * 49 / 50] * 1.2) as f32,
-    ))
+    widened_percentile_range(depths)
 }

@@ -64,6 +64,15 @@ pub fn read_npy_f32(path: &Path) -> Result<Array2F32> {
     decode_npy_f32(&bytes).map_err(|reason| Error::format(path, reason))
 }
 
+/// Reads a depth map stored as a 2-D `.npy` array (rows x cols, 0 = invalid).
+///
+/// # Errors
+/// As [`read_npy_f32`].
+pub fn read_depth_npy(path: &Path) -> Result<crate::depth_map::DepthMap> {
+    let a = read_npy_f32(path)?;
+    crate::depth_map::DepthMap::from_vec(a.cols as u32, a.rows as u32, a.data)
+}
+
 /// Decodes `.npy` bytes (see [`read_npy_f32`]); the error is a reason in words.
 pub fn decode_npy_f32(bytes: &[u8]) -> std::result::Result<Array2F32, String> {
     if bytes.len() < 10 || &bytes[..6] != MAGIC {
