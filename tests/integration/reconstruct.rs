@@ -59,6 +59,10 @@ fn a_rendered_room_is_reconstructed_accurately_and_resumes_without_work() {
         reused.iter().filter(|(n, _)| n != "load").all(|(_, r)| *r),
         "{reused:?}"
     );
+    // ... and reports the reused stages' counts, not zeros.
+    assert_eq!(again.report.fused_points, first.report.fused_points);
+    assert_eq!(again.report.refinement, first.report.refinement);
+    assert_eq!(again.report.putative_pairs, first.report.putative_pairs);
     // Changing the iterations redoes refinement and what follows, not the sparse stages.
     let changed = ReconstructOptions {
         iterations: Some(0),

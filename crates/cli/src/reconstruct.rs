@@ -326,6 +326,12 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         .unwrap_or_else(|| default_workspace(photos, &options.outputs));
     let mut ws = Workspace::open(&ws_dir, options.force)?;
     let mut report = Report::default();
+    // Counts of the stages a resumed run reuses come from the previous report.
+    let previous: serde_json::Value = std::fs::read(ws.dir.join("report.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
+    let previous_count = |key: &str| previous[key].as_u64().unwrap_or(0) as usize;
 
     // Load.
     let t = Instant::now();
@@ -442,6 +448,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     );
     let t = Instant::now();
     let cached = ws.is_done("match", &match_key);
+    if cached {
+        report.putative_pairs = previous_count("putative_pairs");
+    }
     let verified: Vec<PairMatches> = match cached
         .then(|| read_matches(&ws.dir.join("matches/verified.bin")).ok())
         .flatten()
@@ -575,6 +584,10 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         .filter_map(|(&id, v)| by_name.get(v.name.as_str()).map(|p| (id, p.rgb.clone())))
         .collect();
     let cached = ws.is_done("refine", &refine_key);
+    if cached {
+        report.refinement =
+            serde_json::from_value(previous["refinement"].clone()).unwrap_or_default();
+    }
     let (frames, depths) = match cached
         .then(|| read_refined(&ws, &view_images, &refine_options))
         .flatten()
@@ -645,6 +658,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let t = Instant::now();
     let ply_path = ws.dir.join("points.ply");
     let cached = ws.is_done("fuse", &fuse_key) && ply_path.is_file();
+    if cached {
+        report.fused_points = previous_count("fused_points");
+    }
     if !cached {
         let task = progress.stage("fuse", 1);
         let cloud = fuse_depth_maps(&views, &fusion_options)?;
@@ -672,6 +688,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         let mesh_key = stage_key(&refine_key, &format!("{tsdf:?}"));
         let t = Instant::now();
         let cached = ws.is_done("mesh", &mesh_key) && mesh_path.is_file();
+        if cached {
+            report.mesh_triangles = previous_count("mesh_triangles");
+        }
         if !cached {
             let task = progress.stage("mesh", 1);
             let mesh = mesh_depth_maps(&views, &tsdf)?;

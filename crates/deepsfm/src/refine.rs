@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sfm_core::{DepthMap, ImageF32, Reconstruction, ViewId};
 
 use crate::consistency::{consistent_depth, ConsistencyOptions};
@@ -64,7 +64,7 @@ impl Default for RefineOptions {
 }
 
 /// What one iteration changed.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct IterationReport {
     /// 0 = the initial sweep.
     pub iteration: usize,
