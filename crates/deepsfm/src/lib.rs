@@ -10,6 +10,7 @@ pub mod consistency;
 pub mod cost_volume;
 pub mod error;
 pub mod frame;
+pub mod nn;
 pub mod pose_volume;
 pub mod refine;
 

@@ -1,0 +1,227 @@
+//! The building blocks of the official modules, with `VarBuilder` paths equal to the official state_dict
+//! keys (`architecture.md` §1.1, §3.1, §4.4): `convbn` (Conv2d without bias + BatchNorm2d), `convbn_3d_o`
+//! (Conv3d without bias + BatchNorm3d), PoseNet's `convbn_3d` (Conv3d with bias + GroupNorm(8)) and `conv_3d`.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use super::ops::{batch_norm_eval, conv3d, group_norm};
+
+/// Which normalisation a block uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum NormKind {
+    /// BatchNorm with running statistics (inference mode): the official feature extractor and depth net.
+    Batch,
+    /// GroupNorm with this many groups (PoseNet's blocks use 8; `lite` uses it everywhere, since it trains
+    /// with one sample per batch).
+    Group(usize),
+}
+
+/// BatchNorm/GroupNorm eps (PyTorch's default).
+pub const NORM_EPS: f64 = 1e-5;
+
+/// A normalisation layer (`weight`, `bias`, and for BatchNorm `running_mean`, `running_var`).
+pub struct Norm {
+    kind: NormKind,
+    weight: Tensor,
+    bias: Tensor,
+    stats: Option<(Tensor, Tensor)>,
+}
+
+impl Norm {
+    /// Loads or creates the layer at `vb` for `channels` channels.
+    pub fn new(vb: VarBuilder, channels: usize, kind: NormKind) -> Result<Self> {
+        let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
+        let stats = match kind {
+            NormKind::Batch => Some((
+                vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?,
+                vb.get_with_hints(channels, "running_var", Init::Const(1.0))?,
+            )),
+            NormKind::Group(_) => None,
+        };
+        Ok(Self {
+            kind,
+            weight,
+            bias,
+            stats,
+        })
+    }
+}
+
+impl Module for Norm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match (&self.kind, &self.stats) {
+            (NormKind::Batch, Some((mean, var))) => {
+                batch_norm_eval(x, &self.weight, &self.bias, mean, var, NORM_EPS)
+            }
+            (NormKind::Group(g), _) => {
+                let groups = (*g).min(x.dim(1)?).max(1);
+                group_norm(x, groups, &self.weight, &self.bias, NORM_EPS)
+            }
+            (NormKind::Batch, None) => {
+                candle_core::bail!("batch norm without running statistics")
+            }
+        }
+    }
+}
+
+/// He-normal initialisation N(0, sqrt(2 / (kernel volume · out))) of the official code.
+fn he_init(kernel_volume: usize, out: usize) -> Init {
+    Init::Randn {
+        mean: 0.0,
+        stdev: (2.0 / (kernel_volume * out) as f64).sqrt(),
+    }
+}
+
+/// A 2-D convolution (square kernel), optionally with bias.
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    stride: usize,
+    padding: usize,
+    dilation: usize,
+}
+
+impl Conv2d {
+    /// `vb` holds `weight` `[out, in, k, k]` (and `bias` `[out]` when `bias`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+        dilation: usize,
+        bias: bool,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints((cout, cin, k, k), "weight", he_init(k * k, cout))?;
+        let bias = if bias {
+            Some(vb.get_with_hints(cout, "bias", Init::Const(0.0))?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            stride,
+            padding,
+            dilation,
+        })
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.conv2d(&self.weight, self.padding, self.stride, self.dilation, 1)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
+/// `convbn(cin, cout, k, s, p, d)`: Conv2d (no bias; padding = d when d > 1, else p) at `vb.0`, then
+/// the norm at `vb.1`.
+pub struct ConvBn {
+    conv: Conv2d,
+    norm: Norm,
+}
+
+impl ConvBn {
+    /// See the type.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+        dilation: usize,
+        norm: NormKind,
+    ) -> Result<Self> {
+        let pad = if dilation > 1 { dilation } else { padding };
+        Ok(Self {
+            conv: Conv2d::new(vb.pp("0"), cin, cout, k, stride, pad, dilation, false)?,
+            norm: Norm::new(vb.pp("1"), cout, norm)?,
+        })
+    }
+}
+
+impl Module for ConvBn {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.norm.forward(&self.conv.forward(x)?)
+    }
+}
+
+/// A 3-D convolution, stride 1, kernel `(kd, k, k)` with padding `(pd, p, p)`.
+pub struct Conv3d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    padding: (usize, usize, usize),
+}
+
+impl Conv3d {
+    /// `vb` holds `weight` `[out, in, kd, k, k]` (and `bias` when `bias`).
+    pub fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        kernel: (usize, usize),
+        padding: (usize, usize),
+        bias: bool,
+    ) -> Result<Self> {
+        let (kd, k) = kernel;
+        let weight =
+            vb.get_with_hints((cout, cin, kd, k, k), "weight", he_init(kd * k * k, cout))?;
+        let bias = if bias {
+            Some(vb.get_with_hints(cout, "bias", Init::Const(0.0))?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            padding: (padding.0, padding.1, padding.1),
+        })
+    }
+}
+
+impl Module for Conv3d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        conv3d(x, &self.weight, self.bias.as_ref(), self.padding)
+    }
+}
+
+/// A Conv3d at `vb.0` followed by a norm at `vb.1` (`convbn_3d_o` with BatchNorm and no conv bias, or
+/// PoseNet's `convbn_3d` with GroupNorm and a conv bias).
+pub struct Conv3dNorm {
+    conv: Conv3d,
+    norm: Norm,
+}
+
+impl Conv3dNorm {
+    /// See the type.
+    pub fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        kernel: (usize, usize),
+        padding: (usize, usize),
+        norm: NormKind,
+        conv_bias: bool,
+    ) -> Result<Self> {
+        Ok(Self {
+            conv: Conv3d::new(vb.pp("0"), cin, cout, kernel, padding, conv_bias)?,
+            norm: Norm::new(vb.pp("1"), cout, norm)?,
+        })
+    }
+}
+
+impl Module for Conv3dNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.norm.forward(&self.conv.forward(x)?)
+    }
+}

@@ -1,0 +1,99 @@
+//! The learned DeepSFM networks in candle: the operations candle lacks ([`ops`]), the official blocks
+//! ([`layers`]), the feature extractor, the depth and pose subnets, their cost volumes, and weight files.
+//! Two configurations: [`NetConfig::official`] (the published architecture, so the official checkpoints
+//! load) and [`NetConfig::lite`] (the same structure, narrower and with fewer hypotheses, for CPUs; the
+//! configuration of the weights sfm trains and ships).
+
+pub mod depth_net;
+pub mod feature;
+pub mod layers;
+pub mod ops;
+pub mod pose_net;
+pub mod volume;
+pub mod weights;
+
+use serde::{Deserialize, Serialize};
+
+pub use depth_net::{DepthNet, DepthNetConfig, DepthNetOutput};
+pub use feature::{FeatureConfig, FeatureExtractor};
+pub use layers::NormKind;
+pub use ops::SampleMode;
+pub use pose_net::{PoseCorrection, PoseNet, PoseNetConfig, PoseNetOutput};
+pub use volume::RelPose;
+pub use weights::{Networks, WeightsInfo};
+
+/// Both subnets' configuration plus how scene units map to network units.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NetConfig {
+    /// "official" or "lite" (or a custom name).
+    pub name: String,
+    /// The depth subnet.
+    pub depth: DepthNetConfig,
+    /// The pose subnet.
+    pub pose: PoseNetConfig,
+    /// Each reference frame's near depth (its sparse points' 2nd percentile, with margin) is scaled to
+    /// this many network units; depths and translations scale with it, so the result is scale-free.
+    pub near_depth: f64,
+}
+
+impl NetConfig {
+    /// The official DeepSFM networks (PSNet + PoseNet, nlabel 10, 64 planes).
+    pub fn official() -> Self {
+        Self {
+            name: "official".into(),
+            depth: DepthNetConfig::official(),
+            pose: PoseNetConfig::official(),
+            near_depth: 0.55,
+        }
+    }
+
+    /// The CPU configuration: feature width 8 (of 32), one block per residual layer, 32 planes with the
+    /// nearest at 1 net unit, a 3D CNN of width 8 with one residual block, a narrower context net; 4³ pose
+    /// hypotheses per branch over ±0.75·std with widths 8/8/16/32 and 4 pooled bins; GroupNorm throughout.
+    pub fn lite() -> Self {
+        let features = FeatureConfig {
+            stem: 8,
+            channels: [8, 16, 24, 24],
+            blocks: [1, 1, 1, 1],
+            branch: 8,
+            last_mid: 24,
+            out: 8,
+            norm: NormKind::Group(4),
+        };
+        Self {
+            name: "lite".into(),
+            depth: DepthNetConfig {
+                features: features.clone(),
+                planes: 32,
+                min_depth: 1.0,
+                width: 8,
+                blocks: 1,
+                context: vec![(16, 1), (16, 2), (16, 4), (16, 8), (8, 1), (1, 1)],
+                norm: NormKind::Group(4),
+                sample: SampleMode::Bilinear,
+                round_half_pixel: true,
+            },
+            pose: PoseNetConfig {
+                features,
+                per_axis: 4,
+                std_rot: 0.04,
+                std_tr: 0.1,
+                widths: [8, 8, 16, 32],
+                blocks: 1,
+                bins: 4,
+                groups: 4,
+                depth_sample: SampleMode::Bilinear,
+            },
+            near_depth: 1.1,
+        }
+    }
+
+    /// The configuration called `name` ("official" or "lite").
+    pub fn by_name(name: &str) -> Option<Self> {
+        match name {
+            "official" => Some(Self::official()),
+            "lite" => Some(Self::lite()),
+            _ => None,
+        }
+    }
+}

@@ -1,0 +1,384 @@
+//! The pose subnet of DeepSFM (PoseNet; Wei et al., ECCV 2020, §3.3; `architecture.md` §4): two P-CVs per
+//! source — rotation hypotheses on a Euler-angle grid and translation hypotheses on a grid scaled by ‖t⁰‖ —
+//! at 1/8 resolution, each through its own 3D CNN branch (GroupNorm, LeakyReLU 0.01) pooled to a fixed
+//! number of bins, averaged over sources, and a linear head to per-hypothesis logits; the correction ΔT is
+//! the soft-argmax over the hypotheses, and the sources' poses become T⁰·ΔT⁻¹.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder};
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use super::feature::{FeatureConfig, FeatureExtractor};
+use super::layers::{Conv3d, Conv3dNorm, NormKind};
+use super::ops::{adaptive_avg_pool3d_depth, avg_pool3d, leaky_relu, softmax, SampleMode};
+use super::volume::{pose_volume, RelPose};
+
+/// Configuration of the pose subnet.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PoseNetConfig {
+    /// Feature extractor (1/8 resolution with its extra pool).
+    pub features: FeatureConfig,
+    /// Hypotheses per axis n (official 10): n³ rotation and n³ translation hypotheses.
+    pub per_axis: usize,
+    /// Rotation grid spread, radians (official std_rot 0.12): values (k − (n−1)/2)·2·std/n.
+    pub std_rot: f64,
+    /// Translation grid spread relative to ‖t⁰‖ (official std_tr 0.27).
+    pub std_tr: f64,
+    /// Channels: first conv, second conv, residual blocks, head (official 32, 64, 128, 512).
+    pub widths: [usize; 4],
+    /// Residual blocks before the pooled one in the rotation branch (official 3; the translation branch
+    /// has this many plus one).
+    pub blocks: usize,
+    /// Bins of the adaptive pool along the hypothesis axis (official 16).
+    pub bins: usize,
+    /// Groups of the GroupNorms (official 8).
+    pub groups: usize,
+    /// Sampling of the warped source depth (§2.6; features are always bilinear).
+    pub depth_sample: SampleMode,
+}
+
+impl PoseNetConfig {
+    /// The official PoseNet.
+    pub fn official() -> Self {
+        Self {
+            features: FeatureConfig::official(),
+            per_axis: 10,
+            std_rot: 0.12,
+            std_tr: 0.27,
+            widths: [32, 64, 128, 512],
+            blocks: 3,
+            bins: 16,
+            groups: 8,
+            depth_sample: SampleMode::Bilinear,
+        }
+    }
+
+    /// The per-axis grid values for spread `std`.
+    pub fn grid_values(&self, std: f64) -> Vec<f64> {
+        let n = self.per_axis as f64;
+        (0..self.per_axis)
+            .map(|k| (k as f64 - (n - 1.0) / 2.0) * 2.0 * std / n)
+            .collect()
+    }
+
+    /// All n³ (x, y, z) triples of a grid, x slowest (index 100·i_x + 10·i_y + i_z for n = 10).
+    pub fn hypotheses(&self, std: f64) -> Vec<Vector3<f64>> {
+        let v = self.grid_values(std);
+        let mut out = Vec::with_capacity(v.len().pow(3));
+        for &x in &v {
+            for &y in &v {
+                for &z in &v {
+                    out.push(Vector3::new(x, y, z));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// transforms3d's static 'sxyz' Euler angles: R = Rz(a_z)·Ry(a_y)·Rx(a_x).
+pub fn euler_sxyz(a: &Vector3<f64>) -> Matrix3<f64> {
+    (Rotation3::from_axis_angle(&Vector3::z_axis(), a.z)
+        * Rotation3::from_axis_angle(&Vector3::y_axis(), a.y)
+        * Rotation3::from_axis_angle(&Vector3::x_axis(), a.x))
+    .into_inner()
+}
+
+/// The inverse of [`euler_sxyz`] (away from gimbal lock).
+pub fn matrix_to_sxyz(r: &Matrix3<f64>) -> Vector3<f64> {
+    let cy = (r[(0, 0)] * r[(0, 0)] + r[(1, 0)] * r[(1, 0)]).sqrt();
+    if cy > 1e-9 {
+        Vector3::new(
+            r[(2, 1)].atan2(r[(2, 2)]),
+            (-r[(2, 0)]).atan2(cy),
+            r[(1, 0)].atan2(r[(0, 0)]),
+        )
+    } else {
+        Vector3::new((-r[(1, 2)]).atan2(r[(1, 1)]), (-r[(2, 0)]).atan2(cy), 0.0)
+    }
+}
+
+/// A rigid correction ΔT = [R(angles) | translation] of the reference camera.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PoseCorrection {
+    /// sxyz Euler angles, radians.
+    pub angles: Vector3<f64>,
+    /// Translation, network units.
+    pub translation: Vector3<f64>,
+}
+
+impl PoseCorrection {
+    /// Applies the correction to a source's relative pose: T⁰·ΔT⁻¹.
+    pub fn apply(&self, pose: &RelPose) -> RelPose {
+        let rt = euler_sxyz(&self.angles).transpose();
+        RelPose {
+            r: pose.r * rt,
+            t: pose.t - pose.r * rt * self.translation,
+        }
+    }
+}
+
+/// Logits and the soft-argmax of one forward pass.
+pub struct PoseNetOutput {
+    /// `1 x n³` rotation logits.
+    pub rotation_logits: Tensor,
+    /// `1 x n³` translation logits.
+    pub translation_logits: Tensor,
+    /// `1 x 3` expected angles (radians).
+    pub angles: Tensor,
+    /// `1 x 3` expected translation (network units).
+    pub translation: Tensor,
+    /// The correction as numbers.
+    pub correction: PoseCorrection,
+}
+
+struct Branch {
+    first: Vec<Conv3dNorm>,
+    first_plain: Option<Conv3d>,
+    after_pool: Conv3dNorm,
+    blocks: Vec<(Box<dyn Module + Send + Sync>, Conv3dNorm)>,
+    pooled_block: Option<(Conv3d, Conv3dNorm)>,
+    head0: Box<dyn Module + Send + Sync>,
+    head3: Conv3dNorm,
+}
+
+/// The pose subnet.
+pub struct PoseNet {
+    /// The feature extractor (1/8).
+    pub features: FeatureExtractor,
+    rotation: Branch,
+    translation: Branch,
+    fc: Linear,
+    fc_trans: Linear,
+    config: PoseNetConfig,
+}
+
+const K7: (usize, usize) = (7, 3);
+const P7: (usize, usize) = (3, 1);
+const K3: (usize, usize) = (3, 3);
+const P3: (usize, usize) = (1, 1);
+
+impl PoseNet {
+    /// Builds the net at `vb` (keys as the official state_dict).
+    pub fn new(vb: VarBuilder, config: &PoseNetConfig) -> Result<Self> {
+        let [w0, w1, w2, w3] = config.widths;
+        let g = NormKind::Group(config.groups);
+        let cin = 2 * config.features.out + 2;
+        // Rotation branch.
+        let d0 = vb.pp("n_dres0");
+        let mut blocks: Vec<(Box<dyn Module + Send + Sync>, Conv3dNorm)> = Vec::new();
+        for i in 1..=config.blocks {
+            let b = vb.pp(format!("dres{i}"));
+            blocks.push((
+                Box::new(Conv3d::new(b.pp("0").pp("0"), w2, w2, K7, P7, true)?),
+                Conv3dNorm::new(b.pp("2"), w2, w2, K3, P3, g, true)?,
+            ));
+        }
+        let b4 = vb.pp(format!("dres{}", config.blocks + 1));
+        let cl = vb.pp("classify");
+        let rotation = Branch {
+            first: vec![Conv3dNorm::new(d0.pp("0"), cin, w0, K7, P7, g, true)?],
+            first_plain: Some(Conv3d::new(d0.pp("2").pp("0"), w0, w1, K7, P7, true)?),
+            after_pool: Conv3dNorm::new(d0.pp("5"), w1, w2, K3, P3, g, true)?,
+            blocks,
+            pooled_block: Some((
+                Conv3d::new(b4.pp("1").pp("0"), w2, w2, K7, P7, true)?,
+                Conv3dNorm::new(b4.pp("3"), w2, w2, K3, P3, g, true)?,
+            )),
+            head0: Box::new(Conv3d::new(
+                cl.pp("0").pp("0"),
+                w2,
+                w3,
+                (3, 1),
+                (1, 0),
+                true,
+            )?),
+            head3: Conv3dNorm::new(cl.pp("3"), w3, w3, (1, 1), (0, 0), g, true)?,
+        };
+        // Translation branch.
+        let t0 = vb.pp("n_dres0_trans");
+        let mut blocks: Vec<(Box<dyn Module + Send + Sync>, Conv3dNorm)> = Vec::new();
+        for i in 1..=config.blocks + 1 {
+            let b = vb.pp(format!("dres{i}_trans"));
+            blocks.push((
+                Box::new(Conv3dNorm::new(b.pp("0"), w2, w2, K7, P7, g, true)?),
+                Conv3dNorm::new(b.pp("2"), w2, w2, K3, P3, g, true)?,
+            ));
+        }
+        let ct = vb.pp("classify_trans");
+        let translation = Branch {
+            first: vec![Conv3dNorm::new(t0.pp("0"), cin, w1, K7, P7, g, true)?],
+            first_plain: None,
+            after_pool: Conv3dNorm::new(t0.pp("3"), w1, w2, K3, P3, g, true)?,
+            blocks,
+            pooled_block: None,
+            head0: Box::new(Conv3dNorm::new(
+                ct.pp("0"),
+                w2,
+                w3,
+                (3, 1),
+                (1, 0),
+                g,
+                true,
+            )?),
+            head3: Conv3dNorm::new(ct.pp("3"), w3, w3, (1, 1), (0, 0), g, true)?,
+        };
+        let hyp = config.per_axis.pow(3);
+        Ok(Self {
+            features: FeatureExtractor::new(vb.pp("feature_extraction"), &config.features, true)?,
+            rotation,
+            translation,
+            fc: candle_nn::linear(w3 * config.bins, hyp, vb.pp("fc"))?,
+            fc_trans: candle_nn::linear(w3 * config.bins, hyp, vb.pp("fc_trans"))?,
+            config: config.clone(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &PoseNetConfig {
+        &self.config
+    }
+
+    fn branch(&self, b: &Branch, volume: &Tensor) -> Result<Tensor> {
+        let lrelu = |x: &Tensor| leaky_relu(x, 0.01);
+        let mut x = volume.clone();
+        for conv in &b.first {
+            x = lrelu(&conv.forward(&x)?)?;
+        }
+        if let Some(conv) = &b.first_plain {
+            x = lrelu(&conv.forward(&x)?)?;
+        }
+        x = avg_pool3d(&x, (4, 2, 2))?;
+        x = lrelu(&b.after_pool.forward(&x)?)?;
+        for (a, c) in &b.blocks {
+            x = (c.forward(&lrelu(&a.forward(&x)?)?)? + x)?;
+        }
+        if let Some((a, c)) = &b.pooled_block {
+            let pooled = avg_pool3d(&x, (2, 2, 2))?;
+            x = (c.forward(&lrelu(&a.forward(&pooled)?)?)? + pooled)?;
+        }
+        x = lrelu(&b.head0.forward(&x)?)?;
+        x = avg_pool3d(&x, (2, 2, 2))?;
+        x = lrelu(&b.head3.forward(&x)?)?;
+        adaptive_avg_pool3d_depth(&x, self.config.bins)
+    }
+
+    /// Runs the net from precomputed 1/8 features. `ref_depth` and `source_depths` are `1 x 1 x H x W` in
+    /// network units; `poses` the sources' initial `source_from_reference`; `k` full-resolution intrinsics.
+    pub fn forward_features(
+        &self,
+        ref_feat: &Tensor,
+        ref_depth: &Tensor,
+        source_feats: &[Tensor],
+        source_depths: &[Tensor],
+        k: &Matrix3<f64>,
+        poses: &[RelPose],
+    ) -> Result<PoseNetOutput> {
+        let cfg = &self.config;
+        if source_feats.is_empty()
+            || source_feats.len() != source_depths.len()
+            || poses.len() != source_feats.len()
+        {
+            candle_core::bail!(
+                "pose net: need the same non-zero number of source features, depths and poses"
+            );
+        }
+        let tau = poses[0].t.norm().max(1e-9);
+        let angles = cfg.hypotheses(cfg.std_rot);
+        let trans: Vec<Vector3<f64>> = cfg
+            .hypotheses(cfg.std_tr)
+            .into_iter()
+            .map(|t| t * tau)
+            .collect();
+        let mut rot_sum: Option<Tensor> = None;
+        let mut tr_sum: Option<Tensor> = None;
+        for ((feat, depth), pose) in source_feats.iter().zip(source_depths).zip(poses) {
+            let rot_hyp: Vec<RelPose> = angles
+                .iter()
+                .map(|a| {
+                    PoseCorrection {
+                        angles: *a,
+                        translation: Vector3::zeros(),
+                    }
+                    .apply(pose)
+                })
+                .collect();
+            let tr_hyp: Vec<RelPose> = trans
+                .iter()
+                .map(|t| {
+                    PoseCorrection {
+                        angles: Vector3::zeros(),
+                        translation: *t,
+                    }
+                    .apply(pose)
+                })
+                .collect();
+            let vr = pose_volume(
+                ref_feat,
+                ref_depth,
+                feat,
+                depth,
+                k,
+                8.0,
+                &rot_hyp,
+                cfg.depth_sample,
+            )?;
+            let r = self.branch(&self.rotation, &vr)?;
+            drop(vr);
+            let vt = pose_volume(
+                ref_feat,
+                ref_depth,
+                feat,
+                depth,
+                k,
+                8.0,
+                &tr_hyp,
+                cfg.depth_sample,
+            )?;
+            let t = self.branch(&self.translation, &vt)?;
+            rot_sum = Some(match rot_sum {
+                None => r,
+                Some(s) => (s + r)?,
+            });
+            tr_sum = Some(match tr_sum {
+                None => t,
+                Some(s) => (s + t)?,
+            });
+        }
+        let n = source_feats.len() as f64;
+        let missing = || candle_core::Error::Msg("no sources".into());
+        let r = (rot_sum.ok_or_else(missing)? / n)?.flatten_from(1)?;
+        let t = (tr_sum.ok_or_else(missing)? / n)?.flatten_from(1)?;
+        let rotation_logits = self.fc.forward(&r)?;
+        let translation_logits = self.fc_trans.forward(&t)?;
+        let dev = ref_feat.device();
+        let table = |v: &[Vector3<f64>]| {
+            let flat: Vec<f32> = v
+                .iter()
+                .flat_map(|x| [x.x as f32, x.y as f32, x.z as f32])
+                .collect();
+            Tensor::from_vec(flat, (v.len(), 3), dev)
+        };
+        let angles_t = softmax(&rotation_logits, 1)?.matmul(&table(&angles)?)?;
+        let trans_t = softmax(&translation_logits, 1)?.matmul(&table(&trans)?)?;
+        let a = angles_t.flatten_all()?.to_vec1::<f32>()?;
+        let tr = trans_t.flatten_all()?.to_vec1::<f32>()?;
+        let correction = PoseCorrection {
+            angles: Vector3::new(f64::from(a[0]), f64::from(a[1]), f64::from(a[2])),
+            translation: Vector3::new(f64::from(tr[0]), f64::from(tr[1]), f64::from(tr[2])),
+        };
+        Ok(PoseNetOutput {
+            rotation_logits,
+            translation_logits,
+            angles: angles_t,
+            translation: trans_t,
+            correction,
+        })
+    }
+
+    /// Features of a `1 x 3 x H x W` normalised image (1/8 resolution).
+    pub fn features(&self, image: &Tensor) -> Result<Tensor> {
+        self.features.forward(image)
+    }
+}

@@ -1,0 +1,472 @@
+//! Weight files: both subnets in one safetensors file (`depth.*` and `pose.*` keys, which after the prefix
+//! equal the official state_dict keys; the configuration as JSON in the metadata under `sfm_config`), the
+//! official PyTorch checkpoints (`{'state_dict': ...}`, zip format, as candle reads them), and a check of
+//! every key and shape that names what is missing, unexpected or mismatched.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+
+use super::{DepthNet, NetConfig, PoseNet};
+use crate::error::{Error, Result};
+
+/// Both networks, ready to run.
+pub struct Networks {
+    /// The depth subnet.
+    pub depth: DepthNet,
+    /// The pose subnet.
+    pub pose: PoseNet,
+    /// Their configuration.
+    pub config: NetConfig,
+}
+
+/// What a weights file holds (the `sfm weights` inspection).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct WeightsInfo {
+    /// Configuration name.
+    pub config: String,
+    /// Tensors in the file.
+    pub tensors: usize,
+    /// Parameters of the depth subnet.
+    pub depth_parameters: usize,
+    /// Parameters of the pose subnet.
+    pub pose_parameters: usize,
+    /// Other metadata entries (training steps, validation figures) as stored.
+    pub metadata: BTreeMap<String, String>,
+}
+
+fn weights_error(path: &Path, reason: impl Into<String>) -> Error {
+    Error::Weights {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+fn candle_err(path: &Path) -> impl Fn(candle_core::Error) -> Error + '_ {
+    move |e| weights_error(path, e.to_string())
+}
+
+/// Builds both nets on `vb` (`depth.` and `pose.` prefixes).
+fn build(vb: &VarBuilder, config: &NetConfig) -> candle_core::Result<(DepthNet, PoseNet)> {
+    Ok((
+        DepthNet::new(vb.pp("depth"), &config.depth)?,
+        PoseNet::new(vb.pp("pose"), &config.pose)?,
+    ))
+}
+
+impl Networks {
+    /// Fresh networks with the official initialisation (He-normal convolutions, unit norms), their
+    /// parameters in `varmap` for training.
+    ///
+    /// # Errors
+    /// [`Error::Invalid`] for an inconsistent configuration.
+    pub fn fresh(config: &NetConfig, varmap: &VarMap, device: &Device) -> Result<Self> {
+        let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
+        let (depth, pose) = build(&vb, config).map_err(|e| Error::Invalid(e.to_string()))?;
+        Ok(Self {
+            depth,
+            pose,
+            config: config.clone(),
+        })
+    }
+
+    /// Every tensor name and shape `config` needs, sorted.
+    ///
+    /// # Errors
+    /// [`Error::Invalid`] for an inconsistent configuration.
+    pub fn expected(config: &NetConfig) -> Result<BTreeMap<String, Vec<usize>>> {
+        let varmap = VarMap::new();
+        Self::fresh(config, &varmap, &Device::Cpu)?;
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
+        Ok(data
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().dims().to_vec()))
+            .collect())
+    }
+
+    /// Networks from named tensors, after checking that every key and shape `config` needs is present.
+    /// `*.num_batches_tracked` and a leading `module.` are ignored, as the converter advice says.
+    ///
+    /// # Errors
+    /// [`Error::Weights`] naming `path` with the missing, mismatched and unexpected keys.
+    pub fn from_tensors(
+        config: &NetConfig,
+        tensors: HashMap<String, Tensor>,
+        path: &Path,
+        device: &Device,
+    ) -> Result<Self> {
+        let expected = Self::expected(config)?;
+        let mut tensors: HashMap<String, Tensor> = tensors
+            .into_iter()
+            .filter(|(k, _)| !k.ends_with("num_batches_tracked"))
+            .map(|(k, v)| (k.replace(".module.", "."), v))
+            .collect();
+        let mut missing = Vec::new();
+        let mut mismatched = Vec::new();
+        for (key, shape) in &expected {
+            match tensors.get(key) {
+                None => missing.push(key.clone()),
+                Some(t) if t.dims() != shape.as_slice() => {
+                    mismatched.push(format!("{key} is {:?}, expected {shape:?}", t.dims()))
+                }
+                Some(_) => {}
+            }
+        }
+        let mut unexpected: Vec<&String> = tensors
+            .keys()
+            .filter(|k| !expected.contains_key(*k))
+            .collect();
+        unexpected.sort();
+        if !missing.is_empty() || !mismatched.is_empty() {
+            let list = |v: &[String]| {
+                let mut s = v.iter().take(6).cloned().collect::<Vec<_>>().join(", ");
+                if v.len() > 6 {
+                    s.push_str(&format!(" and {} more", v.len() - 6));
+                }
+                s
+            };
+            let mut reason = format!("weights do not fit the '{}' networks:", config.name);
+            if !missing.is_empty() {
+                reason.push_str(&format!(" {} missing ({})", missing.len(), list(&missing)));
+            }
+            if !mismatched.is_empty() {
+                reason.push_str(&format!(
+                    " {} of the wrong shape ({})",
+                    mismatched.len(),
+                    list(&mismatched)
+                ));
+            }
+            if !unexpected.is_empty() {
+                let u: Vec<String> = unexpected.iter().map(|s| s.to_string()).collect();
+                reason.push_str(&format!("; {} unexpected ({})", u.len(), list(&u)));
+            }
+            return Err(weights_error(path, reason));
+        }
+        for t in tensors.values_mut() {
+            *t = t.to_dtype(DType::F32).map_err(candle_err(path))?;
+        }
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+        let (depth, pose) = build(&vb, config).map_err(candle_err(path))?;
+        Ok(Self {
+            depth,
+            pose,
+            config: config.clone(),
+        })
+    }
+
+    /// Networks from an sfm weights file's bytes (safetensors with the configuration in its metadata).
+    ///
+    /// # Errors
+    /// [`Error::Weights`] naming `path` when the bytes are not such a file or do not fit.
+    pub fn from_safetensors_bytes(
+        bytes: &[u8],
+        path: &Path,
+        device: &Device,
+    ) -> Result<(Self, WeightsInfo)> {
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| {
+            weights_error(
+                path,
+                format!("not a safetensors file, or truncated or corrupt ({e})"),
+            )
+        })?;
+        let metadata: BTreeMap<String, String> = meta
+            .metadata()
+            .clone()
+            .unwrap_or_default()
+            .into_iter()
+            .collect();
+        let config: NetConfig = match metadata.get("sfm_config") {
+            Some(json) => serde_json::from_str(json)
+                .map_err(|e| weights_error(path, format!("bad sfm_config metadata: {e}")))?,
+            None => return Err(weights_error(
+                path,
+                "no sfm_config metadata (convert official checkpoints with `sfm weights convert`)",
+            )),
+        };
+        let tensors = candle_core::safetensors::load_buffer(bytes, device).map_err(|e| {
+            weights_error(path, format!("truncated or corrupt safetensors data ({e})"))
+        })?;
+        let count = tensors.len();
+        let nets = Self::from_tensors(&config, tensors, path, device)?;
+        let info = WeightsInfo {
+            config: config.name.clone(),
+            tensors: count,
+            depth_parameters: nets.depth_parameters(),
+            pose_parameters: nets.pose_parameters(),
+            metadata: metadata
+                .into_iter()
+                .filter(|(k, _)| k != "sfm_config")
+                .collect(),
+        };
+        Ok((nets, info))
+    }
+
+    /// Loads an sfm weights file (`.safetensors`).
+    ///
+    /// # Errors
+    /// [`Error::Weights`] when the file cannot be read, is not such a file, or does not fit.
+    pub fn load(path: &Path, device: &Device) -> Result<(Self, WeightsInfo)> {
+        let bytes =
+            std::fs::read(path).map_err(|e| weights_error(path, format!("cannot read: {e}")))?;
+        Self::from_safetensors_bytes(&bytes, path, device)
+    }
+
+    /// The official pair of checkpoints: PSNet (`depth.pth.tar`) and PoseNet (`pose.pth.tar`), each a
+    /// PyTorch file holding `state_dict`, or a safetensors file with the bare official keys.
+    ///
+    /// # Errors
+    /// [`Error::Weights`] naming the file that cannot be read or does not fit.
+    pub fn load_official(depth: &Path, pose: &Path, device: &Device) -> Result<Self> {
+        let mut all = HashMap::new();
+        for (prefix, path) in [("depth", depth), ("pose", pose)] {
+            for (k, v) in read_state_dict(path, device)? {
+                let k = k.strip_prefix("module.").unwrap_or(&k).to_string();
+                all.insert(format!("{prefix}.{k}"), v);
+            }
+        }
+        let config = NetConfig::official();
+        Self::from_tensors(&config, all, depth, device).map_err(|e| match e {
+            Error::Weights { reason, .. } => weights_error(
+                &depth.with_file_name(format!(
+                    "{} + {}",
+                    depth
+                        .file_name()
+                        .map(|f| f.to_string_lossy())
+                        .unwrap_or_default(),
+                    pose.file_name()
+                        .map(|f| f.to_string_lossy())
+                        .unwrap_or_default()
+                )),
+                reason,
+            ),
+            other => other,
+        })
+    }
+
+    /// Parameters of the depth subnet.
+    pub fn depth_parameters(&self) -> usize {
+        count_parameters(&self.config, "depth.")
+    }
+
+    /// Parameters of the pose subnet.
+    pub fn pose_parameters(&self) -> usize {
+        count_parameters(&self.config, "pose.")
+    }
+}
+
+/// Parameter count (running statistics excluded) under `prefix`.
+fn count_parameters(config: &NetConfig, prefix: &str) -> usize {
+    Networks::expected(config)
+        .map(|e| {
+            e.iter()
+                .filter(|(k, _)| {
+                    k.starts_with(prefix)
+                        && !k.ends_with("running_mean")
+                        && !k.ends_with("running_var")
+                })
+                .map(|(_, s)| s.iter().product::<usize>())
+                .sum()
+        })
+        .unwrap_or(0)
+}
+
+/// A state_dict from a PyTorch checkpoint (zip format; `state_dict` key or a bare dict) or a safetensors
+/// file.
+///
+/// # Errors
+/// [`Error::Weights`] naming the file.
+pub fn read_state_dict(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let bytes =
+        std::fs::read(path).map_err(|e| weights_error(path, format!("cannot read: {e}")))?;
+    if bytes.starts_with(b"PK") {
+        let read = |key: Option<&str>| candle_core::pickle::read_all_with_key(path, key);
+        let pairs = read(Some("state_dict"))
+            .or_else(|_| read(None))
+            .map_err(|e| weights_error(path, format!("unreadable PyTorch checkpoint ({e})")))?;
+        return Ok(pairs.into_iter().collect());
+    }
+    if bytes.first() == Some(&0x80) {
+        return Err(weights_error(
+            path,
+            "a legacy (pre-1.6, non-zip) PyTorch checkpoint; re-save it with torch >= 1.6 \
+             (`python scripts/deepsfm/convert_checkpoint.py`) and try again",
+        ));
+    }
+    let map = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
+        weights_error(
+            path,
+            format!("neither a PyTorch checkpoint nor safetensors ({e})"),
+        )
+    })?;
+    Ok(map)
+}
+
+/// Writes `tensors` with `config` (and extra `metadata`) as an sfm weights file, atomically.
+///
+/// # Errors
+/// [`Error::Weights`] when serialising or writing fails.
+pub fn save_weights(
+    path: &Path,
+    tensors: &BTreeMap<String, Tensor>,
+    config: &NetConfig,
+    metadata: &BTreeMap<String, String>,
+) -> Result<()> {
+    let mut meta: HashMap<String, String> = metadata.clone().into_iter().collect();
+    meta.insert(
+        "sfm_config".into(),
+        serde_json::to_string(config).map_err(|e| weights_error(path, e.to_string()))?,
+    );
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (k.as_str(), v)), Some(meta))
+        .map_err(|e| weights_error(path, e.to_string()))?;
+    sfm_core::io::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+/// The tensors of a variable map, by name.
+///
+/// # Errors
+/// [`Error::Invalid`] when the map's lock is poisoned.
+pub fn varmap_tensors(varmap: &VarMap) -> Result<BTreeMap<String, Tensor>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
+    Ok(data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The official key lists (from `architecture.md`'s companion .tsv files), without the optional
+    /// `num_batches_tracked` rows.
+    fn official_keys(file: &str, prefix: &str) -> BTreeMap<String, Vec<usize>> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures")
+            .join(file);
+        let text =
+            std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        text.lines()
+            .filter(|l| !l.starts_with('#') && !l.starts_with("key\t"))
+            .filter_map(|l| {
+                let mut f = l.split('\t');
+                let key = f.next()?;
+                let shape = f.next()?;
+                if key.ends_with("num_batches_tracked") {
+                    return None;
+                }
+                let dims: Vec<usize> = shape
+                    .trim_matches(|c| c == '[' || c == ']')
+                    .split(',')
+                    .filter(|s| !s.trim().is_empty())
+                    .map(|s| s.trim().parse().unwrap_or_else(|e| panic!("{s}: {e}")))
+                    .collect();
+                Some((format!("{prefix}.{key}"), dims))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn official_networks_have_the_official_state_dict() {
+        let expected = Networks::expected(&NetConfig::official()).unwrap_or_else(|e| panic!("{e}"));
+        let mut official = official_keys("deepsfm-psnet-state-dict.tsv", "depth");
+        official.extend(official_keys("deepsfm-posenet-state-dict.tsv", "pose"));
+        let ours: Vec<_> = expected
+            .keys()
+            .filter(|k| !official.contains_key(*k))
+            .collect();
+        let theirs: Vec<_> = official
+            .keys()
+            .filter(|k| !expected.contains_key(*k))
+            .collect();
+        assert!(
+            ours.is_empty() && theirs.is_empty(),
+            "extra {ours:?}, missing {theirs:?}"
+        );
+        for (k, s) in &official {
+            assert_eq!(&expected[k], s, "{k}");
+        }
+        // Parameter counts of architecture.md §8.
+        let count = |p: &str| count_parameters(&NetConfig::official(), p);
+        assert_eq!(count("depth."), 4_192_160);
+        assert_eq!(count("pose."), 33_421_456);
+    }
+
+    #[test]
+    fn wrong_shapes_and_truncated_files_give_clear_errors() {
+        let config = NetConfig::lite();
+        let varmap = VarMap::new();
+        Networks::fresh(&config, &varmap, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+        let mut tensors = varmap_tensors(&varmap).unwrap_or_else(|e| panic!("{e}"));
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let good = dir.path().join("good.safetensors");
+        save_weights(&good, &tensors, &config, &BTreeMap::new()).unwrap_or_else(|e| panic!("{e}"));
+        assert!(Networks::load(&good, &Device::Cpu).is_ok());
+        // Truncated.
+        let bytes = std::fs::read(&good).unwrap_or_else(|e| panic!("{e}"));
+        let cut = dir.path().join("cut.safetensors");
+        std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap_or_else(|e| panic!("{e}"));
+        let msg = Networks::load(&cut, &Device::Cpu)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            msg.contains("cut.safetensors") && msg.contains("corrupt"),
+            "{msg}"
+        );
+        // Not a weights file at all.
+        let junk = dir.path().join("junk.safetensors");
+        std::fs::write(&junk, b"hello").unwrap_or_else(|e| panic!("{e}"));
+        let msg = Networks::load(&junk, &Device::Cpu)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            msg.contains("junk.safetensors") && msg.contains("not a safetensors"),
+            "{msg}"
+        );
+        // Wrong shape and a missing key.
+        let key = "depth.classify.2.weight".to_string();
+        tensors.insert(
+            key.clone(),
+            Tensor::zeros((2, 2), DType::F32, &Device::Cpu).unwrap_or_else(|e| panic!("{e}")),
+        );
+        tensors.remove("pose.fc.bias");
+        let bad = dir.path().join("bad.safetensors");
+        save_weights(&bad, &tensors, &config, &BTreeMap::new()).unwrap_or_else(|e| panic!("{e}"));
+        let msg = Networks::load(&bad, &Device::Cpu)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            msg.contains("bad.safetensors")
+                && msg.contains("pose.fc.bias")
+                && msg.contains(&key)
+                && msg.contains("[2, 2]"),
+            "{msg}"
+        );
+        // Official weights are refused by the lite configuration with the reason.
+        let official = NetConfig::official();
+        let msg = Networks::from_tensors(
+            &official,
+            tensors.clone().into_iter().collect(),
+            &bad,
+            &Device::Cpu,
+        )
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+        assert!(
+            msg.contains("'official'") && msg.contains("wrong shape"),
+            "{msg}"
+        );
+    }
+}
