@@ -13,6 +13,7 @@ pub mod frame;
 pub mod nn;
 pub mod pose_volume;
 pub mod refine;
+pub mod train;
 
 pub use consistency::{consistent_depth, ConsistencyOptions};
 pub use cost_volume::{

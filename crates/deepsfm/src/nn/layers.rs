@@ -114,7 +114,14 @@ impl Conv2d {
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.conv2d(&self.weight, self.padding, self.stride, self.dilation, 1)?;
+        let y = super::unfold::conv_unfold(
+            &x.unsqueeze(2)?,
+            &self.weight.unsqueeze(2)?,
+            (0, self.padding, self.padding),
+            self.stride,
+            self.dilation,
+        )?
+        .squeeze(2)?;
         match &self.bias {
             Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
             None => Ok(y),

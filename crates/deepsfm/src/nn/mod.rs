@@ -9,6 +9,7 @@ pub mod feature;
 pub mod layers;
 pub mod ops;
 pub mod pose_net;
+pub mod unfold;
 pub mod volume;
 pub mod weights;
 
@@ -47,9 +48,10 @@ impl NetConfig {
         }
     }
 
-    /// The CPU configuration: feature width 8 (of 32), one block per residual layer, 32 planes with the
-    /// nearest at 1 net unit, a 3D CNN of width 8 with one residual block, a narrower context net; 4³ pose
-    /// hypotheses per branch over ±0.75·std with widths 8/8/16/32 and 4 pooled bins; GroupNorm throughout.
+    /// The CPU configuration: feature width 8 (of 32), one block per residual layer, 24 planes with the
+    /// nearest at 1 net unit, a 3D CNN of width 8 without residual blocks, a context net of width 8; 3³ pose
+    /// hypotheses per branch (0 and ±2/3·std per axis: ±0.02 rad, ±0.1·‖t‖) with widths 8/8/16/32 and one
+    /// pooled bin; GroupNorm throughout. Sized for ≤ 1 s per frame and iteration at 320x240 on 2 cores.
     pub fn lite() -> Self {
         let features = FeatureConfig {
             stem: 8,
@@ -64,23 +66,23 @@ impl NetConfig {
             name: "lite".into(),
             depth: DepthNetConfig {
                 features: features.clone(),
-                planes: 32,
+                planes: 24,
                 min_depth: 1.0,
                 width: 8,
-                blocks: 1,
-                context: vec![(16, 1), (16, 2), (16, 4), (16, 8), (8, 1), (1, 1)],
+                blocks: 0,
+                context: vec![(8, 1), (8, 2), (8, 4), (8, 8), (1, 1)],
                 norm: NormKind::Group(4),
                 sample: SampleMode::Bilinear,
                 round_half_pixel: true,
             },
             pose: PoseNetConfig {
                 features,
-                per_axis: 4,
-                std_rot: 0.04,
-                std_tr: 0.1,
+                per_axis: 3,
+                std_rot: 0.03,
+                std_tr: 0.15,
                 widths: [8, 8, 16, 32],
                 blocks: 1,
-                bins: 4,
+                bins: 1,
                 groups: 4,
                 depth_sample: SampleMode::Bilinear,
             },

@@ -9,8 +9,31 @@
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 
 /// `Conv3d` with stride 1 and dilation 1: `weight` is `[out, in, kd, kh, kw]`, `padding` is (pd, ph, pw).
-/// Computed as the sum over the `kd` depth taps of a conv2d over all depth slices at once.
+/// Runs as unfold + matrix product ([`super::unfold::conv_unfold`]).
 pub fn conv3d(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    padding: (usize, usize, usize),
+) -> Result<Tensor> {
+    let y = super::unfold::conv_unfold(x, weight, padding, 1, 1)?;
+    match bias {
+        Some(bias) => y.broadcast_add(&bias.reshape((1, (), 1, 1, 1))?),
+        None => Ok(y),
+    }
+}
+
+/// The same convolution as the sum over the `kd` depth taps of a candle conv2d over all depth slices at
+/// once (the reference [`conv3d`] is tested against).
+pub fn conv3d_reference(
+    x: &Tensor,
+    weight: &Tensor,
+    padding: (usize, usize, usize),
+) -> Result<Tensor> {
+    conv3d_taps(x, weight, None, padding)
+}
+
+fn conv3d_taps(
     x: &Tensor,
     weight: &Tensor,
     bias: Option<&Tensor>,

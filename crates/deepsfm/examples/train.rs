@@ -1,0 +1,238 @@
+//! Trains the learned refinement networks on rendered samples (see `sfm_deepsfm::train`).
+//!
+//!     cargo run --release -p sfm-deepsfm --example train -- --out weights/lite.safetensors \
+//!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
+//!         [--checkpoint-every 100] [--validate-every 250] [--resume]
+//!
+//! Writes OUT (weights only, with the validation figures in its metadata), OUT.ckpt (weights + optimiser
+//! state, for `--resume`), OUT.csv (one row per step, validation columns every `--validate-every` steps)
+//! and OUT.png (training and validation curves).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use sfm_deepsfm::nn::NetConfig;
+use sfm_deepsfm::train::{TrainNet, TrainOptions, Trainer, Validation};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn with_ext(path: &Path, ext: &str) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(ext);
+    PathBuf::from(s)
+}
+
+/// Draws the curves: left the moving-average training losses, right the validation abs_rel and rotation
+/// error relative to their first value.
+fn plot(rows: &[(usize, f64, f64)], vals: &[(usize, Validation)], path: &Path) {
+    let (w, h) = (900u32, 360u32);
+    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
+    let mut line = |pts: &[(f64, f64)], x0: u32, color: [u8; 3]| {
+        let (pw, ph) = (w / 2 - 40, h - 40);
+        let (xmin, xmax) = pts
+            .iter()
+            .fold((f64::MAX, f64::MIN), |a, p| (a.0.min(p.0), a.1.max(p.0)));
+        let (ymin, ymax) = pts
+            .iter()
+            .fold((f64::MAX, f64::MIN), |a, p| (a.0.min(p.1), a.1.max(p.1)));
+        let map = |p: &(f64, f64)| {
+            let x = x0 as f64 + 20.0 + (p.0 - xmin) / (xmax - xmin).max(1e-12) * pw as f64;
+            let y = 20.0 + (1.0 - (p.1 - ymin) / (ymax - ymin).max(1e-12)) * ph as f64;
+            (x, y)
+        };
+        for pair in pts.windows(2) {
+            let (a, b) = (map(&pair[0]), map(&pair[1]));
+            let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()) as usize).max(1);
+            for i in 0..=n {
+                let t = i as f64 / n as f64;
+                let (x, y) = (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1));
+                if x >= 0.0 && y >= 0.0 && (x as u32) < w && (y as u32) < h {
+                    img.put_pixel(x as u32, y as u32, image::Rgb(color));
+                }
+            }
+        }
+    };
+    let smooth = |sel: &dyn Fn(&(usize, f64, f64)) -> f64| -> Vec<(f64, f64)> {
+        let v: Vec<(f64, f64)> = rows
+            .iter()
+            .filter(|r| sel(r).is_finite())
+            .map(|r| (r.0 as f64, sel(r)))
+            .collect();
+        let k = (v.len() / 50).max(1);
+        v.chunks(k)
+            .map(|c| {
+                (
+                    c[c.len() / 2].0,
+                    c.iter().map(|p| p.1).sum::<f64>() / c.len() as f64,
+                )
+            })
+            .collect()
+    };
+    let d = smooth(&|r| r.1);
+    let p = smooth(&|r| r.2);
+    if d.len() > 1 {
+        line(&d, 0, [200, 30, 30]);
+    }
+    if p.len() > 1 {
+        line(&p, 0, [30, 30, 200]);
+    }
+    if vals.len() > 1 {
+        let a: Vec<(f64, f64)> = vals.iter().map(|(s, v)| (*s as f64, v.abs_rel)).collect();
+        let r: Vec<(f64, f64)> = vals
+            .iter()
+            .map(|(s, v)| (*s as f64, v.rotation_deg))
+            .collect();
+        line(&a, w / 2, [200, 30, 30]);
+        line(&r, w / 2, [30, 30, 200]);
+    }
+    let _ = img.save(path);
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let get = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
+    let out = PathBuf::from(get("--out").expect("--out PATH"));
+    let config = NetConfig::by_name(&get("--config").unwrap_or_else(|| "lite".into()))
+        .expect("--config lite|official");
+    let net = match get("--net").as_deref() {
+        Some("depth") => TrainNet::Depth,
+        Some("pose") => TrainNet::Pose,
+        _ => TrainNet::Both,
+    };
+    let mut options = TrainOptions {
+        net,
+        ..TrainOptions::default()
+    };
+    options.data.near_depth = config.near_depth;
+    options.config = config;
+    if let Some(s) = get("--steps") {
+        options.steps = s.parse().expect("--steps N");
+    }
+    if let Some(s) = get("--lr") {
+        options.learning_rate = s.parse().expect("--lr X");
+    }
+    if let Some(s) = get("--seed") {
+        options.seed = s.parse().expect("--seed N");
+    }
+    let every_ckpt: usize = get("--checkpoint-every").map_or(100, |s| s.parse().expect("N"));
+    let every_val: usize = get("--validate-every").map_or(250, |s| s.parse().expect("N"));
+    let ckpt = with_ext(&out, ".ckpt");
+    let csv = with_ext(&out, ".csv");
+    let png = with_ext(&out, ".png");
+    let resume = args.iter().any(|a| a == "--resume") && ckpt.exists();
+    let mut trainer = if resume {
+        Trainer::resume(options.clone(), &ckpt).unwrap_or_else(|e| panic!("{e}"))
+    } else {
+        Trainer::new(options.clone()).unwrap_or_else(|e| panic!("{e}"))
+    };
+    // The CSV keeps the rows up to the checkpoint's step (later ones are redone).
+    let mut rows: Vec<(usize, f64, f64)> = Vec::new();
+    let mut vals: Vec<(usize, Validation)> = Vec::new();
+    let mut lines: Vec<String> = Vec::new();
+    if resume {
+        if let Ok(text) = std::fs::read_to_string(&csv) {
+            for l in text.lines().skip(1) {
+                let f: Vec<&str> = l.split(',').collect();
+                let step: usize = f[0].parse().unwrap_or(usize::MAX);
+                if step > trainer.step {
+                    break;
+                }
+                rows.push((
+                    step,
+                    f[1].parse().unwrap_or(f64::NAN),
+                    f[2].parse().unwrap_or(f64::NAN),
+                ));
+                if f.len() > 6 && !f[5].is_empty() {
+                    let p = |i: usize| f[i].parse::<f64>().unwrap_or(f64::NAN);
+                    vals.push((
+                        step,
+                        Validation {
+                            abs_rel: p(5),
+                            delta1: p(6),
+                            rotation_deg: p(7),
+                            translation_rel: p(8),
+                            ..Validation::default()
+                        },
+                    ));
+                }
+                lines.push(l.to_string());
+            }
+        }
+    }
+    let header = "step,depth_loss,pose_loss,learning_rate,seconds,val_abs_rel,val_delta1,val_rotation_deg,val_translation_rel";
+    let write_csv = |lines: &[String]| {
+        let mut f = std::fs::File::create(&csv).unwrap();
+        writeln!(f, "{header}").unwrap();
+        for l in lines {
+            writeln!(f, "{l}").unwrap();
+        }
+    };
+    let bar = ProgressBar::new(options.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} steps, {per_sec}, ETA {eta} {msg}")
+            .unwrap(),
+    );
+    bar.set_position(trainer.step as u64);
+    let t0 = std::time::Instant::now();
+    let start_step = trainer.step;
+    let mut last_val = None;
+    while trainer.step < options.steps {
+        let row = trainer.train_step().unwrap_or_else(|e| panic!("{e}"));
+        rows.push((row.step, row.depth_loss, row.pose_loss));
+        let mut line = format!(
+            "{},{},{},{:.3e},{:.3}",
+            row.step, row.depth_loss, row.pose_loss, row.learning_rate, row.seconds
+        );
+        if row.step % every_val == 0 || row.step == options.steps {
+            let v = trainer.validate().unwrap_or_else(|e| panic!("{e}"));
+            line.push_str(&format!(
+                ",{:.5},{:.4},{:.4},{:.4}",
+                v.abs_rel, v.delta1, v.rotation_deg, v.translation_rel
+            ));
+            bar.set_message(format!(
+                "val abs_rel {:.4} (init {:.4}), rot {:.3} deg (init {:.3})",
+                v.abs_rel, v.init_abs_rel, v.rotation_deg, v.init_rotation_deg
+            ));
+            vals.push((row.step, v.clone()));
+            last_val = Some(v);
+        } else {
+            line.push_str(",,,,");
+        }
+        lines.push(line);
+        bar.set_position(row.step as u64);
+        if row.step % every_ckpt == 0 || row.step == options.steps {
+            trainer
+                .save_checkpoint(&ckpt)
+                .unwrap_or_else(|e| panic!("{e}"));
+            write_csv(&lines);
+            plot(&rows, &vals, &png);
+            let mut meta = BTreeMap::new();
+            meta.insert("steps".into(), row.step.to_string());
+            meta.insert("train_seed".into(), options.seed.to_string());
+            if let Some(v) = &last_val {
+                meta.insert("validation".into(), serde_json::to_string(v).unwrap());
+            }
+            trainer
+                .export(&out, &meta)
+                .unwrap_or_else(|e| panic!("{e}"));
+        }
+    }
+    bar.finish();
+    let done = trainer.step - start_step;
+    println!(
+        "{} steps in {:.0} s ({:.2} samples/s); weights {}",
+        done,
+        t0.elapsed().as_secs_f64(),
+        done as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+        out.display()
+    );
+}

@@ -1,0 +1,347 @@
+//! Training and validation samples rendered on the fly by the synthetic renderer: a reference view and two
+//! sources from one preset scene (room, orbit, facade, terrain; layout, textures, exposure and noise from
+//! the seed), with the initial source depths and poses perturbed the way the initializer errs. Scene seeds
+//! of training samples are ≥ 2³², validation seeds < 2²⁰, so no validation scene is ever trained on.
+
+use candle_core::{Device, Tensor};
+use nalgebra::{Matrix3, Vector3};
+use sfm_core::rng::Rng;
+use sfm_core::synthetic::{RenderOptions, SceneKind, SceneOptions, SyntheticScene};
+use sfm_core::{DepthMap, ImageF32, Rigid3};
+
+use crate::error::{Error, Result};
+use crate::nn::pose_net::euler_sxyz;
+use crate::nn::{PoseCorrection, RelPose};
+
+/// How the initial state is perturbed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InitNoise {
+    /// Standard deviation of the smooth multiplicative depth error (default 0.05; a plane sweep's
+    /// typical error on rendered scenes is 2–8 %).
+    pub depth_sigma: f64,
+    /// Fraction of source-depth pixels set invalid (0) in blobs (default 0.2: the sweep's holes).
+    pub hole_fraction: f64,
+    /// Per-axis rotation error of the sources' poses, radians (default 0.003 ≈ 0.17°).
+    pub source_rotation: f64,
+    /// Reference correction the pose net must find: per-axis uniform within this many radians
+    /// (default 0.02 ≈ 1.1°).
+    pub reference_rotation: f64,
+    /// ... and translation within this fraction of ‖t‖ per axis (default 0.1).
+    pub reference_translation: f64,
+}
+
+impl Default for InitNoise {
+    fn default() -> Self {
+        Self {
+            depth_sigma: 0.05,
+            hole_fraction: 0.2,
+            source_rotation: 0.003,
+            reference_rotation: 0.02,
+            reference_translation: 0.1,
+        }
+    }
+}
+
+/// Sample options.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DataOptions {
+    /// Image width (default 160; at least 128).
+    pub width: u32,
+    /// Image height (default 128; at least 128).
+    pub height: u32,
+    /// Perturbation of the initial state.
+    pub noise: InitNoise,
+    /// Network units of the reference's near depth (the configuration's `near_depth`).
+    pub near_depth: f64,
+}
+
+impl Default for DataOptions {
+    fn default() -> Self {
+        Self {
+            width: 160,
+            height: 128,
+            noise: InitNoise::default(),
+            near_depth: 1.1,
+        }
+    }
+}
+
+/// One sample in network units.
+pub struct Sample {
+    /// Reference then the two sources, `1 x 3 x H x W` in [−1, 1].
+    pub images: Vec<Tensor>,
+    /// Ground-truth depth of each, `1 x 1 x H x W` (0 = no surface).
+    pub gt_depths: Vec<Tensor>,
+    /// Initial (perturbed) depth of each.
+    pub init_depths: Vec<Tensor>,
+    /// Intrinsics, pixel centres at integers.
+    pub k: Matrix3<f64>,
+    /// True `source_from_reference` poses.
+    pub gt_poses: Vec<RelPose>,
+    /// Initial poses (reference perturbed by `correction`, sources by a little noise).
+    pub init_poses: Vec<RelPose>,
+    /// The correction ΔT with T_gt = T_init·ΔT⁻¹.
+    pub correction: PoseCorrection,
+    /// Scene units per network unit.
+    pub scale: f64,
+    /// The scene seed.
+    pub seed: u64,
+}
+
+/// The seed of training sample `index` of run `seed` (always ≥ 2³²).
+pub fn training_seed(seed: u64, index: u64) -> u64 {
+    let mut rng = Rng::derive(seed, index);
+    (1u64 << 32) | (rng.next_u64() >> 8)
+}
+
+/// The seed of validation sample `index` (always < 2²⁰).
+pub fn validation_seed(index: u64) -> u64 {
+    900_000 + index
+}
+
+/// A network-ready image tensor: (x − 0.5) / 0.5 per channel, CHW.
+pub fn image_tensor(image: &ImageF32, device: &Device) -> Result<Tensor> {
+    let (w, h) = (image.width as usize, image.height as usize);
+    let c = image.channels as usize;
+    let mut chw = vec![0f32; 3 * w * h];
+    for i in 0..w * h {
+        for ch in 0..3 {
+            let v = image.data[i * c + ch.min(c - 1)];
+            chw[ch * w * h + i] = (v - 0.5) / 0.5;
+        }
+    }
+    Tensor::from_vec(chw, (1, 3, h, w), device).map_err(|e| Error::Invalid(e.to_string()))
+}
+
+/// A `1 x 1 x H x W` tensor of `depth / scale` (invalid stays 0).
+pub fn depth_tensor(depth: &DepthMap, scale: f64, device: &Device) -> Result<Tensor> {
+    let v: Vec<f32> = depth
+        .depth
+        .iter()
+        .map(|&d| {
+            if d > 0.0 && d.is_finite() {
+                (f64::from(d) / scale) as f32
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    Tensor::from_vec(
+        v,
+        (1, 1, depth.height as usize, depth.width as usize),
+        device,
+    )
+    .map_err(|e| Error::Invalid(e.to_string()))
+}
+
+/// `source_from_reference` of two world-to-camera poses, translation divided by `scale`.
+pub fn relative_pose(source: &Rigid3, reference: &Rigid3, scale: f64) -> RelPose {
+    let rel = source * &reference.inverse();
+    RelPose {
+        r: rel.rotation_matrix(),
+        t: rel.translation / scale,
+    }
+}
+
+/// A smooth random field in [−1, 1]-ish: bilinear upsampling of a coarse Gaussian grid.
+fn smooth_noise(w: usize, h: usize, cells: usize, rng: &mut Rng) -> Vec<f64> {
+    let (gw, gh) = (cells + 1, (cells * h / w).max(1) + 1);
+    let grid: Vec<f64> = (0..gw * gh).map(|_| rng.normal()).collect();
+    let mut out = vec![0.0; w * h];
+    for y in 0..h {
+        let fy = y as f64 / h as f64 * (gh - 1) as f64;
+        let (y0, ly) = (fy.floor() as usize, fy.fract());
+        let y1 = (y0 + 1).min(gh - 1);
+        for x in 0..w {
+            let fx = x as f64 / w as f64 * (gw - 1) as f64;
+            let (x0, lx) = (fx.floor() as usize, fx.fract());
+            let x1 = (x0 + 1).min(gw - 1);
+            let g = |xx: usize, yy: usize| grid[yy * gw + xx];
+            out[y * w + x] = (1.0 - ly) * ((1.0 - lx) * g(x0, y0) + lx * g(x1, y0))
+                + ly * ((1.0 - lx) * g(x0, y1) + lx * g(x1, y1));
+        }
+    }
+    out
+}
+
+/// The depth an initializer would give: smooth multiplicative error and blob-shaped holes.
+fn perturb_depth(depth: &DepthMap, noise: &InitNoise, rng: &mut Rng) -> DepthMap {
+    let (w, h) = (depth.width as usize, depth.height as usize);
+    let err = smooth_noise(w, h, 6, rng);
+    let holes = smooth_noise(w, h, 8, rng);
+    // Threshold the hole field at the quantile that removes `hole_fraction` of the pixels.
+    let mut sorted = holes.clone();
+    sorted.sort_by(f64::total_cmp);
+    let cut = sorted[((noise.hole_fraction.clamp(0.0, 1.0)) * (sorted.len() - 1) as f64) as usize];
+    let out = depth
+        .depth
+        .iter()
+        .enumerate()
+        .map(|(i, &d)| {
+            if d <= 0.0 || (noise.hole_fraction > 0.0 && holes[i] < cut) {
+                0.0
+            } else {
+                (f64::from(d) * (1.0 + noise.depth_sigma * err[i]).max(0.2)) as f32
+            }
+        })
+        .collect();
+    DepthMap {
+        width: depth.width,
+        height: depth.height,
+        depth: out,
+    }
+}
+
+/// The 2nd percentile of the valid depths ×0.8 (the frames' near depth, as `frame::depth_range`).
+fn near_depth(depth: &DepthMap) -> Option<f64> {
+    let mut v: Vec<f32> = depth
+        .depth
+        .iter()
+        .copied()
+        .filter(|d| *d > 0.0 && d.is_finite())
+        .collect();
+    if v.len() < 100 {
+        return None;
+    }
+    v.sort_by(f32::total_cmp);
+    Some(f64::from(v[v.len() / 50]) * 0.8)
+}
+
+/// Renders sample `seed`.
+///
+/// # Errors
+/// [`Error::Invalid`] when the scene renders (nearly) empty or the options are invalid.
+pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<Sample> {
+    let mut rng = Rng::new(seed);
+    let kind = SceneKind::ALL[rng.below(SceneKind::ALL.len())];
+    let views = 16;
+    let scene_options = SceneOptions {
+        views,
+        width: options.width,
+        height: options.height,
+        focal_px: Some(f64::from(options.width) * rng.range(0.7, 1.1)),
+        seed,
+        orbit_arc_deg: rng.range(60.0, 180.0),
+        render: RenderOptions {
+            supersampling: 1,
+            noise_sigma: rng.range(0.0, 0.02) as f32,
+            ..RenderOptions::default()
+        },
+        exposure_jitter: 0.1,
+    };
+    let scene = SyntheticScene::preset(kind, &scene_options)?;
+    let gap = 1 + rng.below(2);
+    let r = gap + rng.below(views - 2 * gap);
+    let order = if rng.uniform() < 0.5 {
+        [r, r - gap, r + gap]
+    } else {
+        [r, r + gap, r - gap]
+    };
+    let rendered = order
+        .iter()
+        .map(|&i| scene.render(i))
+        .collect::<sfm_core::Result<Vec<_>>>()?;
+    let scale = near_depth(&rendered[0].depth)
+        .map(|n| n / options.near_depth)
+        .ok_or_else(|| Error::Invalid(format!("sample {seed}: reference sees almost nothing")))?;
+    let cam = scene.camera;
+    let k = Matrix3::new(
+        cam.fx,
+        0.0,
+        cam.cx - 0.5,
+        0.0,
+        cam.fy,
+        cam.cy - 0.5,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let noise = &options.noise;
+    let unif =
+        |rng: &mut Rng, a: f64| Vector3::new(rng.range(-a, a), rng.range(-a, a), rng.range(-a, a));
+    let gt_poses: Vec<RelPose> = rendered[1..]
+        .iter()
+        .map(|v| relative_pose(&v.cam_from_world, &rendered[0].cam_from_world, scale))
+        .collect();
+    let tau = gt_poses[0].t.norm();
+    let correction = PoseCorrection {
+        angles: unif(&mut rng, noise.reference_rotation),
+        translation: unif(&mut rng, noise.reference_translation) * tau,
+    };
+    // T_init = T_gt·ΔT, so that T_init·ΔT⁻¹ = T_gt; plus a little independent source noise.
+    let init_poses = gt_poses
+        .iter()
+        .map(|p| {
+            let d = euler_sxyz(&correction.angles);
+            let with_ref = RelPose {
+                r: p.r * d,
+                t: p.r * correction.translation + p.t,
+            };
+            let e = euler_sxyz(&unif(&mut rng, noise.source_rotation));
+            RelPose {
+                r: e * with_ref.r,
+                t: e * with_ref.t,
+            }
+        })
+        .collect();
+    let mut images = Vec::new();
+    let mut gt_depths = Vec::new();
+    let mut init_depths = Vec::new();
+    for v in &rendered {
+        images.push(image_tensor(&v.image, device)?);
+        gt_depths.push(depth_tensor(&v.depth, scale, device)?);
+        init_depths.push(depth_tensor(
+            &perturb_depth(&v.depth, noise, &mut rng),
+            scale,
+            device,
+        )?);
+    }
+    Ok(Sample {
+        images,
+        gt_depths,
+        init_depths,
+        k,
+        gt_poses,
+        init_poses,
+        correction,
+        scale,
+        seed,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn samples_are_deterministic_and_the_correction_recovers_the_truth() {
+        let options = DataOptions {
+            noise: InitNoise {
+                source_rotation: 0.0,
+                ..InitNoise::default()
+            },
+            ..DataOptions::default()
+        };
+        let seed = training_seed(7, 3);
+        assert!(seed >= 1 << 32 && validation_seed(10) < 1 << 20);
+        let a = make_sample(seed, &options, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+        let b = make_sample(seed, &options, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+        let diff = (&a.images[1] - &b.images[1])
+            .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(diff, 0.0);
+        for (init, gt) in a.init_poses.iter().zip(&a.gt_poses) {
+            let fixed = a.correction.apply(init);
+            assert!((fixed.r - gt.r).norm() < 1e-9 && (fixed.t - gt.t).norm() < 1e-9);
+        }
+        // Normalised: the reference's near depth is at 1.1 network units.
+        let d = a.gt_depths[0]
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .unwrap_or_else(|e| panic!("{e}"));
+        let mut v: Vec<f32> = d.into_iter().filter(|x| *x > 0.0).collect();
+        v.sort_by(f32::total_cmp);
+        let near = f64::from(v[v.len() / 50]) * 0.8;
+        assert!((near - 1.1).abs() < 1e-3, "{near}");
+    }
+}

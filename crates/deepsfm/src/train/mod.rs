@@ -1,0 +1,604 @@
+//! The trainer of the learned refinement (DeepSFM, Wei et al., ECCV 2020, §3.4 and supplement; official
+//! recipe in `architecture.md` §7): candle autograd with AdamW, the paper's losses — depth:
+//! 0.7·Huber(depth0) + Huber(depth) over valid pixels; pose: 50·L1 on the correction's Euler angles and
+//! 50·L1 on its translation over ‖t⁰‖ — on samples rendered on the fly ([`data`]), a warm-up + cosine
+//! learning-rate schedule, validation on held-out scenes, and checkpoints that resume to the same state
+//! (weights, optimiser moments, step; the data of step i depends only on the seed and i).
+
+pub mod data;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarMap;
+use nalgebra::Vector3;
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::nn::pose_net::euler_sxyz;
+use crate::nn::weights::{save_weights, varmap_tensors};
+use crate::nn::{NetConfig, Networks, PoseCorrection};
+use data::{make_sample, training_seed, validation_seed, DataOptions, Sample};
+
+/// Which subnet(s) a run trains (the official code trains them separately).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum TrainNet {
+    /// The depth subnet only.
+    Depth,
+    /// The pose subnet only.
+    Pose,
+    /// Both, alternating steps.
+    Both,
+}
+
+/// Trainer options.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    /// Network configuration (default lite).
+    pub config: NetConfig,
+    /// What to train (default both).
+    pub net: TrainNet,
+    /// Optimiser steps, one sample each (default 20 000).
+    pub steps: usize,
+    /// Peak learning rate (default 1e-3; the official fine-tuning rates are 4e-5 / 2e-5 from pretrained
+    /// weights, too small from scratch).
+    pub learning_rate: f64,
+    /// Linear warm-up steps (default 200).
+    pub warmup_steps: usize,
+    /// The cosine schedule ends at this fraction of the peak rate (default 0.05).
+    pub final_lr_fraction: f64,
+    /// AdamW decoupled weight decay (default 1e-4).
+    pub weight_decay: f64,
+    /// Huber transition of the depth loss, network units (default 0.1; the near depth is 1.1 units).
+    pub huber_beta: f64,
+    /// Sample rendering and perturbation.
+    pub data: DataOptions,
+    /// Seed of the training samples and the initial weights.
+    pub seed: u64,
+    /// Held-out validation samples (default 12).
+    pub validation_samples: usize,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        let config = NetConfig::lite();
+        Self {
+            data: DataOptions {
+                near_depth: config.near_depth,
+                ..DataOptions::default()
+            },
+            config,
+            net: TrainNet::Both,
+            steps: 20_000,
+            learning_rate: 1e-3,
+            warmup_steps: 200,
+            final_lr_fraction: 0.05,
+            weight_decay: 1e-4,
+            huber_beta: 0.1,
+            seed: 1,
+            validation_samples: 12,
+        }
+    }
+}
+
+/// AdamW (Loshchilov & Hutter 2019) with moments we can save and restore.
+struct AdamW {
+    vars: Vec<(String, Var, Tensor, Tensor)>,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+}
+
+impl AdamW {
+    fn new(vars: Vec<(String, Var)>) -> Result<Self> {
+        let vars = vars
+            .into_iter()
+            .map(|(name, v)| {
+                let z = v.as_tensor().zeros_like()?;
+                Ok((name, v, z.clone(), z))
+            })
+            .collect::<candle_core::Result<Vec<_>>>()
+            .map_err(cerr)?;
+        Ok(Self {
+            vars,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        })
+    }
+
+    fn step(
+        &mut self,
+        grads: &candle_core::backprop::GradStore,
+        t: usize,
+        lr: f64,
+        wd: f64,
+    ) -> Result<()> {
+        let (b1, b2) = (self.beta1, self.beta2);
+        let c1 = 1.0 - b1.powi(t as i32);
+        let c2 = 1.0 - b2.powi(t as i32);
+        for (_, var, m, v) in &mut self.vars {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let mut run = || -> candle_core::Result<()> {
+                *m = ((&*m * b1)? + (g * (1.0 - b1))?)?;
+                *v = ((&*v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+                let update = ((&*m / c1)? / ((&*v / c2)?.sqrt()? + self.eps)?)?;
+                let decayed = (var.as_tensor() * (1.0 - lr * wd))?;
+                var.set(&(decayed - (update * lr)?)?)
+            };
+            run().map_err(cerr)?;
+        }
+        Ok(())
+    }
+}
+
+fn cerr(e: candle_core::Error) -> Error {
+    Error::Invalid(e.to_string())
+}
+
+/// Smooth L1 (Huber) with transition `beta`, mean over the pixels where `mask` is 1.
+fn huber_masked(
+    pred: &Tensor,
+    gt: &Tensor,
+    mask: &Tensor,
+    beta: f64,
+) -> candle_core::Result<Tensor> {
+    let diff = (pred - gt)?.abs()?;
+    let quad = (diff.sqr()? * (0.5 / beta))?;
+    let lin = (&diff - 0.5 * beta)?;
+    let small = diff.lt(beta)?;
+    let loss = small.where_cond(&quad, &lin)?;
+    let n = mask.sum_all()?.to_scalar::<f32>()?.max(1.0);
+    (loss * mask)?.sum_all()? / f64::from(n)
+}
+
+/// Validation figures on the held-out samples.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Validation {
+    /// Mean abs_rel of the initial reference depth (the perturbed truth).
+    pub init_abs_rel: f64,
+    /// Mean abs_rel of the depth net's output.
+    pub abs_rel: f64,
+    /// Mean fraction of pixels with max(d/gt, gt/d) < 1.25.
+    pub delta1: f64,
+    /// Mean rotation error of the initial reference pose, degrees.
+    pub init_rotation_deg: f64,
+    /// ... after the pose net's correction.
+    pub rotation_deg: f64,
+    /// Mean translation error over ‖t‖ before and after.
+    pub init_translation_rel: f64,
+    /// ... after.
+    pub translation_rel: f64,
+}
+
+/// One row of the training log.
+#[derive(Clone, Debug, Serialize)]
+pub struct LogRow {
+    /// Step (1-based).
+    pub step: usize,
+    /// Depth loss of this step (NaN on a pose step).
+    pub depth_loss: f64,
+    /// Pose loss (NaN on a depth step).
+    pub pose_loss: f64,
+    /// Learning rate used.
+    pub learning_rate: f64,
+    /// Wall time of the step, seconds.
+    pub seconds: f64,
+}
+
+/// The trainer.
+pub struct Trainer {
+    varmap: VarMap,
+    nets: Networks,
+    adam_depth: AdamW,
+    adam_pose: AdamW,
+    /// Steps done.
+    pub step: usize,
+    /// Options.
+    pub options: TrainOptions,
+    device: Device,
+}
+
+/// Depth mask: valid truth inside the planes' range.
+fn depth_mask(gt: &Tensor, config: &NetConfig) -> candle_core::Result<Tensor> {
+    let l = config.depth.planes as f64;
+    let nearest = config.depth.min_depth * l / (l - 1.0);
+    let far = config.depth.min_depth * l; // plane 1
+    let ge = gt.ge(nearest)?;
+    let le = gt.le(far)?;
+    ge.to_dtype(DType::F32)? * le.to_dtype(DType::F32)?
+}
+
+fn rotation_deg(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+    let r = euler_sxyz(a).transpose() * euler_sxyz(b);
+    ((r.trace() - 1.0) / 2.0)
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees()
+}
+
+/// Re-draws every convolution and linear weight from `seed` (candle's CPU generator cannot be seeded):
+/// convolutions N(0, sqrt(2 / (kernel volume · out))) as the official code, linear layers Xavier-uniform;
+/// biases and norms keep their constant initialisation.
+fn seeded_init(varmap: &VarMap, seed: u64) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for (i, name) in names.into_iter().enumerate() {
+        let var = &data[name];
+        let dims = var.as_tensor().dims().to_vec();
+        if !name.ends_with(".weight") || dims.len() < 2 {
+            continue;
+        }
+        let mut rng = sfm_core::rng::Rng::derive(seed, i as u64);
+        let n: usize = dims.iter().product();
+        let values: Vec<f32> = if dims.len() == 2 {
+            let a = (6.0 / (dims[0] + dims[1]) as f64).sqrt();
+            (0..n).map(|_| rng.range(-a, a) as f32).collect()
+        } else {
+            let kernel: usize = dims[2..].iter().product();
+            let std = (2.0 / (kernel * dims[0]) as f64).sqrt();
+            (0..n).map(|_| (rng.normal() * std) as f32).collect()
+        };
+        let t = Tensor::from_vec(values, dims, var.as_tensor().device()).map_err(cerr)?;
+        var.set(&t).map_err(cerr)?;
+    }
+    Ok(())
+}
+
+impl Trainer {
+    /// A fresh trainer (weights from `options.seed`).
+    ///
+    /// # Errors
+    /// [`Error::Invalid`] for a bad configuration.
+    pub fn new(options: TrainOptions) -> Result<Self> {
+        let device = Device::Cpu;
+        let varmap = VarMap::new();
+        let nets = Networks::fresh(&options.config, &varmap, &device)?;
+        seeded_init(&varmap, options.seed)?;
+        let all = {
+            let data = varmap
+                .data()
+                .lock()
+                .map_err(|_| Error::Invalid("poisoned".into()))?;
+            let mut v: Vec<(String, Var)> =
+                data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let (depth, pose): (Vec<_>, Vec<_>) =
+            all.into_iter().partition(|(k, _)| k.starts_with("depth."));
+        Ok(Self {
+            varmap,
+            nets,
+            adam_depth: AdamW::new(depth)?,
+            adam_pose: AdamW::new(pose)?,
+            step: 0,
+            options,
+            device,
+        })
+    }
+
+    /// The networks being trained.
+    pub fn networks(&self) -> &Networks {
+        &self.nets
+    }
+
+    /// The learning rate of step `t` (1-based): linear warm-up, then cosine to the final fraction.
+    pub fn learning_rate(&self, t: usize) -> f64 {
+        let o = &self.options;
+        if t <= o.warmup_steps {
+            return o.learning_rate * t as f64 / o.warmup_steps.max(1) as f64;
+        }
+        let p =
+            (t - o.warmup_steps) as f64 / (o.steps.saturating_sub(o.warmup_steps)).max(1) as f64;
+        let cos = 0.5 * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos());
+        o.learning_rate * (o.final_lr_fraction + (1.0 - o.final_lr_fraction) * cos)
+    }
+
+    fn depth_loss(&self, s: &Sample) -> candle_core::Result<Tensor> {
+        let net = &self.nets.depth;
+        let feats: Vec<Tensor> = s
+            .images
+            .iter()
+            .map(|i| net.features(i))
+            .collect::<candle_core::Result<_>>()?;
+        let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
+        let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
+        let out = net.forward_features(
+            &feats[0],
+            &feats[1..],
+            &s.init_depths[1..],
+            &s.k,
+            &poses,
+            (h, w),
+        )?;
+        let mask = depth_mask(&s.gt_depths[0], &self.options.config)?;
+        let beta = self.options.huber_beta;
+        (huber_masked(&out.depth0, &s.gt_depths[0], &mask, beta)? * 0.7)?
+            + huber_masked(&out.depth, &s.gt_depths[0], &mask, beta)?
+    }
+
+    fn pose_forward(&self, s: &Sample) -> candle_core::Result<crate::nn::PoseNetOutput> {
+        let net = &self.nets.pose;
+        let feats: Vec<Tensor> = s
+            .images
+            .iter()
+            .map(|i| net.features(i))
+            .collect::<candle_core::Result<_>>()?;
+        net.forward_features(
+            &feats[0],
+            &s.init_depths[0],
+            &feats[1..],
+            &s.init_depths[1..],
+            &s.k,
+            &s.init_poses,
+        )
+    }
+
+    fn pose_loss(&self, s: &Sample) -> candle_core::Result<Tensor> {
+        let out = self.pose_forward(s)?;
+        let tau = s.init_poses[0].t.norm().max(1e-9);
+        let a = s.correction.angles;
+        let t = s.correction.translation / tau;
+        let dev = &self.device;
+        let a_gt = Tensor::new(&[[a.x as f32, a.y as f32, a.z as f32]], dev)?;
+        let t_gt = Tensor::new(&[[t.x as f32, t.y as f32, t.z as f32]], dev)?;
+        let la = (out.angles - a_gt)?.abs()?.mean_all()?;
+        let lt = ((out.translation / tau)? - t_gt)?.abs()?.mean_all()?;
+        (la + lt)? * 50.0
+    }
+
+    /// One optimiser step on the next training sample.
+    ///
+    /// # Errors
+    /// [`Error::Invalid`] when a sample cannot be rendered or a tensor op fails.
+    pub fn train_step(&mut self) -> Result<LogRow> {
+        let t0 = std::time::Instant::now();
+        let t = self.step + 1;
+        let lr = self.learning_rate(t);
+        let which = match self.options.net {
+            TrainNet::Both if t % 2 == 0 => TrainNet::Pose,
+            TrainNet::Both => TrainNet::Depth,
+            n => n,
+        };
+        // A scene that renders empty is skipped deterministically (next sub-seed).
+        let mut sample = None;
+        for attempt in 0..8u64 {
+            let seed = training_seed(self.options.seed, (t as u64) * 8 + attempt);
+            if let Ok(s) = make_sample(seed, &self.options.data, &self.device) {
+                sample = Some(s);
+                break;
+            }
+        }
+        let sample =
+            sample.ok_or_else(|| Error::Invalid(format!("step {t}: no renderable sample")))?;
+        let (mut depth_loss, mut pose_loss) = (f64::NAN, f64::NAN);
+        let wd = self.options.weight_decay;
+        match which {
+            TrainNet::Depth => {
+                let loss = self.depth_loss(&sample).map_err(cerr)?;
+                depth_loss = f64::from(loss.to_scalar::<f32>().map_err(cerr)?);
+                let grads = loss.backward().map_err(cerr)?;
+                self.adam_depth.step(
+                    &grads,
+                    t.div_ceil(if self.options.net == TrainNet::Both {
+                        2
+                    } else {
+                        1
+                    }),
+                    lr,
+                    wd,
+                )?;
+            }
+            _ => {
+                let loss = self.pose_loss(&sample).map_err(cerr)?;
+                pose_loss = f64::from(loss.to_scalar::<f32>().map_err(cerr)?);
+                let grads = loss.backward().map_err(cerr)?;
+                self.adam_pose.step(
+                    &grads,
+                    t.div_ceil(if self.options.net == TrainNet::Both {
+                        2
+                    } else {
+                        1
+                    }),
+                    lr,
+                    wd,
+                )?;
+            }
+        }
+        self.step = t;
+        Ok(LogRow {
+            step: t,
+            depth_loss,
+            pose_loss,
+            learning_rate: lr,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Scores the current networks on the held-out validation samples.
+    ///
+    /// # Errors
+    /// [`Error::Invalid`] when a tensor op fails.
+    pub fn validate(&self) -> Result<Validation> {
+        let mut v = Validation::default();
+        let mut n = 0.0;
+        for i in 0..self.options.validation_samples as u64 {
+            let Ok(s) = make_sample(validation_seed(i), &self.options.data, &self.device) else {
+                continue;
+            };
+            let m = self.validate_sample(&s).map_err(cerr)?;
+            v.init_abs_rel += m.init_abs_rel;
+            v.abs_rel += m.abs_rel;
+            v.delta1 += m.delta1;
+            v.init_rotation_deg += m.init_rotation_deg;
+            v.rotation_deg += m.rotation_deg;
+            v.init_translation_rel += m.init_translation_rel;
+            v.translation_rel += m.translation_rel;
+            n += 1.0;
+        }
+        if n > 0.0 {
+            for x in [
+                &mut v.init_abs_rel,
+                &mut v.abs_rel,
+                &mut v.delta1,
+                &mut v.init_rotation_deg,
+                &mut v.rotation_deg,
+                &mut v.init_translation_rel,
+                &mut v.translation_rel,
+            ] {
+                *x /= n;
+            }
+        }
+        Ok(v)
+    }
+
+    /// Validation figures of one sample.
+    ///
+    /// # Errors
+    /// A failing tensor op.
+    pub fn validate_sample(&self, s: &Sample) -> candle_core::Result<Validation> {
+        let net = &self.nets.depth;
+        let feats: Vec<Tensor> = s
+            .images
+            .iter()
+            .map(|i| Ok(net.features(i)?.detach()))
+            .collect::<candle_core::Result<_>>()?;
+        let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
+        let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
+        let out = net.forward_features(
+            &feats[0],
+            &feats[1..],
+            &s.init_depths[1..],
+            &s.k,
+            &poses,
+            (h, w),
+        )?;
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let (pred, gt, init) = (
+            flat(&out.depth)?,
+            flat(&s.gt_depths[0])?,
+            flat(&s.init_depths[0])?,
+        );
+        let mask = flat(&depth_mask(&s.gt_depths[0], &self.options.config)?)?;
+        let (mut ar, mut d1, mut iar, mut n, mut ni) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for i in 0..gt.len() {
+            if mask[i] < 0.5 {
+                continue;
+            }
+            let (p, g) = (f64::from(pred[i]), f64::from(gt[i]));
+            ar += (p - g).abs() / g;
+            d1 += f64::from(u8::from((p / g).max(g / p) < 1.25));
+            n += 1.0;
+            if init[i] > 0.0 {
+                iar += (f64::from(init[i]) - g).abs() / g;
+                ni += 1.0;
+            }
+        }
+        let po = self.pose_forward(s)?;
+        let c = po.correction;
+        let truth = s.correction;
+        let tau = s.init_poses[0].t.norm().max(1e-9);
+        Ok(Validation {
+            init_abs_rel: iar / f64::max(ni, 1.0),
+            abs_rel: ar / f64::max(n, 1.0),
+            delta1: d1 / f64::max(n, 1.0),
+            init_rotation_deg: rotation_deg(&truth.angles, &Vector3::zeros()),
+            rotation_deg: rotation_deg(&truth.angles, &c.angles),
+            init_translation_rel: truth.translation.norm() / tau,
+            translation_rel: (truth.translation - c.translation).norm() / tau,
+        })
+    }
+
+    /// The current weights by name.
+    ///
+    /// # Errors
+    /// A poisoned variable map.
+    pub fn weights(&self) -> Result<BTreeMap<String, Tensor>> {
+        varmap_tensors(&self.varmap)
+    }
+
+    /// Writes a checkpoint: weights, optimiser moments (`adam.m.*`, `adam.v.*`) and the step.
+    ///
+    /// # Errors
+    /// [`Error::Weights`] when writing fails.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        let mut tensors = self.weights()?;
+        for (name, _, m, v) in self.adam_depth.vars.iter().chain(&self.adam_pose.vars) {
+            tensors.insert(format!("adam.m.{name}"), m.clone());
+            tensors.insert(format!("adam.v.{name}"), v.clone());
+        }
+        let mut meta = BTreeMap::new();
+        meta.insert("step".into(), self.step.to_string());
+        meta.insert("seed".into(), self.options.seed.to_string());
+        save_weights(path, &tensors, &self.options.config, &meta)
+    }
+
+    /// Restores a checkpoint written by [`Trainer::save_checkpoint`] with the same options.
+    ///
+    /// # Errors
+    /// [`Error::Weights`] when the file is unreadable or does not fit the configuration.
+    pub fn resume(options: TrainOptions, path: &Path) -> Result<Self> {
+        let mut trainer = Self::new(options)?;
+        let bytes = std::fs::read(path).map_err(|e| Error::Weights {
+            path: path.to_path_buf(),
+            reason: format!("cannot read: {e}"),
+        })?;
+        let bad = |reason: String| Error::Weights {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let step: usize = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("step"))
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| bad("not a training checkpoint (no step)".into()))?;
+        let tensors = candle_core::safetensors::load_buffer(&bytes, &trainer.device)
+            .map_err(|e| bad(e.to_string()))?;
+        for (name, var, m, v) in trainer
+            .adam_depth
+            .vars
+            .iter_mut()
+            .chain(trainer.adam_pose.vars.iter_mut())
+        {
+            let get = |k: &str| {
+                tensors
+                    .get(k)
+                    .cloned()
+                    .ok_or_else(|| bad(format!("missing {k}")))
+            };
+            var.set(&get(name)?)
+                .map_err(|e| bad(format!("{name}: {e}")))?;
+            *m = get(&format!("adam.m.{name}"))?;
+            *v = get(&format!("adam.v.{name}"))?;
+        }
+        trainer.step = step;
+        Ok(trainer)
+    }
+
+    /// Exports the weights alone (the shipped file), with `metadata`.
+    ///
+    /// # Errors
+    /// [`Error::Weights`] when writing fails.
+    pub fn export(&self, path: &Path, metadata: &BTreeMap<String, String>) -> Result<()> {
+        save_weights(path, &self.weights()?, &self.options.config, metadata)
+    }
+}
+
+/// Applies a pose correction to every source of a set (helper for evaluation code).
+pub fn apply_all(
+    correction: &PoseCorrection,
+    poses: &[crate::nn::RelPose],
+) -> Vec<crate::nn::RelPose> {
+    poses.iter().map(|p| correction.apply(p)).collect()
+}
