@@ -12,7 +12,9 @@ use sfm_core::io::depth_png::write_depth_preview;
 use sfm_core::io::features::{read_features, read_matches, write_features, write_matches};
 use sfm_core::io::npy::{read_depth_npy, write_npy_f32};
 use sfm_core::{Camera, DepthMap, Features, ImageF32, PairMatches, Reconstruction, ViewId};
-use sfm_deepsfm::{refine_with_progress, Frame, IterationReport, RefineOptions};
+use sfm_deepsfm::nn::weights::DEFAULT_WEIGHTS;
+use sfm_deepsfm::nn::Networks;
+use sfm_deepsfm::{refine_with, Aggregator, Frame, IterationReport, RefineOptions};
 use sfm_fusion::{
     fuse_depth_maps, mesh_depth_maps, write_gltf_mesh, write_ply, FusionOptions, FusionView,
     PlyFormat, TsdfOptions,
@@ -88,7 +90,7 @@ pub enum Refiner {
     /// Fixed ZNCC features and the geometric-consistency term (no weights).
     #[default]
     Classical,
-    /// The learned DeepSFM network (not available in this build yet).
+    /// The learned DeepSFM networks (`--weights`, or the embedded `lite` weights).
     Learned,
 }
 
@@ -299,6 +301,38 @@ impl Timer<'_> {
     }
 }
 
+/// The learned networks from `path` (an sfm `.safetensors` file) or the embedded default, with a hash of
+/// the weights for the workspace key.
+///
+/// # Errors
+/// [`Error::DeepSfm`] naming the file when it is unreadable, corrupt or of the wrong shape.
+pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String)> {
+    let device = candle_core::Device::Cpu;
+    let (bytes, label) = match path {
+        Some(p) => (
+            std::fs::read(p).map_err(|e| Error::Input {
+                path: p.to_path_buf(),
+                reason: format!("cannot read weights: {e}"),
+            })?,
+            p.to_path_buf(),
+        ),
+        None => (
+            DEFAULT_WEIGHTS.to_vec(),
+            PathBuf::from("<embedded lite weights>"),
+        ),
+    };
+    let hash = sfm_core::hash::hash_hex(&bytes);
+    let (nets, info) = Networks::from_safetensors_bytes(&bytes, &label, &device)?;
+    tracing::info!(
+        "refiner weights {} ({} config, {} + {} parameters)",
+        label.display(),
+        info.config,
+        info.depth_parameters,
+        info.pose_parameters
+    );
+    Ok((nets, hash))
+}
+
 /// Runs the whole pipeline on the photo folder `photos`.
 ///
 /// # Errors
@@ -307,17 +341,16 @@ impl Timer<'_> {
 pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Outputs> {
     let start = Instant::now();
     let kinds = check_outputs(&options.outputs)?;
-    if options.refiner == Refiner::Learned {
-        return Err(Error::Input {
-            path: options
-                .weights
-                .clone()
-                .unwrap_or_else(|| PathBuf::from("--refiner learned")),
-            reason:
-                "the learned refiner is not available in this build yet; use --refiner classical"
-                    .into(),
-        });
-    }
+    // Weights are checked before any work.
+    let nets = match options.refiner {
+        Refiner::Learned => Some(load_networks(options.weights.as_deref())?),
+        Refiner::Classical => {
+            if let Some(w) = &options.weights {
+                tracing::warn!("{}: ignored with --refiner classical", w.display());
+            }
+            None
+        }
+    };
     let progress = Progress::new(options.progress);
     let paths = list_photos(photos, options.recursive)?;
     let ws_dir = options
@@ -573,7 +606,12 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     };
     let refine_key = stage_key(
         &init_key,
-        &format!("{refine_options:?} {:?}", options.refiner),
+        &format!(
+            "{refine_options:?} {:?} {}",
+            options.refiner,
+            nets.as_ref()
+                .map_or(String::new(), |(_, hash)| hash.clone())
+        ),
     );
     let t = Instant::now();
     let by_name: BTreeMap<&str, &Photo> =
@@ -599,7 +637,16 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 .filter(|(id, _, _)| view_images.contains_key(id))
                 .count();
             let task = progress.stage("refine", frames_count * (refine_options.iterations + 1));
-            let out = refine_with_progress(&sparse, &view_images, &refine_options, &|| task.inc())?;
+            let aggregator = match &nets {
+                Some((n, _)) => Aggregator::Learned {
+                    nets: n,
+                    pose: true,
+                },
+                None => Aggregator::Classical,
+            };
+            let out = refine_with(&sparse, &view_images, &refine_options, &aggregator, &|| {
+                task.inc()
+            })?;
             drop(task);
             write_text_model(&out.reconstruction, &ws.dir.join("refined"))?;
             for (f, d) in out.frames.iter().zip(&out.depths) {

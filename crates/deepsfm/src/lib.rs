@@ -1,8 +1,8 @@
 //! sfm-deepsfm: the refinement stage after DeepSFM (Wei et al., "DeepSFM: Structure From Motion via Deep
 //! Bundle Adjustment", ECCV 2020). Every registered frame gets an initial depth from a conventional plane
-//! sweep; the refinement loop then updates all frames' depths with the depth cost volume (D-CV). This
-//! version has the classical aggregator (fixed ZNCC features plus the D-CV's geometric-consistency term);
-//! the pose cost volume and the learned networks are not implemented yet.
+//! sweep; the refinement loop then updates all frames' depths with the depth cost volume (D-CV) and their
+//! poses with the pose cost volume (P-CV), scored either by the classical aggregator (fixed ZNCC features
+//! plus the geometric-consistency term) or by the learned networks ([`nn`], trained by [`train`]).
 #![deny(missing_docs)]
 
 pub mod box_filter;
@@ -10,6 +10,7 @@ pub mod consistency;
 pub mod cost_volume;
 pub mod error;
 pub mod frame;
+pub mod learned;
 pub mod nn;
 pub mod pose_volume;
 pub mod refine;
@@ -23,4 +24,7 @@ pub use cost_volume::{
 pub use error::{Error, Result};
 pub use frame::{depth_range, frames_from_reconstruction, select_sources, undistort_resize, Frame};
 pub use pose_volume::{refine_pose, PoseSearchOptions, PoseUpdate};
-pub use refine::{refine, refine_with_progress, IterationReport, RefineOptions, RefineOutput};
+pub use refine::{
+    refine, refine_with, refine_with_progress, Aggregator, IterationReport, RefineOptions,
+    RefineOutput,
+};

@@ -16,6 +16,8 @@ use crate::cost_volume::{
 };
 use crate::error::Result;
 use crate::frame::{frames_from_reconstruction, select_sources, Frame};
+use crate::learned;
+use crate::nn::Networks;
 use crate::pose_volume::{refine_pose, PoseSearchOptions, PoseUpdate};
 
 /// Refinement options.
@@ -120,6 +122,41 @@ pub fn refine_with_progress(
     options: &RefineOptions,
     tick: &(dyn Fn() + Sync),
 ) -> Result<RefineOutput> {
+    refine_with(
+        reconstruction,
+        images,
+        options,
+        &Aggregator::Classical,
+        tick,
+    )
+}
+
+/// What scores the cost volumes of the iterations (the initial depth is always the classical sweep).
+pub enum Aggregator<'a> {
+    /// Fixed ZNCC features plus the geometric term, soft-argmin over planes; the pose step is the
+    /// classical P-CV search when [`RefineOptions::pose`] is set.
+    Classical,
+    /// The learned networks: the depth subnet for every frame's depth, and with `pose` the pose subnet
+    /// for every frame's pose.
+    Learned {
+        /// The networks.
+        nets: &'a Networks,
+        /// Whether the pose subnet updates the poses.
+        pose: bool,
+    },
+}
+
+/// [`refine_with_progress`] with the given aggregator.
+///
+/// # Errors
+/// As [`refine`]; [`crate::Error::Invalid`] when the learned networks cannot run on the frames.
+pub fn refine_with(
+    reconstruction: &Reconstruction,
+    images: &BTreeMap<ViewId, ImageF32>,
+    options: &RefineOptions,
+    aggregator: &Aggregator,
+    tick: &(dyn Fn() + Sync),
+) -> Result<RefineOutput> {
     let mut frames = frames_from_reconstruction(reconstruction, images, options.max_size)?;
     let index: BTreeMap<ViewId, usize> = frames
         .iter()
@@ -153,18 +190,54 @@ pub fn refine_with_progress(
     reports.push(report(0, &depths, None, &scores, t.elapsed().as_secs_f64()));
     for k in 1..=options.iterations {
         let t = std::time::Instant::now();
-        let (next, scores) = sweep_all(
-            &frames,
-            &sources,
-            Some(&depths),
-            options,
-            &options.refine_readout,
-            tick,
-        );
-        let next = filter_all(&frames, &next, &sources, options);
-        let (rot_change, cost_decrease) = match &options.pose {
-            Some(p) => update_poses(&mut frames, &next, &sources, p),
-            None => (0.0, 0.0),
+        let (next, scores, rot_change, cost_decrease) = match aggregator {
+            Aggregator::Classical => {
+                let (next, scores) = sweep_all(
+                    &frames,
+                    &sources,
+                    Some(&depths),
+                    options,
+                    &options.refine_readout,
+                    tick,
+                );
+                let next = filter_all(&frames, &next, &sources, options);
+                let (rot, dec) = match &options.pose {
+                    Some(p) => update_poses(&mut frames, &next, &sources, p),
+                    None => (0.0, 0.0),
+                };
+                (next, scores, rot, dec)
+            }
+            Aggregator::Learned { nets, pose } => {
+                let features = learned::frame_features(&frames, nets)?;
+                let mut next = Vec::with_capacity(frames.len());
+                let mut scores = Vec::with_capacity(frames.len());
+                for i in 0..frames.len() {
+                    let (d, c) =
+                        learned::learned_depth(&frames, &features, &depths, i, &sources[i], nets)?;
+                    next.push(d);
+                    scores.push(c);
+                    tick();
+                }
+                let next = filter_all(&frames, &next, &sources, options);
+                let mut rot = 0.0;
+                if *pose {
+                    let updated = (0..frames.len())
+                        .map(|i| {
+                            learned::learned_pose(&frames, &features, &next, i, &sources[i], nets)
+                        })
+                        .collect::<Result<Vec<_>>>()?;
+                    let changes: Vec<f64> = frames
+                        .iter()
+                        .zip(&updated)
+                        .map(|(f, u)| f.cam_from_world.rotation_angle_deg_to(u))
+                        .collect();
+                    rot = sfm_core::alignment::median(&changes);
+                    for (f, u) in frames.iter_mut().zip(updated) {
+                        f.cam_from_world = u;
+                    }
+                }
+                (next, scores, rot, 0.0)
+            }
         };
         let mut r = report(k, &next, Some(&depths), &scores, t.elapsed().as_secs_f64());
         r.median_rotation_change_deg = rot_change;
@@ -435,5 +508,90 @@ pub(crate) mod tests {
         );
         assert!(worst < 0.02, "median abs_rel {worst}");
         assert!(coverage > 0.5, "coverage {coverage}");
+    }
+
+    /// Scaling the whole scene by 10 scales the refined depths and camera centres by 10 and leaves the
+    /// rotations unchanged, for the classical and the learned aggregator (random lite weights: the
+    /// normalisation, not the weights, is under test).
+    #[test]
+    fn refinement_is_scale_invariant() {
+        let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
+        let images: BTreeMap<ViewId, ImageF32> = rendered
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (i as u32 + 1, r.image.clone()))
+            .collect();
+        let mut scaled = rec.clone();
+        for v in scaled.views.values_mut() {
+            if let Some(p) = v.cam_from_world.as_mut() {
+                p.translation *= 10.0;
+            }
+        }
+        for p in scaled.points.values_mut() {
+            p.position *= 10.0;
+        }
+        let options = RefineOptions {
+            max_size: 192,
+            iterations: 1,
+            pose: Some(PoseSearchOptions::default()),
+            ..RefineOptions::default()
+        };
+        let varmap = candle_nn::VarMap::new();
+        let nets = Networks::fresh(
+            &crate::nn::NetConfig::lite(),
+            &varmap,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        for (name, aggregator) in [
+            ("classical", Aggregator::Classical),
+            (
+                "learned",
+                Aggregator::Learned {
+                    nets: &nets,
+                    pose: true,
+                },
+            ),
+        ] {
+            let a = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
+            let b = refine_with(&scaled, &images, &options, &aggregator, &|| {}).unwrap();
+            let mut rel = Vec::new();
+            let mut only_one = 0usize;
+            for (da, db) in a.depths.iter().zip(&b.depths) {
+                for (x, y) in da.depth.iter().zip(&db.depth) {
+                    if *x > 0.0 && *y > 0.0 {
+                        rel.push(f64::from((y / 10.0 - x).abs() / x));
+                    } else if (*x > 0.0) != (*y > 0.0) {
+                        only_one += 1;
+                    }
+                }
+            }
+            rel.sort_by(f64::total_cmp);
+            let p99 = rel[rel.len() * 99 / 100];
+            let worst = rel[rel.len() - 1];
+            assert!(rel.len() > 1000, "{} pixels compared", rel.len());
+            // f32 rounding of the planes and features: the same depth to 1e-4 at the 99th percentile.
+            assert!(
+                p99 < 1e-4 && worst < 1e-2,
+                "relative depth change p99 {p99}, max {worst}"
+            );
+            assert!(
+                only_one * 100 < rel.len(),
+                "{only_one} pixels valid in only one of the two"
+            );
+            for (fa, fb) in a.frames.iter().zip(&b.frames) {
+                let (ca, cb) = (
+                    fa.cam_from_world.camera_center(),
+                    fb.cam_from_world.camera_center(),
+                );
+                // f32 image sampling inside the pose search: centres agree to 1e-3 of the scene size.
+                assert!(
+                    (cb / 10.0 - ca).norm() < 1e-3 * (1.0 + ca.norm()),
+                    "{name}: {ca} vs {cb}"
+                );
+                let rot = fa.cam_from_world.rotation_angle_deg_to(&fb.cam_from_world);
+                assert!(rot < 0.05, "{name}: rotation differs by {rot} deg");
+            }
+        }
     }
 }

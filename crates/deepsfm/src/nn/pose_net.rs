@@ -121,6 +121,10 @@ impl PoseCorrection {
 
 /// Logits and the soft-argmax of one forward pass.
 pub struct PoseNetOutput {
+    /// `1 x (C·bins)` pooled rotation-branch features, averaged over sources (the `fc` input).
+    pub rotation_features: Tensor,
+    /// `1 x (C·bins)` pooled translation-branch features.
+    pub translation_features: Tensor,
     /// `1 x n³` rotation logits.
     pub rotation_logits: Tensor,
     /// `1 x n³` translation logits.
@@ -351,6 +355,8 @@ impl PoseNet {
         let r = (rot_sum.ok_or_else(missing)? / n)?.flatten_from(1)?;
         let t = (tr_sum.ok_or_else(missing)? / n)?.flatten_from(1)?;
         let rotation_logits = self.fc.forward(&r)?;
+        let rotation_features = r;
+        let translation_features = t.clone();
         let translation_logits = self.fc_trans.forward(&t)?;
         let dev = ref_feat.device();
         let table = |v: &[Vector3<f64>]| {
@@ -369,6 +375,8 @@ impl PoseNet {
             translation: Vector3::new(f64::from(tr[0]), f64::from(tr[1]), f64::from(tr[2])),
         };
         Ok(PoseNetOutput {
+            rotation_features,
+            translation_features,
             rotation_logits,
             translation_logits,
             angles: angles_t,

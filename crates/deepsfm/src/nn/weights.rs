@@ -12,6 +12,9 @@ use candle_nn::{VarBuilder, VarMap};
 use super::{DepthNet, NetConfig, PoseNet};
 use crate::error::{Error, Result};
 
+/// The shipped `lite` weights (trained by `examples/train.rs`; see MODEL.md), embedded in the binary.
+pub const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../weights/lite.safetensors");
+
 /// Both networks, ready to run.
 pub struct Networks {
     /// The depth subnet.
@@ -204,6 +207,18 @@ impl Networks {
                 .collect(),
         };
         Ok((nets, info))
+    }
+
+    /// The embedded default weights.
+    ///
+    /// # Errors
+    /// [`Error::Weights`] if the embedded file does not fit this build's networks (a build error).
+    pub fn embedded(device: &Device) -> Result<(Self, WeightsInfo)> {
+        Self::from_safetensors_bytes(
+            DEFAULT_WEIGHTS,
+            Path::new("<embedded lite weights>"),
+            device,
+        )
     }
 
     /// Loads an sfm weights file (`.safetensors`).

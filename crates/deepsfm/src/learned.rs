@@ -1,0 +1,190 @@
+//! The learned aggregator inside the refinement loop (DeepSFM, Wei et al., ECCV 2020, §3.4): every frame's
+//! depth from the depth subnet over its D-CV, then every frame's pose from the pose subnet over its P-CV,
+//! each frame normalised to network units by its own near depth (so the result scales with the scene), and
+//! the correction ΔT of the reference applied as cam_from_world ← ΔT·cam_from_world (the sources' relative
+//! poses become T⁰·ΔT⁻¹, as in the official code).
+
+use candle_core::{Device, Tensor};
+use nalgebra::{Matrix3, UnitQuaternion};
+use sfm_core::{DepthMap, Rigid3};
+
+use crate::error::{Error, Result};
+use crate::frame::Frame;
+use crate::nn::pose_net::euler_sxyz;
+use crate::nn::{Networks, RelPose};
+use crate::train::data::{depth_tensor, image_tensor, relative_pose};
+
+fn cerr(e: candle_core::Error) -> Error {
+    Error::Invalid(format!("learned refiner: {e}"))
+}
+
+/// Intrinsics of a frame with pixel centres at integers (the networks' convention).
+fn net_intrinsics(f: &Frame) -> Matrix3<f64> {
+    let c = &f.camera;
+    Matrix3::new(c.fx, 0.0, c.cx - 0.5, 0.0, c.fy, c.cy - 0.5, 0.0, 0.0, 1.0)
+}
+
+/// Scene units per network unit for frame `f`.
+fn frame_scale(f: &Frame, nets: &Networks) -> f64 {
+    f64::from(f.depth_range.0).max(1e-12) / nets.config.near_depth
+}
+
+/// The frames' images as tensors and their depth-net and pose-net features.
+pub struct FrameFeatures {
+    depth: Vec<Tensor>,
+    pose: Vec<Tensor>,
+}
+
+/// Computes every frame's features (once per iteration; they do not change with the depths or poses).
+///
+/// # Errors
+/// [`Error::Invalid`] when a frame is smaller than 128x128 or an op fails.
+pub fn frame_features(frames: &[Frame], nets: &Networks) -> Result<FrameFeatures> {
+    let dev = Device::Cpu;
+    let mut depth = Vec::with_capacity(frames.len());
+    let mut pose = Vec::with_capacity(frames.len());
+    for f in frames {
+        if f.rgb.width < 128 || f.rgb.height < 128 {
+            return Err(Error::Invalid(format!(
+                "{}: {}x{} is below the 128x128 the networks need (raise --max-image-size)",
+                f.name, f.rgb.width, f.rgb.height
+            )));
+        }
+        let image = image_tensor(&f.rgb, &dev)?;
+        depth.push(nets.depth.features(&image).map_err(cerr)?);
+        pose.push(nets.pose.features(&image).map_err(cerr)?);
+    }
+    Ok(FrameFeatures { depth, pose })
+}
+
+/// Depth of frame `i` from its sources' previous depths (scene units) and the current poses; returns the
+/// depth and the per-pixel probability of the most likely plane (a confidence in [0, 1]).
+///
+/// # Errors
+/// [`Error::Invalid`] when an op fails.
+pub fn learned_depth(
+    frames: &[Frame],
+    features: &FrameFeatures,
+    previous: &[DepthMap],
+    i: usize,
+    sources: &[usize],
+    nets: &Networks,
+) -> Result<(DepthMap, Vec<f32>)> {
+    let f = &frames[i];
+    let (w, h) = (f.rgb.width as usize, f.rgb.height as usize);
+    if sources.is_empty() {
+        return Ok((
+            DepthMap::invalid(f.rgb.width, f.rgb.height),
+            vec![0.0; w * h],
+        ));
+    }
+    let dev = Device::Cpu;
+    let scale = frame_scale(f, nets);
+    let src_feats: Vec<Tensor> = sources.iter().map(|&j| features.depth[j].clone()).collect();
+    let src_depths = sources
+        .iter()
+        .map(|&j| {
+            depth_tensor(
+                &previous[j].resized_nearest(f.rgb.width, f.rgb.height),
+                scale,
+                &dev,
+            )
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let poses: Vec<RelPose> = sources
+        .iter()
+        .map(|&j| relative_pose(&frames[j].cam_from_world, &f.cam_from_world, scale))
+        .collect();
+    let out = nets
+        .depth
+        .forward_features(
+            &features.depth[i],
+            &src_feats,
+            &src_depths,
+            &net_intrinsics(f),
+            &poses,
+            (h, w),
+        )
+        .map_err(cerr)?;
+    let d = out
+        .depth
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(cerr)?;
+    let conf = out
+        .probability
+        .max_keepdim(1)
+        .and_then(|t| t.flatten_all()?.to_vec1::<f32>())
+        .map_err(cerr)?;
+    let (near, far) = (f.depth_range.0 * 0.5, f.depth_range.1 * 2.0);
+    let depth = d
+        .iter()
+        .map(|&x| {
+            let s = (f64::from(x) * scale) as f32;
+            if s.is_finite() && s >= near && s <= far {
+                s
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    Ok((
+        DepthMap {
+            width: f.rgb.width,
+            height: f.rgb.height,
+            depth,
+        },
+        conf,
+    ))
+}
+
+/// The pose of frame `i` corrected by the pose subnet from its current depth and its sources'.
+///
+/// # Errors
+/// [`Error::Invalid`] when an op fails.
+pub fn learned_pose(
+    frames: &[Frame],
+    features: &FrameFeatures,
+    depths: &[DepthMap],
+    i: usize,
+    sources: &[usize],
+    nets: &Networks,
+) -> Result<Rigid3> {
+    let f = &frames[i];
+    if sources.is_empty() {
+        return Ok(f.cam_from_world);
+    }
+    let dev = Device::Cpu;
+    let scale = frame_scale(f, nets);
+    let resized = |d: &DepthMap| d.resized_nearest(f.rgb.width, f.rgb.height);
+    let ref_depth = depth_tensor(&resized(&depths[i]), scale, &dev)?;
+    let src_feats: Vec<Tensor> = sources.iter().map(|&j| features.pose[j].clone()).collect();
+    let src_depths = sources
+        .iter()
+        .map(|&j| depth_tensor(&resized(&depths[j]), scale, &dev))
+        .collect::<Result<Vec<_>>>()?;
+    let poses: Vec<RelPose> = sources
+        .iter()
+        .map(|&j| relative_pose(&frames[j].cam_from_world, &f.cam_from_world, scale))
+        .collect();
+    if poses[0].t.norm() < 1e-9 {
+        return Ok(f.cam_from_world);
+    }
+    let out = nets
+        .pose
+        .forward_features(
+            &features.pose[i],
+            &ref_depth,
+            &src_feats,
+            &src_depths,
+            &net_intrinsics(f),
+            &poses,
+        )
+        .map_err(cerr)?;
+    let c = out.correction;
+    let delta = Rigid3::new(
+        UnitQuaternion::from_matrix(&euler_sxyz(&c.angles)),
+        c.translation * scale,
+    );
+    Ok(&delta * &f.cam_from_world)
+}
