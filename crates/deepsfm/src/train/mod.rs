@@ -18,7 +18,7 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::nn::pose_net::euler_sxyz;
 use crate::nn::weights::{save_weights, varmap_tensors};
-use crate::nn::{NetConfig, Networks, PoseCorrection};
+use crate::nn::{NetConfig, Networks};
 use data::{make_sample, training_seed, validation_seed, DataOptions, Sample};
 
 /// Which subnet(s) a run trains (the official code trains them separately).
@@ -58,6 +58,8 @@ pub struct TrainOptions {
     pub seed: u64,
     /// Held-out validation samples (default 12).
     pub validation_samples: usize,
+    /// Train on the first sample over and over (tests: the loss must fall).
+    pub repeat_sample: bool,
 }
 
 impl Default for TrainOptions {
@@ -78,6 +80,7 @@ impl Default for TrainOptions {
             huber_beta: 0.1,
             seed: 1,
             validation_samples: 12,
+            repeat_sample: false,
         }
     }
 }
@@ -222,7 +225,7 @@ fn rotation_deg(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
 
 /// Re-draws every convolution and linear weight from `seed` (candle's CPU generator cannot be seeded):
 /// convolutions N(0, sqrt(2 / (kernel volume · out))) as the official code, linear layers Xavier-uniform;
-/// biases and norms keep their constant initialisation.
+/// biases are zero and norms keep their constant initialisation.
 fn seeded_init(varmap: &VarMap, seed: u64) -> Result<()> {
     let data = varmap
         .data()
@@ -233,6 +236,12 @@ fn seeded_init(varmap: &VarMap, seed: u64) -> Result<()> {
     for (i, name) in names.into_iter().enumerate() {
         let var = &data[name];
         let dims = var.as_tensor().dims().to_vec();
+        if name.ends_with(".bias") {
+            // candle draws linear biases at random; the official code zeroes them.
+            var.set(&var.as_tensor().zeros_like().map_err(cerr)?)
+                .map_err(cerr)?;
+            continue;
+        }
         if !name.ends_with(".weight") || dims.len() < 2 {
             continue;
         }
@@ -371,7 +380,12 @@ impl Trainer {
         // A scene that renders empty is skipped deterministically (next sub-seed).
         let mut sample = None;
         for attempt in 0..8u64 {
-            let seed = training_seed(self.options.seed, (t as u64) * 8 + attempt);
+            let index = if self.options.repeat_sample {
+                1
+            } else {
+                t as u64
+            };
+            let seed = training_seed(self.options.seed, index * 8 + attempt);
             if let Ok(s) = make_sample(seed, &self.options.data, &self.device) {
                 sample = Some(s);
                 break;
@@ -595,10 +609,70 @@ impl Trainer {
     }
 }
 
-/// Applies a pose correction to every source of a set (helper for evaluation code).
-pub fn apply_all(
-    correction: &PoseCorrection,
-    poses: &[crate::nn::RelPose],
-) -> Vec<crate::nn::RelPose> {
-    poses.iter().map(|p| correction.apply(p)).collect()
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> TrainOptions {
+        let mut o = TrainOptions {
+            steps: 8,
+            warmup_steps: 1,
+            learning_rate: 2e-3,
+            ..TrainOptions::default()
+        };
+        o.data.width = 128;
+        o.data.height = 128;
+        o
+    }
+
+    #[test]
+    fn loss_falls_on_one_sample() {
+        let mut t = Trainer::new(TrainOptions {
+            net: TrainNet::Depth,
+            repeat_sample: true,
+            ..small()
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
+        let losses: Vec<f64> = (0..8)
+            .map(|_| t.train_step().unwrap_or_else(|e| panic!("{e}")).depth_loss)
+            .collect();
+        let first = losses[..2].iter().sum::<f64>() / 2.0;
+        let last = losses[6..].iter().sum::<f64>() / 2.0;
+        assert!(last < 0.8 * first, "losses {losses:?}");
+    }
+
+    #[test]
+    fn resume_reaches_the_same_state() {
+        let steps = 4;
+        let opts = || TrainOptions { steps, ..small() };
+        let mut straight = Trainer::new(opts()).unwrap_or_else(|e| panic!("{e}"));
+        let mut halfway = Trainer::new(opts()).unwrap_or_else(|e| panic!("{e}"));
+        for _ in 0..steps {
+            straight.train_step().unwrap_or_else(|e| panic!("{e}"));
+        }
+        for _ in 0..steps / 2 {
+            halfway.train_step().unwrap_or_else(|e| panic!("{e}"));
+        }
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let ckpt = dir.path().join("run.ckpt");
+        halfway
+            .save_checkpoint(&ckpt)
+            .unwrap_or_else(|e| panic!("{e}"));
+        drop(halfway);
+        let mut resumed = Trainer::resume(opts(), &ckpt).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(resumed.step, steps / 2);
+        for _ in steps / 2..steps {
+            resumed.train_step().unwrap_or_else(|e| panic!("{e}"));
+        }
+        let a = straight.weights().unwrap_or_else(|e| panic!("{e}"));
+        let b = resumed.weights().unwrap_or_else(|e| panic!("{e}"));
+        let mut worst = 0f32;
+        for (k, x) in &a {
+            let d = (x - &b[k])
+                .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
+                .unwrap_or_else(|e| panic!("{e}"));
+            worst = worst.max(d);
+        }
+        assert!(worst < 1e-6, "resumed weights differ by {worst}");
+    }
 }
