@@ -4,7 +4,9 @@
 //! SfM (`--init sfm`, default) or from the truth perturbed by 1 degree and 5 % of the baseline per view
 //! (`--init noisy`, like the paper's noisy ground-truth initialisation), with sparse points triangulated from
 //! our matches in both cases.
-//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses [--pose-temperature T]]`
+//! With `--refiner learned` the iterations run the learned networks (`--weights FILE`, default the embedded
+//! lite weights; the pose subnet only if the file says it was trained, or with `--poses`).
+//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses [--pose-temperature T]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -22,7 +24,7 @@ use sfm_core::io::colmap::read_text_model;
 use sfm_core::io::npy::read_depth_npy;
 use sfm_core::rng::Rng;
 use sfm_core::{DepthMap, ImageF32, Rigid3, ViewId};
-use sfm_deepsfm::{refine, RefineOptions};
+use sfm_deepsfm::{refine_with, Aggregator, RefineOptions};
 use sfm_init::{reconstruct_sparse, triangulate_known_poses};
 
 fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
@@ -42,6 +44,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let init: String = arg(&args, "--init", "sfm".to_string());
     let size: u32 = arg(&args, "--size", 320);
     let sources: usize = arg(&args, "--sources", 2);
+    let iterations: usize = arg(&args, "--iterations", 6);
     let truth = read_text_model(&dir.join("sparse"))?;
     let cam = truth.cameras.values().next().ok_or("no camera")?.pinhole();
     let progress = Progress::none();
@@ -99,7 +102,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let options = RefineOptions {
         max_size: size,
         num_sources: sources,
-        iterations: 6,
+        iterations,
         keep_history: true,
         pose: args
             .iter()
@@ -107,8 +110,26 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
+    let learned = arg(&args, "--refiner", "classical".to_string()) == "learned";
+    let weights: Option<PathBuf> = args
+        .iter()
+        .position(|a| a == "--weights")
+        .and_then(|i| args.get(i + 1))
+        .map(PathBuf::from);
+    let nets = if learned {
+        Some(sfm::reconstruct::load_networks(weights.as_deref())?)
+    } else {
+        None
+    };
+    let aggregator = match &nets {
+        Some((n, _, pose_trained)) => Aggregator::Learned {
+            nets: n,
+            pose: *pose_trained || args.iter().any(|a| a == "--poses"),
+        },
+        None => Aggregator::Classical,
+    };
     let t = Instant::now();
-    let out = refine(&sparse, &view_images, &options)?;
+    let out = refine_with(&sparse, &view_images, &options, &aggregator, &|| {})?;
     let secs = t.elapsed().as_secs_f64();
     let truths: Vec<DepthMap> = out
         .frames
@@ -122,11 +143,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .collect::<Result<_, Box<dyn std::error::Error>>>()?;
     let n = out.frames.len();
     println!(
-        "{} ({n} frames at {}x{}, {sources} sources, init {init}): {:.3} s per frame per iteration",
+        "{} ({n} frames at {}x{}, {sources} sources, init {init}, {} refiner): {:.3} s per frame per iteration",
         dir.display(),
         out.frames[0].camera.width,
         out.frames[0].camera.height,
-        secs / (n as f64 * 7.0)
+        if learned { "learned" } else { "classical" },
+        secs / (n as f64 * (iterations + 1) as f64)
     );
     let e0 = sfm_core::alignment::pose_errors(&sparse, &truth);
     let e1 = sfm_core::alignment::pose_errors(&out.reconstruction, &truth);
@@ -145,7 +167,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage |");
     println!("|---|---|---|---|---|");
-    for k in [0usize, 1, 2, 4, 6] {
+    for k in [0usize, 1, 2, 4, 6]
+        .into_iter()
+        .filter(|k| *k <= iterations)
+    {
         let Some(d) = sfm::eval::depth_scores(&out.history[k], &truths, 1.0) else {
             continue;
         };

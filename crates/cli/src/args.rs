@@ -45,6 +45,33 @@ pub enum Command {
     Eval(EvalArgs),
     /// Copy a workspace's model out as a COLMAP text model.
     Export(ExportArgs),
+    /// Inspect a weights file, or convert the official DeepSFM checkpoints to one.
+    #[command(subcommand)]
+    Weights(WeightsCommand),
+}
+
+/// `sfm weights`.
+#[derive(Debug, Subcommand)]
+pub enum WeightsCommand {
+    /// Print what a weights file holds (configuration, parameter counts, training metadata); checks every
+    /// key and shape.
+    Inspect {
+        /// An sfm .safetensors weights file.
+        file: PathBuf,
+    },
+    /// Convert the official PSNet and PoseNet checkpoints (PyTorch zip-format files holding
+    /// `state_dict`, or safetensors with the bare official keys) into one sfm weights file.
+    Convert {
+        /// The depth checkpoint (e.g. depth.pth.tar).
+        #[arg(long)]
+        depth: PathBuf,
+        /// The pose checkpoint (e.g. pose.pth.tar).
+        #[arg(long)]
+        pose: PathBuf,
+        /// Output .safetensors.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
 }
 
 /// `sfm eval`.

@@ -302,12 +302,13 @@ impl Timer<'_> {
 }
 
 /// The learned networks from `path` (an sfm `.safetensors` file) or the embedded default, with a hash of
-/// the weights for the workspace key.
+/// the weights for the workspace key and whether the file's pose subnet was trained (its `trained`
+/// metadata names "pose"; files without the entry, such as converted official weights, count as trained).
 ///
 /// # Errors
 /// [`Error::DeepSfm`] naming the file when it is unreadable, corrupt or of the wrong shape.
-pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String)> {
-    let device = candle_core::Device::Cpu;
+pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String, bool)> {
+    let device = sfm_deepsfm::nn::default_device();
     let (bytes, label) = match path {
         Some(p) => (
             std::fs::read(p).map_err(|e| Error::Input {
@@ -323,6 +324,10 @@ pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String)> {
     };
     let hash = sfm_core::hash::hash_hex(&bytes);
     let (nets, info) = Networks::from_safetensors_bytes(&bytes, &label, &device)?;
+    let pose_trained = info
+        .metadata
+        .get("trained")
+        .is_none_or(|t| t.contains("pose"));
     tracing::info!(
         "refiner weights {} ({} config, {} + {} parameters)",
         label.display(),
@@ -330,7 +335,10 @@ pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String)> {
         info.depth_parameters,
         info.pose_parameters
     );
-    Ok((nets, hash))
+    if !pose_trained {
+        tracing::info!("the weights' pose subnet is untrained: poses are kept as initialised");
+    }
+    Ok((nets, hash, pose_trained))
 }
 
 /// Runs the whole pipeline on the photo folder `photos`.
@@ -610,7 +618,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
             "{refine_options:?} {:?} {}",
             options.refiner,
             nets.as_ref()
-                .map_or(String::new(), |(_, hash)| hash.clone())
+                .map_or(String::new(), |(_, hash, _)| hash.clone())
         ),
     );
     let t = Instant::now();
@@ -638,9 +646,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 .count();
             let task = progress.stage("refine", frames_count * (refine_options.iterations + 1));
             let aggregator = match &nets {
-                Some((n, _)) => Aggregator::Learned {
+                Some((n, _, pose)) => Aggregator::Learned {
                     nets: n,
-                    pose: true,
+                    pose: *pose,
                 },
                 None => Aggregator::Classical,
             };

@@ -1,5 +1,7 @@
 //! Runs a parsed command line: sets up threads and logging, dispatches to the library, prints summaries.
 
+use std::io::Write;
+
 use crate::args::{Cli, Command, PipelineArgs, StageArgs};
 use crate::error::Result;
 use crate::photos::CameraOptions;
@@ -77,7 +79,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 path: "stdout".into(),
                 reason: err.to_string(),
             })?;
-            println!("{json}");
+            // A closed pipe (`| head`) is not an error worth a panic.
+            let _ = writeln!(std::io::stdout(), "{json}");
             Ok(())
         }
         Command::Export(a) => {
@@ -99,6 +102,7 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Weights(w) => weights_command(w),
         Command::Synth(a) => {
             prepare_output(&a.output)?;
             let options = SynthOptions {
@@ -180,4 +184,60 @@ fn stage(a: StageArgs, until: Stage, quiet: bool) -> Result<()> {
         );
     }
     Ok(())
+}
+
+fn weights_command(command: crate::args::WeightsCommand) -> Result<()> {
+    use crate::args::WeightsCommand;
+    use sfm_deepsfm::nn::weights::save_weights;
+    use sfm_deepsfm::nn::Networks;
+    let device = candle_core::Device::Cpu;
+    match command {
+        WeightsCommand::Inspect { file } => {
+            let (_, info) = Networks::load(&file, &device)?;
+            let json = serde_json::to_string_pretty(&info).map_err(|e| crate::Error::Output {
+                path: file.clone(),
+                reason: e.to_string(),
+            })?;
+            // A closed pipe (`| head`) is not an error worth a panic.
+            let _ = writeln!(std::io::stdout(), "{json}");
+            Ok(())
+        }
+        WeightsCommand::Convert {
+            depth,
+            pose,
+            output,
+        } => {
+            let nets = Networks::load_official(&depth, &pose, &device)?;
+            // Re-read the checked tensors under their sfm names and write them with the configuration.
+            let mut tensors = std::collections::BTreeMap::new();
+            for (prefix, path) in [("depth", &depth), ("pose", &pose)] {
+                for (k, v) in sfm_deepsfm::nn::weights::read_state_dict(path, &device)? {
+                    if k.ends_with("num_batches_tracked") {
+                        continue;
+                    }
+                    let k = k.strip_prefix("module.").unwrap_or(&k).to_string();
+                    let v =
+                        v.to_dtype(candle_core::DType::F32)
+                            .map_err(|e| crate::Error::Input {
+                                path: path.clone(),
+                                reason: e.to_string(),
+                            })?;
+                    tensors.insert(format!("{prefix}.{k}"), v);
+                }
+            }
+            let mut meta = std::collections::BTreeMap::new();
+            meta.insert(
+                "converted_from".into(),
+                format!("{} + {}", depth.display(), pose.display()),
+            );
+            save_weights(&output, &tensors, &nets.config, &meta)?;
+            eprintln!(
+                "wrote {} ({} + {} parameters, official configuration)",
+                output.display(),
+                nets.depth_parameters(),
+                nets.pose_parameters()
+            );
+            Ok(())
+        }
+    }
 }

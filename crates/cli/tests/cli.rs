@@ -217,6 +217,43 @@ fn bad_input_gets_one_clear_line_and_the_documented_exit_code() {
         2,
         "ghost.png",
     );
+    // Wrong, corrupt and truncated weights: refused before any work, naming the file.
+    let junk = t.join("junk.safetensors");
+    std::fs::write(&junk, b"not weights").unwrap();
+    let learned = |w: &Path| {
+        vec![
+            "reconstruct".to_string(),
+            good_s.to_string(),
+            "-o".into(),
+            out_s.to_string(),
+            "--refiner".into(),
+            "learned".into(),
+            "--weights".into(),
+            w.to_str().unwrap().to_string(),
+        ]
+    };
+    let args = learned(&junk);
+    check(
+        &args.iter().map(String::as_str).collect::<Vec<_>>(),
+        2,
+        "junk.safetensors",
+    );
+    let cut = t.join("cut.safetensors");
+    let bytes = sfm_deepsfm::nn::weights::DEFAULT_WEIGHTS;
+    std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
+    let args = learned(&cut);
+    check(
+        &args.iter().map(String::as_str).collect::<Vec<_>>(),
+        2,
+        "cut.safetensors",
+    );
+    let missing_w = t.join("none.safetensors");
+    let args = learned(&missing_w);
+    check(
+        &args.iter().map(String::as_str).collect::<Vec<_>>(),
+        2,
+        "cannot read",
+    );
     // All images unrelated: noise images share nothing.
     let noise = t.join("noise");
     std::fs::create_dir_all(&noise).unwrap();
@@ -413,4 +450,40 @@ fn a_killed_run_resumes_to_the_same_result() {
         std::fs::read(clean.join("sparse/images.txt")).unwrap(),
         std::fs::read(killed.join("sparse/images.txt")).unwrap()
     );
+}
+
+#[test]
+fn the_learned_refiner_runs_with_the_embedded_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ply = tmp.path().join("scene.ply");
+    let ws = tmp.path().join("ws");
+    let images = room().join("images");
+    let o = sfm(&[
+        "reconstruct",
+        images.to_str().unwrap(),
+        "-o",
+        ply.to_str().unwrap(),
+        "--workspace",
+        ws.to_str().unwrap(),
+        "--intrinsics",
+        K,
+        "--refiner",
+        "learned",
+        "--iterations",
+        "1",
+        "--quality",
+        "draft",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["registered"], 8, "{report}");
+    let refinement = report["refinement"].as_array().unwrap();
+    assert_eq!(refinement.len(), 2, "initial sweep + 1 learned iteration");
+    // The learned iteration produced depth for most pixels and the cloud was fused from it.
+    assert!(
+        refinement[1]["valid_fraction"].as_f64().unwrap() > 0.3,
+        "{report}"
+    );
+    assert!(report["fused_points"].as_u64().unwrap() > 1000, "{report}");
 }

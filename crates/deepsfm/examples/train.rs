@@ -218,6 +218,12 @@ fn main() {
             let mut meta = BTreeMap::new();
             meta.insert("steps".into(), row.step.to_string());
             meta.insert("train_seed".into(), options.seed.to_string());
+            let trained = match options.net {
+                TrainNet::Depth => "depth",
+                TrainNet::Pose => "pose",
+                TrainNet::Both => "depth,pose",
+            };
+            meta.insert("trained".into(), trained.into());
             if let Some(v) = &last_val {
                 meta.insert("validation".into(), serde_json::to_string(v).unwrap());
             }

@@ -33,6 +33,7 @@ fn frame_scale(f: &Frame, nets: &Networks) -> f64 {
 pub struct FrameFeatures {
     depth: Vec<Tensor>,
     pose: Vec<Tensor>,
+    device: Device,
 }
 
 /// Computes every frame's features (once per iteration; they do not change with the depths or poses).
@@ -40,7 +41,7 @@ pub struct FrameFeatures {
 /// # Errors
 /// [`Error::Invalid`] when a frame is smaller than 128x128 or an op fails.
 pub fn frame_features(frames: &[Frame], nets: &Networks) -> Result<FrameFeatures> {
-    let dev = Device::Cpu;
+    let dev = nets.device.clone();
     let mut depth = Vec::with_capacity(frames.len());
     let mut pose = Vec::with_capacity(frames.len());
     for f in frames {
@@ -54,7 +55,11 @@ pub fn frame_features(frames: &[Frame], nets: &Networks) -> Result<FrameFeatures
         depth.push(nets.depth.features(&image).map_err(cerr)?);
         pose.push(nets.pose.features(&image).map_err(cerr)?);
     }
-    Ok(FrameFeatures { depth, pose })
+    Ok(FrameFeatures {
+        depth,
+        pose,
+        device: dev,
+    })
 }
 
 /// Depth of frame `i` from its sources' previous depths (scene units) and the current poses; returns the
@@ -78,7 +83,7 @@ pub fn learned_depth(
             vec![0.0; w * h],
         ));
     }
-    let dev = Device::Cpu;
+    let dev = features.device.clone();
     let scale = frame_scale(f, nets);
     let src_feats: Vec<Tensor> = sources.iter().map(|&j| features.depth[j].clone()).collect();
     let src_depths = sources
@@ -154,7 +159,7 @@ pub fn learned_pose(
     if sources.is_empty() {
         return Ok(f.cam_from_world);
     }
-    let dev = Device::Cpu;
+    let dev = features.device.clone();
     let scale = frame_scale(f, nets);
     let resized = |d: &DepthMap| d.resized_nearest(f.rgb.width, f.rgb.height);
     let ref_depth = depth_tensor(&resized(&depths[i]), scale, &dev)?;
@@ -186,5 +191,5 @@ pub fn learned_pose(
         UnitQuaternion::from_matrix(&euler_sxyz(&c.angles)),
         c.translation * scale,
     );
-    Ok(&delta * &f.cam_from_world)
+    Ok(delta * f.cam_from_world)
 }

@@ -211,9 +211,8 @@ pub fn refine_with(
                 let features = learned::frame_features(&frames, nets)?;
                 let mut next = Vec::with_capacity(frames.len());
                 let mut scores = Vec::with_capacity(frames.len());
-                for i in 0..frames.len() {
-                    let (d, c) =
-                        learned::learned_depth(&frames, &features, &depths, i, &sources[i], nets)?;
+                for (i, src) in sources.iter().enumerate() {
+                    let (d, c) = learned::learned_depth(&frames, &features, &depths, i, src, nets)?;
                     next.push(d);
                     scores.push(c);
                     tick();

@@ -23,6 +23,18 @@ pub use pose_net::{PoseCorrection, PoseNet, PoseNetConfig, PoseNetOutput};
 pub use volume::RelPose;
 pub use weights::{Networks, WeightsInfo};
 
+/// The device the networks run on: the first CUDA GPU when built with the `cuda` feature and one is
+/// present, otherwise the CPU.
+pub fn default_device() -> candle_core::Device {
+    #[cfg(feature = "cuda")]
+    {
+        if let Ok(d) = candle_core::Device::cuda_if_available(0) {
+            return d;
+        }
+    }
+    candle_core::Device::Cpu
+}
+
 /// Both subnets' configuration plus how scene units map to network units.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NetConfig {

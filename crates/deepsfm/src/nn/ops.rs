@@ -30,14 +30,17 @@ pub fn conv3d_reference(
     weight: &Tensor,
     padding: (usize, usize, usize),
 ) -> Result<Tensor> {
-    conv3d_taps(x, weight, None, padding)
+    conv3d_general(x, weight, padding, 1, 1)
 }
 
-fn conv3d_taps(
+/// A 3-D convolution (depth stride 1) as the sum over the depth taps of candle conv2d calls with the
+/// given spatial stride and dilation; the path used off the CPU.
+pub fn conv3d_general(
     x: &Tensor,
     weight: &Tensor,
-    bias: Option<&Tensor>,
     padding: (usize, usize, usize),
+    stride: usize,
+    dilation: usize,
 ) -> Result<Tensor> {
     let (b, c, d, h, w) = x.dims5()?;
     let (o, ci, kd, kh, kw) = weight.dims5()?;
@@ -65,7 +68,7 @@ fn conv3d_taps(
             .contiguous()?
             .reshape((b * d_out, c, h, w))?;
         let wk = weight.narrow(2, k, 1)?.squeeze(2)?.contiguous()?;
-        let y = slices.conv2d(&wk, ph, 1, 1, 1)?;
+        let y = slices.conv2d(&wk, ph, stride, dilation, 1)?;
         sum = Some(match sum {
             None => y,
             Some(s) => (s + y)?,
@@ -73,11 +76,9 @@ fn conv3d_taps(
     }
     let y = sum.ok_or_else(|| candle_core::Error::Msg("conv3d: empty kernel".into()))?;
     let (_, _, ho, wo) = y.dims4()?;
-    let y = y.reshape((b, d_out, o, ho, wo))?.permute((0, 2, 1, 3, 4))?;
-    match bias {
-        Some(bias) => y.broadcast_add(&bias.reshape((1, o, 1, 1, 1))?),
-        None => y.contiguous(),
-    }
+    y.reshape((b, d_out, o, ho, wo))?
+        .permute((0, 2, 1, 3, 4))?
+        .contiguous()
 }
 
 /// `AvgPool3d(kernel, stride = kernel)` in floor mode without padding: trailing slices that do not fill a

@@ -185,6 +185,10 @@ pub fn conv_unfold_chunked(
     if ci != c {
         candle_core::bail!("convolution: input has {c} channels, the kernel expects {ci}");
     }
+    if !x.device().is_cpu() {
+        // The custom op is CPU-only; on a GPU candle's own convolutions run (3-D as depth taps).
+        return super::ops::conv3d_general(x, weight, padding, stride, dilation);
+    }
     let x = x.contiguous()?;
     let x = if padding.0 > 0 {
         x.pad_with_zeros(2, padding.0, padding.0)?

@@ -23,6 +23,8 @@ pub struct Networks {
     pub pose: PoseNet,
     /// Their configuration.
     pub config: NetConfig,
+    /// The device their tensors live on.
+    pub device: Device,
 }
 
 /// What a weights file holds (the `sfm weights` inspection).
@@ -72,6 +74,7 @@ impl Networks {
             depth,
             pose,
             config: config.clone(),
+            device: device.clone(),
         })
     }
 
@@ -159,6 +162,7 @@ impl Networks {
             depth,
             pose,
             config: config.clone(),
+            device: device.clone(),
         })
     }
 

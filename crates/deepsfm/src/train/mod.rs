@@ -267,7 +267,7 @@ impl Trainer {
     /// # Errors
     /// [`Error::Invalid`] for a bad configuration.
     pub fn new(options: TrainOptions) -> Result<Self> {
-        let device = Device::Cpu;
+        let device = crate::nn::default_device();
         let varmap = VarMap::new();
         let nets = Networks::fresh(&options.config, &varmap, &device)?;
         seeded_init(&varmap, options.seed)?;
