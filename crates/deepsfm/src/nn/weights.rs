@@ -489,3 +489,44 @@ mod tests {
         );
     }
 }
+
+#[cfg(test)]
+mod shipped_tests {
+    use super::*;
+    use crate::train::data::{make_sample, validation_seed, DataOptions};
+
+    /// The embedded weights reproduce the model card's figures on validation sample 0 (stored in the
+    /// file's metadata by `examples/model_card.rs`, and quoted in MODEL.md).
+    #[test]
+    fn shipped_weights_reproduce_the_model_card() {
+        let (nets, info) = Networks::embedded(&Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(info.config, "lite");
+        let card: serde_json::Value = serde_json::from_str(
+            info.metadata
+                .get("validation_sample_0")
+                .unwrap_or_else(|| panic!("no validation_sample_0 in the shipped weights")),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let data = DataOptions {
+            near_depth: nets.config.near_depth,
+            ..DataOptions::default()
+        };
+        let s =
+            make_sample(validation_seed(0), &data, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+        let v = crate::train::validate_sample(&nets, &s).unwrap_or_else(|e| panic!("{e}"));
+        let card_abs_rel = card["abs_rel"].as_f64().unwrap_or(f64::NAN);
+        let card_delta1 = card["delta1"].as_f64().unwrap_or(f64::NAN);
+        assert!(
+            (v.abs_rel - card_abs_rel).abs() < 1e-4,
+            "abs_rel {} vs card {card_abs_rel}",
+            v.abs_rel
+        );
+        assert!(
+            (v.delta1 - card_delta1).abs() < 1e-3,
+            "delta1 {} vs card {card_delta1}",
+            v.delta1
+        );
+        // A trained network (the seeded initialisation scores abs_rel above 1).
+        assert!(v.abs_rel < 0.2, "abs_rel {}", v.abs_rel);
+    }
+}

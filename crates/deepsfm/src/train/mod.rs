@@ -335,20 +335,7 @@ impl Trainer {
     }
 
     fn pose_forward(&self, s: &Sample) -> candle_core::Result<crate::nn::PoseNetOutput> {
-        let net = &self.nets.pose;
-        let feats: Vec<Tensor> = s
-            .images
-            .iter()
-            .map(|i| net.features(i))
-            .collect::<candle_core::Result<_>>()?;
-        net.forward_features(
-            &feats[0],
-            &s.init_depths[0],
-            &feats[1..],
-            &s.init_depths[1..],
-            &s.k,
-            &s.init_poses,
-        )
+        pose_forward(&self.nets, s)
     }
 
     fn pose_loss(&self, s: &Sample) -> candle_core::Result<Tensor> {
@@ -442,93 +429,11 @@ impl Trainer {
     /// # Errors
     /// [`Error::Invalid`] when a tensor op fails.
     pub fn validate(&self) -> Result<Validation> {
-        let mut v = Validation::default();
-        let mut n = 0.0;
-        for i in 0..self.options.validation_samples as u64 {
-            let Ok(s) = make_sample(validation_seed(i), &self.options.data, &self.device) else {
-                continue;
-            };
-            let m = self.validate_sample(&s).map_err(cerr)?;
-            v.init_abs_rel += m.init_abs_rel;
-            v.abs_rel += m.abs_rel;
-            v.delta1 += m.delta1;
-            v.init_rotation_deg += m.init_rotation_deg;
-            v.rotation_deg += m.rotation_deg;
-            v.init_translation_rel += m.init_translation_rel;
-            v.translation_rel += m.translation_rel;
-            n += 1.0;
-        }
-        if n > 0.0 {
-            for x in [
-                &mut v.init_abs_rel,
-                &mut v.abs_rel,
-                &mut v.delta1,
-                &mut v.init_rotation_deg,
-                &mut v.rotation_deg,
-                &mut v.init_translation_rel,
-                &mut v.translation_rel,
-            ] {
-                *x /= n;
-            }
-        }
-        Ok(v)
-    }
-
-    /// Validation figures of one sample.
-    ///
-    /// # Errors
-    /// A failing tensor op.
-    pub fn validate_sample(&self, s: &Sample) -> candle_core::Result<Validation> {
-        let net = &self.nets.depth;
-        let feats: Vec<Tensor> = s
-            .images
-            .iter()
-            .map(|i| Ok(net.features(i)?.detach()))
-            .collect::<candle_core::Result<_>>()?;
-        let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
-        let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
-        let out = net.forward_features(
-            &feats[0],
-            &feats[1..],
-            &s.init_depths[1..],
-            &s.k,
-            &poses,
-            (h, w),
-        )?;
-        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
-        let (pred, gt, init) = (
-            flat(&out.depth)?,
-            flat(&s.gt_depths[0])?,
-            flat(&s.init_depths[0])?,
-        );
-        let mask = flat(&depth_mask(&s.gt_depths[0], &self.options.config)?)?;
-        let (mut ar, mut d1, mut iar, mut n, mut ni) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for i in 0..gt.len() {
-            if mask[i] < 0.5 {
-                continue;
-            }
-            let (p, g) = (f64::from(pred[i]), f64::from(gt[i]));
-            ar += (p - g).abs() / g;
-            d1 += f64::from(u8::from((p / g).max(g / p) < 1.25));
-            n += 1.0;
-            if init[i] > 0.0 {
-                iar += (f64::from(init[i]) - g).abs() / g;
-                ni += 1.0;
-            }
-        }
-        let po = self.pose_forward(s)?;
-        let c = po.correction;
-        let truth = s.correction;
-        let tau = s.init_poses[0].t.norm().max(1e-9);
-        Ok(Validation {
-            init_abs_rel: iar / f64::max(ni, 1.0),
-            abs_rel: ar / f64::max(n, 1.0),
-            delta1: d1 / f64::max(n, 1.0),
-            init_rotation_deg: rotation_deg(&truth.angles, &Vector3::zeros()),
-            rotation_deg: rotation_deg(&truth.angles, &c.angles),
-            init_translation_rel: truth.translation.norm() / tau,
-            translation_rel: (truth.translation - c.translation).norm() / tau,
-        })
+        validate_networks(
+            &self.nets,
+            &self.options.data,
+            self.options.validation_samples,
+        )
     }
 
     /// The current weights by name.
@@ -607,6 +512,124 @@ impl Trainer {
     pub fn export(&self, path: &Path, metadata: &BTreeMap<String, String>) -> Result<()> {
         save_weights(path, &self.weights()?, &self.options.config, metadata)
     }
+}
+
+/// The pose subnet on a sample's initial state.
+fn pose_forward(nets: &Networks, s: &Sample) -> candle_core::Result<crate::nn::PoseNetOutput> {
+    let net = &nets.pose;
+    let feats: Vec<Tensor> = s
+        .images
+        .iter()
+        .map(|i| net.features(i))
+        .collect::<candle_core::Result<_>>()?;
+    net.forward_features(
+        &feats[0],
+        &s.init_depths[0],
+        &feats[1..],
+        &s.init_depths[1..],
+        &s.k,
+        &s.init_poses,
+    )
+}
+
+/// Mean validation figures of `nets` over the first `samples` held-out samples.
+///
+/// # Errors
+/// [`Error::Invalid`] when a tensor op fails.
+pub fn validate_networks(
+    nets: &Networks,
+    data: &DataOptions,
+    samples: usize,
+) -> Result<Validation> {
+    let mut v = Validation::default();
+    let mut n = 0.0;
+    for i in 0..samples as u64 {
+        let Ok(s) = make_sample(validation_seed(i), data, &nets.device) else {
+            continue;
+        };
+        let m = validate_sample(nets, &s).map_err(cerr)?;
+        v.init_abs_rel += m.init_abs_rel;
+        v.abs_rel += m.abs_rel;
+        v.delta1 += m.delta1;
+        v.init_rotation_deg += m.init_rotation_deg;
+        v.rotation_deg += m.rotation_deg;
+        v.init_translation_rel += m.init_translation_rel;
+        v.translation_rel += m.translation_rel;
+        n += 1.0;
+    }
+    if n > 0.0 {
+        for x in [
+            &mut v.init_abs_rel,
+            &mut v.abs_rel,
+            &mut v.delta1,
+            &mut v.init_rotation_deg,
+            &mut v.rotation_deg,
+            &mut v.init_translation_rel,
+            &mut v.translation_rel,
+        ] {
+            *x /= n;
+        }
+    }
+    Ok(v)
+}
+
+/// Validation figures of `nets` on one sample: the depth subnet's abs_rel and δ<1.25 against the truth
+/// (the initial reference depth's abs_rel for comparison), the pose subnet's rotation and translation
+/// error of the reference correction (and the uncorrected error).
+///
+/// # Errors
+/// A failing tensor op.
+pub fn validate_sample(nets: &Networks, s: &Sample) -> candle_core::Result<Validation> {
+    let net = &nets.depth;
+    let feats: Vec<Tensor> = s
+        .images
+        .iter()
+        .map(|i| Ok(net.features(i)?.detach()))
+        .collect::<candle_core::Result<_>>()?;
+    let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
+    let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
+    let out = net.forward_features(
+        &feats[0],
+        &feats[1..],
+        &s.init_depths[1..],
+        &s.k,
+        &poses,
+        (h, w),
+    )?;
+    let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+    let (pred, gt, init) = (
+        flat(&out.depth)?,
+        flat(&s.gt_depths[0])?,
+        flat(&s.init_depths[0])?,
+    );
+    let mask = flat(&depth_mask(&s.gt_depths[0], &nets.config)?)?;
+    let (mut ar, mut d1, mut iar, mut n, mut ni) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..gt.len() {
+        if mask[i] < 0.5 {
+            continue;
+        }
+        let (p, g) = (f64::from(pred[i]), f64::from(gt[i]));
+        ar += (p - g).abs() / g;
+        d1 += f64::from(u8::from((p / g).max(g / p) < 1.25));
+        n += 1.0;
+        if init[i] > 0.0 {
+            iar += (f64::from(init[i]) - g).abs() / g;
+            ni += 1.0;
+        }
+    }
+    let po = pose_forward(nets, s)?;
+    let c = po.correction;
+    let truth = s.correction;
+    let tau = s.init_poses[0].t.norm().max(1e-9);
+    Ok(Validation {
+        init_abs_rel: iar / f64::max(ni, 1.0),
+        abs_rel: ar / f64::max(n, 1.0),
+        delta1: d1 / f64::max(n, 1.0),
+        init_rotation_deg: rotation_deg(&truth.angles, &Vector3::zeros()),
+        rotation_deg: rotation_deg(&truth.angles, &c.angles),
+        init_translation_rel: truth.translation.norm() / tau,
+        translation_rel: (truth.translation - c.translation).norm() / tau,
+    })
 }
 
 #[cfg(test)]

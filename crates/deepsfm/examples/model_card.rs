@@ -1,0 +1,47 @@
+//! Scores a weights file on the held-out validation samples and writes the figures into its metadata
+//! (`validation`: the mean over the 12 samples; `validation_sample_0`: sample 0 alone, which a test
+//! recomputes from the embedded weights), plus `KEY=VALUE` pairs given on the command line.
+//!
+//!     cargo run --release -p sfm-deepsfm --example model_card -- IN.safetensors OUT.safetensors [KEY=VALUE ...]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use std::path::Path;
+
+use sfm_deepsfm::nn::weights::save_weights;
+use sfm_deepsfm::nn::Networks;
+use sfm_deepsfm::train::data::{make_sample, validation_seed, DataOptions};
+use sfm_deepsfm::train::{validate_networks, validate_sample};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let (input, output) = (Path::new(&args[1]), Path::new(&args[2]));
+    let device = candle_core::Device::Cpu;
+    let (nets, info) = Networks::load(input, &device).unwrap_or_else(|e| panic!("{e}"));
+    let data = DataOptions {
+        near_depth: nets.config.near_depth,
+        ..DataOptions::default()
+    };
+    let all = validate_networks(&nets, &data, 12).unwrap();
+    let s0 = make_sample(validation_seed(0), &data, &device).unwrap();
+    let v0 = validate_sample(&nets, &s0).unwrap();
+    println!("validation (12 held-out samples): {all:?}");
+    println!("validation sample 0: {v0:?}");
+    let mut meta = info.metadata.clone();
+    meta.insert("validation".into(), serde_json::to_string(&all).unwrap());
+    meta.insert(
+        "validation_sample_0".into(),
+        serde_json::to_string(&v0).unwrap(),
+    );
+    for kv in &args[3..] {
+        if let Some((k, v)) = kv.split_once('=') {
+            meta.insert(k.into(), v.into());
+        }
+    }
+    let tensors = sfm_deepsfm::nn::weights::read_state_dict(input, &device).unwrap();
+    let tensors = tensors.into_iter().collect();
+    save_weights(output, &tensors, &nets.config, &meta).unwrap();
+    println!("wrote {}", output.display());
+}
