@@ -7,6 +7,8 @@
 # rendered scenes and none on the example photos. Prints markdown tables.
 #
 #   scripts/bench_pipeline.sh [WORKDIR]        (default target/bench-pipeline)
+#   SFM_ARGS="--refiner learned --iterations 4" scripts/bench_pipeline.sh target/bench-learned
+#                                              (extra `sfm reconstruct` options for every run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work=${1:-target/bench-pipeline}
@@ -20,7 +22,7 @@ run_one() { # NAME IMAGES GT [sfm options...]
     local ws="$work/$name.sfm"
     rm -rf "$ws" "$work/$name.ply" "$work/$name.glb"
     /usr/bin/time -f "%e %M" -o "$work/$name.time" "$sfm" -q reconstruct "$images" -o "$work/$name.ply" \
-        -o "$work/$name.glb" --workspace "$ws" "$@"
+        -o "$work/$name.glb" --workspace "$ws" "$@" ${SFM_ARGS:-}
     read -r secs kb < "$work/$name.time"
     local e; e=$("$sfm" eval "$ws" --gt "$gt")
     local colmap_t="-"
