@@ -36,14 +36,16 @@ pub struct FrameFeatures {
     device: Device,
 }
 
-/// Computes every frame's features (once per iteration; they do not change with the depths or poses).
+/// Computes every frame's depth-net features, and with `pose` its pose-net features (once per iteration;
+/// they do not change with the depths or poses).
 ///
 /// # Errors
 /// [`Error::Invalid`] when a frame is smaller than 128x128 or an op fails.
-pub fn frame_features(frames: &[Frame], nets: &Networks) -> Result<FrameFeatures> {
+pub fn frame_features(frames: &[Frame], nets: &Networks, pose: bool) -> Result<FrameFeatures> {
     let dev = nets.device.clone();
     let mut depth = Vec::with_capacity(frames.len());
-    let mut pose = Vec::with_capacity(frames.len());
+    let with_pose = pose;
+    let mut pose_feats = Vec::with_capacity(frames.len());
     for f in frames {
         if f.rgb.width < 128 || f.rgb.height < 128 {
             return Err(Error::Invalid(format!(
@@ -53,11 +55,13 @@ pub fn frame_features(frames: &[Frame], nets: &Networks) -> Result<FrameFeatures
         }
         let image = image_tensor(&f.rgb, &dev)?;
         depth.push(nets.depth.features(&image).map_err(cerr)?);
-        pose.push(nets.pose.features(&image).map_err(cerr)?);
+        if with_pose {
+            pose_feats.push(nets.pose.features(&image).map_err(cerr)?);
+        }
     }
     Ok(FrameFeatures {
         depth,
-        pose,
+        pose: pose_feats,
         device: dev,
     })
 }
@@ -156,7 +160,7 @@ pub fn learned_pose(
     nets: &Networks,
 ) -> Result<Rigid3> {
     let f = &frames[i];
-    if sources.is_empty() {
+    if sources.is_empty() || features.pose.len() != frames.len() {
         return Ok(f.cam_from_world);
     }
     let dev = features.device.clone();

@@ -208,7 +208,7 @@ pub fn refine_with(
                 (next, scores, rot, dec)
             }
             Aggregator::Learned { nets, pose } => {
-                let features = learned::frame_features(&frames, nets)?;
+                let features = learned::frame_features(&frames, nets, *pose)?;
                 let mut next = Vec::with_capacity(frames.len());
                 let mut scores = Vec::with_capacity(frames.len());
                 for (i, src) in sources.iter().enumerate() {
