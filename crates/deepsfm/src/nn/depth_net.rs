@@ -3,7 +3,7 @@
 //! averaged over sources; a context network refines each plane's cost; both costs are upsampled ×4 and
 //! regressed by soft-argmax over the planes to depth = min_depth·L / ī.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
@@ -235,9 +235,4 @@ impl DepthNet {
     pub fn features(&self, image: &Tensor) -> Result<Tensor> {
         self.features.forward(image)
     }
-}
-
-/// The mean of `x` over its last axis (used by tests and reports).
-pub fn mean_last(x: &Tensor) -> Result<Tensor> {
-    x.mean(D::Minus1)
 }

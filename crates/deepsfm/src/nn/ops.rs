@@ -6,7 +6,7 @@
 //!
 //! Volumes are `B x C x D x H x W`, as in PyTorch.
 
-use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_core::{Device, Result, Tensor};
 
 /// `Conv3d` with stride 1 and dilation 1: `weight` is `[out, in, kd, kh, kw]`, `padding` is (pd, ph, pw).
 /// Runs as unfold + matrix product ([`super::unfold::conv_unfold`]).
@@ -316,30 +316,6 @@ pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
 /// Softmax over `dim`.
 pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
     candle_nn::ops::softmax(x, dim)
-}
-
-/// A module that applies a closure (for stateless steps inside a sequence).
-pub struct Lambda<F: Fn(&Tensor) -> Result<Tensor>>(pub F);
-
-impl<F: Fn(&Tensor) -> Result<Tensor>> Module for Lambda<F> {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        (self.0)(x)
-    }
-}
-
-/// Zeros of `x`'s shape, dtype and device (helper for masks).
-pub fn zeros_like(x: &Tensor) -> Result<Tensor> {
-    Tensor::zeros(x.shape(), x.dtype(), x.device())
-}
-
-/// A scalar tensor.
-pub fn scalar(v: f32, device: &Device) -> Result<Tensor> {
-    Tensor::new(v, device)?.to_dtype(DType::F32)
-}
-
-/// Mean over the last axis keeping it (a common reduction in the heads).
-pub fn mean_last(x: &Tensor) -> Result<Tensor> {
-    x.mean_keepdim(D::Minus1)
 }
 
 #[cfg(test)]
