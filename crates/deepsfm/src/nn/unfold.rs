@@ -1,7 +1,7 @@
 //! Convolution as unfold (im2col) + one matrix product, with the unfold and its adjoint (fold) as candle
 //! custom ops so that both the forward pass and the gradient run as fast copies and gemm. candle's own CPU
 //! conv2d is slow for these narrow layers (its im2col copy dominates) and its backward goes through a
-//! direct transposed convolution; this path is ~3x faster forward and much faster backward here.
+//! direct transposed convolution (the lite depth 3D CNN: 0.5 s here against 0.9 s with conv2d taps).
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
