@@ -1,7 +1,7 @@
 //! Convolution as unfold (im2col) + one matrix product, with the unfold and its adjoint (fold) as candle
 //! custom ops so that both the forward pass and the gradient run as fast copies and gemm. candle's own CPU
 //! conv2d is slow for these narrow layers (its im2col copy dominates) and its backward goes through a
-//! direct transposed convolution (the lite depth 3D CNN: 0.5 s here against 0.9 s with conv2d taps).
+//! direct transposed convolution (a lite depth 3D CNN: 0.44–0.57 s here against 0.73–0.89 s with conv2d taps).
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
