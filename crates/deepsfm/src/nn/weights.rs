@@ -25,6 +25,8 @@ pub struct Networks {
     pub config: NetConfig,
     /// The device their tensors live on.
     pub device: Device,
+    /// Parameter counts of the depth and pose subnets (running statistics excluded).
+    parameters: (usize, usize),
 }
 
 /// What a weights file holds (the `sfm weights` inspection).
@@ -70,11 +72,13 @@ impl Networks {
     pub fn fresh(config: &NetConfig, varmap: &VarMap, device: &Device) -> Result<Self> {
         let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
         let (depth, pose) = build(&vb, config).map_err(|e| Error::Invalid(e.to_string()))?;
+        let shapes = varmap_shapes(varmap)?;
         Ok(Self {
             depth,
             pose,
             config: config.clone(),
             device: device.clone(),
+            parameters: parameter_counts(&shapes),
         })
     }
 
@@ -84,15 +88,9 @@ impl Networks {
     /// [`Error::Invalid`] for an inconsistent configuration.
     pub fn expected(config: &NetConfig) -> Result<BTreeMap<String, Vec<usize>>> {
         let varmap = VarMap::new();
-        Self::fresh(config, &varmap, &Device::Cpu)?;
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
-        Ok(data
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().dims().to_vec()))
-            .collect())
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        build(&vb, config).map_err(|e| Error::Invalid(e.to_string()))?;
+        varmap_shapes(&varmap)
     }
 
     /// Networks from named tensors, after checking that every key and shape `config` needs is present.
@@ -163,6 +161,7 @@ impl Networks {
             pose,
             config: config.clone(),
             device: device.clone(),
+            parameters: parameter_counts(&expected),
         })
     }
 
@@ -269,29 +268,39 @@ impl Networks {
 
     /// Parameters of the depth subnet.
     pub fn depth_parameters(&self) -> usize {
-        count_parameters(&self.config, "depth.")
+        self.parameters.0
     }
 
     /// Parameters of the pose subnet.
     pub fn pose_parameters(&self) -> usize {
-        count_parameters(&self.config, "pose.")
+        self.parameters.1
     }
 }
 
-/// Parameter count (running statistics excluded) under `prefix`.
-fn count_parameters(config: &NetConfig, prefix: &str) -> usize {
-    Networks::expected(config)
-        .map(|e| {
-            e.iter()
-                .filter(|(k, _)| {
-                    k.starts_with(prefix)
-                        && !k.ends_with("running_mean")
-                        && !k.ends_with("running_var")
-                })
-                .map(|(_, s)| s.iter().product::<usize>())
-                .sum()
-        })
-        .unwrap_or(0)
+/// Every variable's name and shape.
+fn varmap_shapes(varmap: &VarMap) -> Result<BTreeMap<String, Vec<usize>>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
+    Ok(data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().dims().to_vec()))
+        .collect())
+}
+
+/// Parameter counts (running statistics excluded) of the depth and pose subnets.
+fn parameter_counts(shapes: &BTreeMap<String, Vec<usize>>) -> (usize, usize) {
+    let count = |prefix: &str| {
+        shapes
+            .iter()
+            .filter(|(k, _)| {
+                k.starts_with(prefix) && !k.ends_with("running_mean") && !k.ends_with("running_var")
+            })
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
+    };
+    (count("depth."), count("pose."))
 }
 
 /// A state_dict from a PyTorch checkpoint (zip format; `state_dict` key or a bare dict) or a safetensors
@@ -414,9 +423,7 @@ mod tests {
             assert_eq!(&expected[k], s, "{k}");
         }
         // Parameter counts of architecture.md §8.
-        let count = |p: &str| count_parameters(&NetConfig::official(), p);
-        assert_eq!(count("depth."), 4_192_160);
-        assert_eq!(count("pose."), 33_421_456);
+        assert_eq!(parameter_counts(&expected), (4_192_160, 33_421_456));
     }
 
     #[test]

@@ -380,40 +380,30 @@ impl Trainer {
         }
         let sample =
             sample.ok_or_else(|| Error::Invalid(format!("step {t}: no renderable sample")))?;
-        let (mut depth_loss, mut pose_loss) = (f64::NAN, f64::NAN);
-        let wd = self.options.weight_decay;
-        match which {
-            TrainNet::Depth => {
-                let loss = self.depth_loss(&sample).map_err(cerr)?;
-                depth_loss = f64::from(loss.to_scalar::<f32>().map_err(cerr)?);
-                let grads = loss.backward().map_err(cerr)?;
-                self.adam_depth.step(
-                    &grads,
-                    t.div_ceil(if self.options.net == TrainNet::Both {
-                        2
-                    } else {
-                        1
-                    }),
-                    lr,
-                    wd,
-                )?;
-            }
-            _ => {
-                let loss = self.pose_loss(&sample).map_err(cerr)?;
-                pose_loss = f64::from(loss.to_scalar::<f32>().map_err(cerr)?);
-                let grads = loss.backward().map_err(cerr)?;
-                self.adam_pose.step(
-                    &grads,
-                    t.div_ceil(if self.options.net == TrainNet::Both {
-                        2
-                    } else {
-                        1
-                    }),
-                    lr,
-                    wd,
-                )?;
-            }
-        }
+        let (loss, depth_step) = match which {
+            TrainNet::Depth => (self.depth_loss(&sample), true),
+            _ => (self.pose_loss(&sample), false),
+        };
+        let loss = loss.map_err(cerr)?;
+        let value = f64::from(loss.to_scalar::<f32>().map_err(cerr)?);
+        let grads = loss.backward().map_err(cerr)?;
+        // Each subnet's own step count (alternating halves it when both train).
+        let net_step = if self.options.net == TrainNet::Both {
+            t.div_ceil(2)
+        } else {
+            t
+        };
+        let adam = if depth_step {
+            &mut self.adam_depth
+        } else {
+            &mut self.adam_pose
+        };
+        adam.step(&grads, net_step, lr, self.options.weight_decay)?;
+        let (depth_loss, pose_loss) = if depth_step {
+            (value, f64::NAN)
+        } else {
+            (f64::NAN, value)
+        };
         self.step = t;
         Ok(LogRow {
             step: t,
