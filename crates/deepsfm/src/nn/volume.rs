@@ -94,7 +94,7 @@ pub fn depth_volume(
     mode: SampleMode,
     round_half_pixel: bool,
 ) -> Result<Tensor> {
-    let (_, c, h, w) = ref_feat.dims4()?;
+    let (_, _, h, w) = ref_feat.dims4()?;
     let l = planes.len();
     let kf = scale_intrinsics(k, factor);
     let k_inv = kf
@@ -117,20 +117,14 @@ pub fn depth_volume(
             &mut proj,
         );
     }
-    let grid = vec![grid];
-    let dev = ref_feat.device();
-    let warped_feat = grid_sample(src_feat, &grid, mode)?.reshape((1, c, l, h, w))?;
-    let depth_small = resize_bilinear(src_depth, h, w)?;
-    let warped_depth = grid_sample(&depth_small, &grid, mode)?.reshape((1, 1, l, h, w))?;
-    // Clamp the projected depth per plane to [1e-3, max(warped depth of that plane) + 10].
-    let upper = (warped_depth.flatten_from(3)?.max_keepdim(3)? + 10.0)?.unsqueeze(4)?;
-    let proj = Tensor::from_vec(proj, (1, 1, l, h, w), dev)?
-        .broadcast_minimum(&upper)?
-        .maximum(1e-3)?;
-    let ref_rep = ref_feat.unsqueeze(2)?.broadcast_as((1, c, l, h, w))?;
-    Tensor::cat(
-        &[&ref_rep.contiguous()?, &warped_feat, &proj, &warped_depth],
-        1,
+    assemble(
+        ref_feat,
+        src_feat,
+        src_depth,
+        grid,
+        proj,
+        (mode, mode),
+        ClampScope::PerSlice,
     )
 }
 
@@ -147,7 +141,7 @@ pub fn pose_volume(
     hypotheses: &[RelPose],
     depth_mode: SampleMode,
 ) -> Result<Tensor> {
-    let (_, c, h, w) = ref_feat.dims4()?;
+    let (_, _, h, w) = ref_feat.dims4()?;
     let n = hypotheses.len();
     let kf = scale_intrinsics(k, factor);
     let k_inv = kf
@@ -173,14 +167,54 @@ pub fn pose_volume(
             &mut proj,
         );
     }
+    assemble(
+        ref_feat,
+        src_feat,
+        src_depth,
+        grid,
+        proj,
+        (SampleMode::Bilinear, depth_mode),
+        ClampScope::Whole,
+    )
+}
+
+/// Over what the projected depth's upper clamp (max warped depth + 10) is taken.
+enum ClampScope {
+    /// Each hypothesis slice on its own (the D-CV: one call per plane in the official code).
+    PerSlice,
+    /// The whole volume (the P-CV).
+    Whole,
+}
+
+/// The shared tail of both volumes: source features and the source's depth (resized to the feature map)
+/// sampled at `grid`, the clamped projected depth, and the reference features repeated over the `N`
+/// hypothesis slices, stacked as `1 x (2C+2) x N x h x w`.
+fn assemble(
+    ref_feat: &Tensor,
+    src_feat: &Tensor,
+    src_depth: &Tensor,
+    grid: Vec<[f32; 2]>,
+    proj: Vec<f32>,
+    (feat_mode, depth_mode): (SampleMode, SampleMode),
+    clamp: ClampScope,
+) -> Result<Tensor> {
+    let (_, c, h, w) = ref_feat.dims4()?;
+    let n = grid.len() / (h * w);
     let grid = vec![grid];
-    let dev = ref_feat.device();
-    let warped_feat =
-        grid_sample(src_feat, &grid, SampleMode::Bilinear)?.reshape((1, c, n, h, w))?;
+    let warped_feat = grid_sample(src_feat, &grid, feat_mode)?.reshape((1, c, n, h, w))?;
     let depth_small = resize_bilinear(src_depth, h, w)?;
     let warped_depth = grid_sample(&depth_small, &grid, depth_mode)?.reshape((1, 1, n, h, w))?;
-    let upper = (warped_depth.max_all()?.to_scalar::<f32>()? + 10.0).max(1e-3);
-    let proj = Tensor::from_vec(proj, (1, 1, n, h, w), dev)?.clamp(1e-3f32, upper)?;
+    let proj = Tensor::from_vec(proj, (1, 1, n, h, w), ref_feat.device())?;
+    let proj = match clamp {
+        ClampScope::PerSlice => {
+            let upper = (warped_depth.flatten_from(3)?.max_keepdim(3)? + 10.0)?.unsqueeze(4)?;
+            proj.broadcast_minimum(&upper)?.maximum(1e-3)?
+        }
+        ClampScope::Whole => {
+            let upper = (warped_depth.max_all()?.to_scalar::<f32>()? + 10.0).max(1e-3);
+            proj.clamp(1e-3f32, upper)?
+        }
+    };
     let ref_rep = ref_feat.unsqueeze(2)?.broadcast_as((1, c, n, h, w))?;
     Tensor::cat(
         &[&ref_rep.contiguous()?, &warped_feat, &proj, &warped_depth],
