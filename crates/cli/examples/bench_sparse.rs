@@ -1,5 +1,6 @@
 //! Sparse reconstruction on a rendered data set (`sfm synth` layout): per-step wall time and pose accuracy
-//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided] [--pairs] [--out MODEL_DIR] [--seed S]`
+//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided] [--pairs] [--out MODEL_DIR] [--seed S]`;
+//! `--pairs` prints, per verified pair, its true correspondences (by the true depth), model and rotation error.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -68,18 +69,77 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let verified = verify_matches(&cameras, &camera_of, &features, &putative, &so, &progress);
     let t_verify = t.elapsed().as_secs_f64();
     if args.iter().any(|a| a == "--pairs") {
+        // Per verified pair: how many inliers are true correspondences (by the true depth and poses), the
+        // two-view model and the error of its relative rotation; exposes pairs verified on repeated texture.
+        let truth_pose = |i: usize| {
+            truth
+                .view_by_name(&images[i].name)
+                .and_then(|(_, v)| v.cam_from_world)
+        };
+        let truth_cam = *truth.cameras.values().next().ok_or("no camera")?;
+        let depths: Vec<sfm_core::DepthMap> = images
+            .iter()
+            .map(|im| {
+                let stem = im.name.rsplit_once('.').map_or(im.name.as_str(), |s| s.0);
+                sfm_core::io::npy::read_depth_npy(&dir.join("depth").join(format!("{stem}.npy")))
+            })
+            .collect::<Result<_, _>>()?;
+        let kp = |i: usize| -> Vec<nalgebra::Point2<f64>> {
+            features[i]
+                .keypoints
+                .iter()
+                .map(|k| nalgebra::Point2::new(f64::from(k.x), f64::from(k.y)))
+                .collect()
+        };
         for (p, v) in putative.iter().filter_map(|p| {
             verified
                 .iter()
                 .find(|v| v.view1 == p.view1 && v.view2 == p.view2)
                 .map(|v| (p, v))
         }) {
+            let (i, j) = (p.view1 as usize - 1, p.view2 as usize - 1);
+            // Correct: the first keypoint, back-projected with the true depth, lands within 2 px of the second.
+            let correct = truth_pose(i).zip(truth_pose(j)).map_or(0, |(pa, pb)| {
+                let rel = pb * pa.inverse();
+                let depth = &depths[i];
+                v.matches
+                    .iter()
+                    .filter(|m| {
+                        let a = &features[i].keypoints[m.idx1 as usize];
+                        let b = &features[j].keypoints[m.idx2 as usize];
+                        let Some(d) = depth.get(a.x as u32, a.y as u32).filter(|d| *d > 0.0) else {
+                            return false;
+                        };
+                        let ray = truth_cam.ray_in_cam(nalgebra::Point2::new(f64::from(a.x), f64::from(a.y)));
+                        let p = rel.transform_vector_point(&(ray / ray.z * f64::from(d)));
+                        truth_cam.project(&p).is_some_and(|x| {
+                            (x - nalgebra::Point2::new(f64::from(b.x), f64::from(b.y))).norm() < 2.0
+                        })
+                    })
+                    .count()
+            });
+            let g = sfm_init::verify_pair(
+                &cameras[&camera_of[i]],
+                &kp(i),
+                &cameras[&camera_of[j]],
+                &kp(j),
+                &p.matches,
+                &so.verify,
+            );
+            let rot_err = g.cam2_from_cam1.zip(truth_pose(i).zip(truth_pose(j))).map(|(e, (a, b))| {
+                let rel = b * a.inverse();
+                e.rotation.angle_to(&rel.rotation).to_degrees()
+            });
             println!(
-                "pair {} {} putative {} verified {}",
+                "pair {} {} putative {} verified {} true {} model {:?} rotation error {:?} q {:?}",
                 p.view1,
                 p.view2,
                 p.matches.len(),
-                v.matches.len()
+                v.matches.len(),
+                correct,
+                g.model,
+                rot_err,
+                g.cam2_from_cam1.map(|p| p.rotation.coords.as_slice().to_vec())
             );
         }
     }
