@@ -83,25 +83,33 @@ impl Plane {
         let kernel = gaussian_kernel(sigma);
         let r = kernel.len() / 2;
         let (w, h) = (self.width, self.height);
-        // Horizontal pass into `tmp`.
+        // Horizontal pass into `tmp`, a few rows per task so one padded row buffer serves them all.
         let mut tmp = Plane::zeros(w, h);
-        tmp.data.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-            let src = &self.data[y * w..(y + 1) * w];
-            let mut padded = vec![0.0f32; w + 2 * r];
-            padded[..r].fill(src[0]);
-            padded[r..r + w].copy_from_slice(src);
-            padded[r + w..].fill(src[w - 1]);
-            // Symmetric kernel: k[r] p[x] + sum_t k[t] (p[x - r + t] + p[x + r - t]), half the multiplies.
-            for (o, &p) in out.iter_mut().zip(&padded[r..r + w]) {
-                *o = kernel[r] * p;
-            }
-            for (t, &k) in kernel[..r].iter().enumerate() {
-                let (left, right) = (&padded[t..t + w], &padded[2 * r - t..2 * r - t + w]);
-                for ((o, &a), &b) in out.iter_mut().zip(left).zip(right) {
-                    *o += k * (a + b);
+        let rows_per_task = (16_384 / w).clamp(1, 64);
+        tmp.data
+            .par_chunks_mut(w * rows_per_task)
+            .enumerate()
+            .for_each(|(c, rows)| {
+                let mut padded = vec![0.0f32; w + 2 * r];
+                for (i, out) in rows.chunks_exact_mut(w).enumerate() {
+                    let y = c * rows_per_task + i;
+                    let src = &self.data[y * w..(y + 1) * w];
+                    padded[..r].fill(src[0]);
+                    padded[r..r + w].copy_from_slice(src);
+                    padded[r + w..].fill(src[w - 1]);
+                    // Symmetric kernel: k[r] p[x] + sum_t k[t] (p[x - r + t] + p[x + r - t]), half the
+                    // multiplies. Equal-length slices indexed by one counter, so the loops vectorise.
+                    scale_into(out, &padded[r..r + w], kernel[r]);
+                    for (t, &k) in kernel[..r].iter().enumerate() {
+                        add_pair_scaled(
+                            out,
+                            &padded[t..t + w],
+                            &padded[2 * r - t..2 * r - t + w],
+                            k,
+                        );
+                    }
                 }
-            }
-        });
+            });
         // Vertical pass: each output row is a weighted sum of input rows.
         let mut out = Plane::zeros(w, h);
         let source_row = |t: usize, y: usize| {
@@ -109,17 +117,32 @@ impl Plane {
             &tmp.data[sy * w..(sy + 1) * w]
         };
         out.data.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for (o, &p) in row.iter_mut().zip(source_row(r, y)) {
-                *o = kernel[r] * p;
-            }
+            scale_into(row, source_row(r, y), kernel[r]);
             for (t, &k) in kernel[..r].iter().enumerate() {
-                let (above, below) = (source_row(t, y), source_row(2 * r - t, y));
-                for ((o, &a), &b) in row.iter_mut().zip(above).zip(below) {
-                    *o += k * (a + b);
-                }
+                add_pair_scaled(row, source_row(t, y), source_row(2 * r - t, y), k);
             }
         });
         out
+    }
+}
+
+/// `out = k * a` (equal lengths).
+#[inline]
+fn scale_into(out: &mut [f32], a: &[f32], k: f32) {
+    let n = out.len();
+    let a = &a[..n];
+    for x in 0..n {
+        out[x] = k * a[x];
+    }
+}
+
+/// `out += k * (a + b)` (equal lengths).
+#[inline]
+fn add_pair_scaled(out: &mut [f32], a: &[f32], b: &[f32], k: f32) {
+    let n = out.len();
+    let (a, b) = (&a[..n], &b[..n]);
+    for x in 0..n {
+        out[x] += k * (a[x] + b[x]);
     }
 }
 
@@ -177,8 +200,13 @@ impl Octave {
                         &g.data[y * w..(y + 1) * w],
                         &g.data[(y + 1) * w..(y + 2) * w],
                     );
-                    for x in 1..w - 1 {
-                        let dx = row[x + 1] - row[x - 1];
+                    // Samples 1..w-1 as equal-length slices, so the loop vectorises.
+                    let n = w - 2;
+                    let (left, right) = (&row[..n], &row[2..n + 2]);
+                    let (up, down) = (&up[1..n + 1], &down[1..n + 1]);
+                    let (m, o) = (&mut m[1..n + 1], &mut o[1..n + 1]);
+                    for x in 0..n {
+                        let dx = right[x] - left[x];
                         let dy = down[x] - up[x];
                         m[x] = (dx * dx + dy * dy).sqrt();
                         o[x] = fast_atan2(dy, dx);

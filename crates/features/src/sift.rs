@@ -194,10 +194,25 @@ fn detect_octave(oi: usize, oct: &Octave, layers: usize, o: &SiftOptions) -> Vec
         .par_iter()
         .flat_map_iter(|&(l, y)| {
             let (below, cur, above) = (&oct.dogs[l - 1], &oct.dogs[l], &oct.dogs[l + 1]);
+            // Branch-free prefilter over the row (vectorised): above the threshold and an extremum of its
+            // two horizontal neighbours; only those get the full 26-neighbour test.
+            let row = &cur.data[y * w..(y + 1) * w];
+            let n = w - 2 * BORDER;
+            let (left, mid, right) = (
+                &row[BORDER - 1..BORDER - 1 + n],
+                &row[BORDER..BORDER + n],
+                &row[BORDER + 1..BORDER + 1 + n],
+            );
+            let mut candidate = vec![false; n];
+            for t in 0..n {
+                let v = mid[t];
+                let peak = (v >= left[t] && v >= right[t]) || (v <= left[t] && v <= right[t]);
+                candidate[t] = v.abs() > pre && peak;
+            }
             let mut found = Vec::new();
-            for x in BORDER..w - BORDER {
+            for x in (BORDER..w - BORDER).filter(|&x| candidate[x - BORDER]) {
                 let v = cur.at(x, y);
-                if v.abs() <= pre || !is_extremum(below, cur, above, x, y, v) {
+                if !is_extremum(below, cur, above, x, y, v) {
                     continue;
                 }
                 if let Some(e) = refine(oi, oct, l, x, y, layers, o) {
@@ -486,39 +501,85 @@ fn descriptor(
     const COL_STRIDE: usize = DESC_BINS + 2;
     const ROW_STRIDE: usize = (DESC_WIDTH + 2) * COL_STRIDE;
     let idx = |r: usize, c: usize, o: usize| r * ROW_STRIDE + c * COL_STRIDE + o;
+    // Per row: a branch-free pass computing every sample's bins and weight (zero outside the grid), which
+    // the compiler vectorises, then the scalar trilinear scatter.
+    let row_len = 2 * radius as usize + 1;
+    let (mut rbins, mut cbins, mut obins, mut mags) = (
+        vec![0.0f32; row_len],
+        vec![0.0f32; row_len],
+        vec![0.0f32; row_len],
+        vec![0.0f32; row_len],
+    );
     for i in -radius..=radius {
         let y = cy + i;
         if y < 1 || y >= g.height as i64 - 1 {
             continue;
         }
-        for j in -radius..=radius {
-            let x = cx + j;
-            if x < 1 || x >= g.width as i64 - 1 {
-                continue;
+        // The samples of this row inside the rotated grid form one interval of j (each of the two rotated
+        // coordinates is linear in j and must lie in (-(d + 1) / 2, (d + 1) / 2)); widened by a sample so
+        // the exact test below still decides at its ends.
+        let py = i as f32 - fy;
+        let half = 0.5 * (d + 1.0);
+        let (mut lo, mut hi) = (-radius as f32, radius as f32);
+        for (slope, offset) in [(cos_t, py * sin_t), (-sin_t, py * cos_t)] {
+            if slope.abs() > f32::EPSILON {
+                let (a, b) = ((-half - offset) / slope, (half - offset) / slope);
+                lo = lo.max(a.min(b) + fx - 1.0);
+                hi = hi.min(a.max(b) + fx + 1.0);
             }
+        }
+        if lo > hi {
+            continue;
+        }
+        // Columns 1..width-1 only (the gradients are zero on the border).
+        let j0 = (lo.floor() as i64).max(-radius).max(1 - cx);
+        let j1 = (hi.ceil() as i64).min(radius).min(g.width as i64 - 2 - cx);
+        if j0 > j1 {
+            continue;
+        }
+        let len = (j1 - j0 + 1) as usize;
+        let start = y as usize * g.width + (cx + j0) as usize;
+        let (row_mag, row_ori) = (&gm.data[start..start + len], &go.data[start..start + len]);
+        let row_w = &wx[(j0 + radius) as usize..(j0 + radius) as usize + len];
+        let w_row = wy[(i + radius) as usize];
+        let (rb, cb, ob, mg) = (
+            &mut rbins[..len],
+            &mut cbins[..len],
+            &mut obins[..len],
+            &mut mags[..len],
+        );
+        for t in 0..len {
             // Position relative to the sub-pixel keypoint, rotated into the keypoint frame.
-            let (px, py) = (j as f32 - fx, i as f32 - fy);
+            let px = (j0 + t as i64) as f32 - fx;
             let x_rot = px * cos_t + py * sin_t;
             let y_rot = -px * sin_t + py * cos_t;
             let rbin = y_rot + d / 2.0 - 0.5;
             let cbin = x_rot + d / 2.0 - 0.5;
-            if rbin <= -1.0 || rbin >= d || cbin <= -1.0 || cbin >= d {
-                continue;
-            }
-            let k = y as usize * g.width + x as usize;
-            let mag = gm.data[k] * wy[(i + radius) as usize] * wx[(j + radius) as usize];
+            let inside = rbin > -1.0 && rbin < d && cbin > -1.0 && cbin < d;
             // Both angles lie in (-pi, pi] resp. [0, 2 pi): one wrap suffices.
-            let mut rel = go.data[k] - angle;
-            if rel < 0.0 {
-                rel += std::f32::consts::TAU;
-            }
-            if rel < 0.0 {
-                rel += std::f32::consts::TAU;
-            }
-            let mut obin = rel * (n / std::f32::consts::TAU);
-            if obin >= n {
-                obin -= n;
-            }
+            let mut rel = row_ori[t] - angle;
+            rel = if rel < 0.0 {
+                rel + std::f32::consts::TAU
+            } else {
+                rel
+            };
+            rel = if rel < 0.0 {
+                rel + std::f32::consts::TAU
+            } else {
+                rel
+            };
+            let obin = rel * (n / std::f32::consts::TAU);
+            ob[t] = if obin >= n { obin - n } else { obin };
+            rb[t] = if inside { rbin } else { 0.0 };
+            cb[t] = if inside { cbin } else { 0.0 };
+            mg[t] = if inside {
+                row_mag[t] * w_row * row_w[t]
+            } else {
+                0.0
+            };
+        }
+        for t in 0..len {
+            let (rbin, cbin, obin, mag) = (rb[t], cb[t], ob[t], mg[t]);
             let (r0, c0, o0) = (rbin.floor(), cbin.floor(), obin.floor());
             let (dr, dc, dob) = (rbin - r0, cbin - c0, obin - o0);
             let (r0, c0, o0) = ((r0 + 1.0) as usize, (c0 + 1.0) as usize, o0 as usize);
