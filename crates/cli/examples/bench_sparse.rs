@@ -110,7 +110,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         let Some(d) = depth.get(a.x as u32, a.y as u32).filter(|d| *d > 0.0) else {
                             return false;
                         };
-                        let ray = truth_cam.ray_in_cam(nalgebra::Point2::new(f64::from(a.x), f64::from(a.y)));
+                        let ray = truth_cam
+                            .ray_in_cam(nalgebra::Point2::new(f64::from(a.x), f64::from(a.y)));
                         let p = rel.transform_vector_point(&(ray / ray.z * f64::from(d)));
                         truth_cam.project(&p).is_some_and(|x| {
                             (x - nalgebra::Point2::new(f64::from(b.x), f64::from(b.y))).norm() < 2.0
@@ -126,10 +127,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 &p.matches,
                 &so.verify,
             );
-            let rot_err = g.cam2_from_cam1.zip(truth_pose(i).zip(truth_pose(j))).map(|(e, (a, b))| {
-                let rel = b * a.inverse();
-                e.rotation.angle_to(&rel.rotation).to_degrees()
-            });
+            let rot_err =
+                g.cam2_from_cam1
+                    .zip(truth_pose(i).zip(truth_pose(j)))
+                    .map(|(e, (a, b))| {
+                        let rel = b * a.inverse();
+                        e.rotation.angle_to(&rel.rotation).to_degrees()
+                    });
             println!(
                 "pair {} {} putative {} verified {} true {} model {:?} rotation error {:?} q {:?}",
                 p.view1,
@@ -139,7 +143,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 correct,
                 g.model,
                 rot_err,
-                g.cam2_from_cam1.map(|p| p.rotation.coords.as_slice().to_vec())
+                g.cam2_from_cam1
+                    .map(|p| p.rotation.coords.as_slice().to_vec())
             );
         }
     }

@@ -18,10 +18,6 @@ use sfm_core::synthetic::{write_dataset, RenderedView, SceneKind, SceneOptions, 
 use sfm_core::{Descriptors, Features};
 use sfm_features::{detect_and_describe, match_descriptors, Backend, FeatureOptions, MatchOptions};
 
-// As in the `sfm` binary (see its main.rs): large buffers are recycled instead of page-faulted in anew.
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 const SIZES: [(u32, u32); 2] = [(640, 480), (1024, 768)];
 const VIEWS: usize = 20;
 /// Frame offsets of the small, medium and wide baselines (the room walk moves ~0.17 m per frame).

@@ -14,10 +14,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .filter(|p| p.extension().is_some_and(|x| x == "png"))
         .collect();
     paths.sort();
+    let t = Instant::now();
     let images: Vec<_> = paths
         .iter()
         .map(|p| sfm_core::image::load_rgb_f32(p))
         .collect::<Result<_, _>>()?;
+    println!(
+        "decoding: {:.4} s / image",
+        t.elapsed().as_secs_f64() / paths.len().max(1) as f64
+    );
     let options = FeatureOptions::default();
     for r in 0..repeats {
         let t = Instant::now();
