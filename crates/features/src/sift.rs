@@ -504,12 +504,14 @@ fn descriptor(
     // Per row: a branch-free pass computing every sample's bins and weight (zero outside the grid), which
     // the compiler vectorises, then the scalar trilinear scatter.
     let row_len = 2 * radius as usize + 1;
-    let (mut rbins, mut cbins, mut obins, mut mags) = (
+    // Per sample: fractional row, column and orientation bin, weighted magnitude, base histogram index.
+    let (mut row_fracs, mut col_fracs, mut ori_fracs, mut weights) = (
         vec![0.0f32; row_len],
         vec![0.0f32; row_len],
         vec![0.0f32; row_len],
         vec![0.0f32; row_len],
     );
+    let mut bases = vec![0u32; row_len];
     for i in -radius..=radius {
         let y = cy + i;
         if y < 1 || y >= g.height as i64 - 1 {
@@ -542,12 +544,13 @@ fn descriptor(
         let (row_mag, row_ori) = (&gm.data[start..start + len], &go.data[start..start + len]);
         let row_w = &wx[(j0 + radius) as usize..(j0 + radius) as usize + len];
         let w_row = wy[(i + radius) as usize];
-        let (rb, cb, ob, mg) = (
-            &mut rbins[..len],
-            &mut cbins[..len],
-            &mut obins[..len],
-            &mut mags[..len],
+        let (fr, fc, fo, wm) = (
+            &mut row_fracs[..len],
+            &mut col_fracs[..len],
+            &mut ori_fracs[..len],
+            &mut weights[..len],
         );
+        let base = &mut bases[..len];
         for t in 0..len {
             // Position relative to the sub-pixel keypoint, rotated into the keypoint frame.
             let px = (j0 + t as i64) as f32 - fx;
@@ -569,23 +572,26 @@ fn descriptor(
                 rel
             };
             let obin = rel * (n / std::f32::consts::TAU);
-            ob[t] = if obin >= n { obin - n } else { obin };
-            rb[t] = if inside { rbin } else { 0.0 };
-            cb[t] = if inside { cbin } else { 0.0 };
-            mg[t] = if inside {
+            let obin = if obin >= n { obin - n } else { obin };
+            let (rbin, cbin) = if inside { (rbin, cbin) } else { (0.0, 0.0) };
+            let (r0, c0, o0) = (rbin.floor(), cbin.floor(), obin.floor());
+            fr[t] = rbin - r0;
+            fc[t] = cbin - c0;
+            fo[t] = obin - o0;
+            base[t] = ((r0 + 1.0) as u32 * ROW_STRIDE as u32)
+                + ((c0 + 1.0) as u32 * COL_STRIDE as u32)
+                + o0 as u32;
+            wm[t] = if inside {
                 row_mag[t] * w_row * row_w[t]
             } else {
                 0.0
             };
         }
         for t in 0..len {
-            let (rbin, cbin, obin, mag) = (rb[t], cb[t], ob[t], mg[t]);
-            let (r0, c0, o0) = (rbin.floor(), cbin.floor(), obin.floor());
-            let (dr, dc, dob) = (rbin - r0, cbin - c0, obin - o0);
-            let (r0, c0, o0) = ((r0 + 1.0) as usize, (c0 + 1.0) as usize, o0 as usize);
+            let (dr, dc, dob, mag) = (fr[t], fc[t], fo[t], wm[t]);
             // The eight trilinear neighbours sit at fixed offsets from one base index: one bounds check.
-            let base = idx(r0, c0, o0);
-            let Some(h) = hist.get_mut(base..base + ROW_STRIDE + COL_STRIDE + 2) else {
+            let b = base[t] as usize;
+            let Some(h) = hist.get_mut(b..b + ROW_STRIDE + COL_STRIDE + 2) else {
                 continue;
             };
             let (v_r0, v_r1) = (mag * (1.0 - dr), mag * dr);
