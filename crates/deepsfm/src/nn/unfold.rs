@@ -159,8 +159,10 @@ impl CustomOp1 for Fold {
 }
 
 /// Convolution of `x` (`B x C x D x H x W`, f32) with `weight` (`O x C x kd x kh x kw`): unfold, then one
-/// batched matrix product; output `B x O x D' x H' x W'`. Splits the depth axis into chunks when the
-/// columns would exceed `max_cols` floats (bounded memory in inference).
+/// batched matrix product; output `B x O x D' x H' x W'`. Splits the depth axis into chunks of at most 4M
+/// column floats (16 MB): memory stays bounded, and each buffer stays below glibc's 32 MB mmap ceiling so
+/// it is recycled instead of page-faulted in anew (lite at 320x240: 0.71–0.82 s per frame and iteration
+/// and 65 MB peak, against 1.03–1.11 s and 156 MB with 24M-float chunks; `examples/bench_nets`).
 pub fn conv_unfold(
     x: &Tensor,
     weight: &Tensor,
@@ -168,7 +170,7 @@ pub fn conv_unfold(
     stride: usize,
     dilation: usize,
 ) -> Result<Tensor> {
-    conv_unfold_chunked(x, weight, padding, stride, dilation, 24 << 20)
+    conv_unfold_chunked(x, weight, padding, stride, dilation, 4 << 20)
 }
 
 /// [`conv_unfold`] with at most `max_cols` column floats per chunk of output depth slices.
