@@ -2,7 +2,9 @@
 //!
 //!     cargo run --release -p sfm-deepsfm --example train -- --out weights/lite.safetensors \
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
-//!         [--checkpoint-every 100] [--validate-every 250] [--resume]
+//!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample]
+//!
+//! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //!
 //! Writes OUT (weights only, with the validation figures in its metadata), OUT.ckpt (weights + optimiser
 //! state, for `--resume`), OUT.csv (one row per step, validation columns every `--validate-every` steps)
@@ -123,6 +125,7 @@ fn main() {
     if let Some(s) = get("--seed") {
         options.seed = s.parse().expect("--seed N");
     }
+    options.repeat_sample = args.iter().any(|a| a == "--repeat-sample");
     let every_ckpt: usize = get("--checkpoint-every").map_or(100, |s| s.parse().expect("N"));
     let every_val: usize = get("--validate-every").map_or(250, |s| s.parse().expect("N"));
     let ckpt = with_ext(&out, ".ckpt");
