@@ -169,6 +169,34 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "initial pair {:?}, unregistered {:?}",
         report.initial_pair, report.unregistered
     );
+    if args.iter().any(|a| a == "--pairs") {
+        // Registration order with each view's rotation error relative to the first view, degrees.
+        let rec = &report.reconstruction;
+        let truth_of = |v: &sfm_core::ViewId| {
+            truth
+                .view_by_name(&rec.views[v].name)
+                .and_then(|(_, t)| t.cam_from_world)
+        };
+        let first = report.registration_order.first();
+        let order: Vec<String> = report
+            .registration_order
+            .iter()
+            .map(|v| {
+                let err = first.and_then(|f| {
+                    let (ef, ev) = (rec.views[f].cam_from_world?, rec.views[v].cam_from_world?);
+                    let (tf, tv) = (truth_of(f)?, truth_of(v)?);
+                    let est = ev.rotation * ef.rotation.inverse();
+                    let tru = tv.rotation * tf.rotation.inverse();
+                    Some(est.angle_to(&tru).to_degrees())
+                });
+                format!("{v}:{:.1}", err.unwrap_or(f64::NAN))
+            })
+            .collect();
+        println!(
+            "registration order (view:rotation error deg) {}",
+            order.join(" ")
+        );
+    }
     println!(
         "registered {}/{}; rotation error median {:.3} max {:.3} deg; pair translation-direction median {:.3} max {:.3} deg; RMSE {:.3} px; {} points; focal {:?}",
         e.num_registered,

@@ -7,7 +7,6 @@
 
 use std::time::Instant;
 
-
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use nalgebra::{Matrix3, Vector3};

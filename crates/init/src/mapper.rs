@@ -116,6 +116,8 @@ pub struct SparseReport {
     pub unregistered: Vec<ViewId>,
     /// The initial pair.
     pub initial_pair: Option<(ViewId, ViewId)>,
+    /// Registered views in the order they were added (the initial pair first).
+    pub registration_order: Vec<ViewId>,
     /// Number of global bundle adjustments run.
     pub num_global_ba: usize,
     /// Number of local bundle adjustments run.
@@ -853,6 +855,7 @@ impl<'a> Mapper<'a> {
             reconstruction: rec,
             unregistered,
             initial_pair,
+            registration_order: self.order.clone(),
             num_global_ba: self.num_global_ba,
             num_local_ba: self.num_local_ba,
         }
