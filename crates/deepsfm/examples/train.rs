@@ -2,9 +2,11 @@
 //!
 //!     cargo run --release -p sfm-deepsfm --example train -- --out weights/lite.safetensors \
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
-//!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample]
+//!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
+//! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
+//! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid).
 //!
 //! Writes OUT (weights only, with the validation figures in its metadata), OUT.ckpt (weights + optimiser
 //! state, for `--resume`), OUT.csv (one row per step, validation columns every `--validate-every` steps)
@@ -126,6 +128,18 @@ fn main() {
         options.seed = s.parse().expect("--seed N");
     }
     options.repeat_sample = args.iter().any(|a| a == "--repeat-sample");
+    if let Some(s) = get("--pose-noise") {
+        // Reference corrections within ±R rad per axis and ±T·‖t‖, with the P-CV grid (3 per axis:
+        // 0, ±2·std/3) spanning the same range.
+        let (r, t) = s.split_once(',').expect("--pose-noise R,T");
+        let (r, t): (f64, f64) = (r.parse().expect("R"), t.parse().expect("T"));
+        options.data.noise.reference_rotation = r;
+        options.data.noise.reference_translation = t;
+        let n = options.config.pose.per_axis as f64;
+        let half_span = (n - 1.0) / n; // largest grid value in units of std
+        options.config.pose.std_rot = r / half_span;
+        options.config.pose.std_tr = t / half_span;
+    }
     let every_ckpt: usize = get("--checkpoint-every").map_or(100, |s| s.parse().expect("N"));
     let every_val: usize = get("--validate-every").map_or(250, |s| s.parse().expect("N"));
     let ckpt = with_ext(&out, ".ckpt");
