@@ -20,10 +20,16 @@ fn main() {
     let (input, output) = (Path::new(&args[1]), Path::new(&args[2]));
     let device = candle_core::Device::Cpu;
     let (nets, info) = Networks::load(input, &device).unwrap_or_else(|e| panic!("{e}"));
-    let data = DataOptions {
+    let mut data = DataOptions {
         near_depth: nets.config.near_depth,
         ..DataOptions::default()
     };
+    // Reference corrections over the pose net's own hypothesis range (the largest grid value per axis),
+    // as it was trained (`train --pose-noise`).
+    let pose = &nets.config.pose;
+    let largest = |std: f64| pose.grid_values(std).into_iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    data.noise.reference_rotation = largest(pose.std_rot);
+    data.noise.reference_translation = largest(pose.std_tr);
     let all = validate_networks(&nets, &data, 12).unwrap();
     let s0 = make_sample(validation_seed(0), &data, &device).unwrap();
     let v0 = validate_sample(&nets, &s0).unwrap();
