@@ -27,7 +27,11 @@ fn main() {
     // Reference corrections over the pose net's own hypothesis range (the largest grid value per axis),
     // as it was trained (`train --pose-noise`).
     let pose = &nets.config.pose;
-    let largest = |std: f64| pose.grid_values(std).into_iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let largest = |std: f64| {
+        pose.grid_values(std)
+            .into_iter()
+            .fold(0.0f64, |m, v| m.max(v.abs()))
+    };
     data.noise.reference_rotation = largest(pose.std_rot);
     data.noise.reference_translation = largest(pose.std_tr);
     let all = validate_networks(&nets, &data, 12).unwrap();
