@@ -413,22 +413,35 @@ fn orientations(oct: &Octave, e: &Extremum, layers: usize, max_n: usize) -> Vec<
         .map(|d| ((d * d) as f32 * denom).exp())
         .collect();
     let wy = &wx;
+    // Per row: bins and weighted magnitudes in a branch-free (vectorised) pass, then the scatter.
+    let mut bins = vec![0usize; wx.len()];
+    let mut values = vec![0.0f32; wx.len()];
     for dy in -radius..=radius {
         let y = cy + dy;
         if y < 1 || y >= g.height as i64 - 1 {
             continue;
         }
-        for dx in -radius..=radius {
-            let x = cx + dx;
-            if x < 1 || x >= g.width as i64 - 1 {
-                continue;
+        // Columns 1..width-1 only (the gradients are zero on the border).
+        let (x0, x1) = ((cx - radius).max(1), (cx + radius).min(g.width as i64 - 2));
+        if x0 > x1 {
+            continue;
+        }
+        let len = (x1 - x0 + 1) as usize;
+        let start = y as usize * g.width + x0 as usize;
+        let (mag, ori) = (&g.data[start..start + len], &go.data[start..start + len]);
+        let w = &wx[(x0 - cx + radius) as usize..(x0 - cx + radius) as usize + len];
+        let w_row = wy[(dy + radius) as usize];
+        let (b, v) = (&mut bins[..len], &mut values[..len]);
+        for t in 0..len {
+            // round(angle / 2pi · 36) lies in [-18, 18]; one wrap maps it into 0..36.
+            let r = (ori[t] / std::f32::consts::TAU * ORI_BINS as f32).round() as i32;
+            b[t] = (if r < 0 { r + ORI_BINS as i32 } else { r }) as usize;
+            v[t] = w_row * w[t] * mag[t];
+        }
+        for t in 0..len {
+            if let Some(h) = hist.get_mut(b[t]) {
+                *h += v[t];
             }
-            let k = y as usize * g.width + x as usize;
-            let (mag, angle) = (g.data[k], go.data[k]);
-            let wgt = wy[(dy + radius) as usize] * wx[(dx + radius) as usize];
-            let bin = ((angle / std::f32::consts::TAU * ORI_BINS as f32).round() as i64)
-                .rem_euclid(ORI_BINS as i64) as usize;
-            hist[bin] += wgt * mag;
         }
     }
     // Smooth with [1 4 6 4 1] / 16 (circular).
