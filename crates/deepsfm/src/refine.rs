@@ -535,13 +535,9 @@ pub(crate) mod tests {
             pose: Some(PoseSearchOptions::default()),
             ..RefineOptions::default()
         };
-        let varmap = candle_nn::VarMap::new();
-        let nets = Networks::fresh(
-            &crate::nn::NetConfig::lite(),
-            &varmap,
-            &candle_core::Device::Cpu,
-        )
-        .unwrap();
+        // The shipped weights: fixed values (candle's generator behind `Networks::fresh` cannot be seeded,
+        // and some random draws left under 1000 valid pixels).
+        let (nets, _) = Networks::embedded(&candle_core::Device::Cpu).unwrap();
         for (name, aggregator) in [
             ("classical", Aggregator::Classical),
             (
