@@ -591,9 +591,7 @@ fn descriptor(
             fr[t] = rbin - r0;
             fc[t] = cbin - c0;
             fo[t] = obin - o0;
-            base[t] = ((r0 + 1.0) as u32 * ROW_STRIDE as u32)
-                + ((c0 + 1.0) as u32 * COL_STRIDE as u32)
-                + o0 as u32;
+            base[t] = idx((r0 + 1.0) as usize, (c0 + 1.0) as usize, o0 as usize) as u32;
             wm[t] = if inside {
                 row_mag[t] * w_row * row_w[t]
             } else {

@@ -279,13 +279,9 @@ impl Networks {
 
 /// Every variable's name and shape.
 fn varmap_shapes(varmap: &VarMap) -> Result<BTreeMap<String, Vec<usize>>> {
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
-    Ok(data
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().dims().to_vec()))
+    Ok(varmap_tensors(varmap)?
+        .into_iter()
+        .map(|(k, v)| (k, v.dims().to_vec()))
         .collect())
 }
 
