@@ -1,6 +1,9 @@
 //! Sparse reconstruction on a rendered data set (`sfm synth` layout): per-step wall time and pose accuracy
 //! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided] [--pairs] [--out MODEL_DIR] [--seed S]`;
-//! `--pairs` prints, per verified pair, its true correspondences (by the true depth), model and rotation error.
+//! `--pairs` prints, per verified pair, its true correspondences (by the true depth), the inliers' distance to
+//! the true epipolar lines, the two-view model and its rotation error, then the registration order;
+//! `--verify-max-error PX` sets the verification threshold, `--only-pair A-B` maps that pair's matches alone,
+//! `--init-only` stops after the initial pair.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -55,6 +58,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         so.mapper.seed = seed;
         so.verify.ransac.seed = seed;
     }
+    if let Some(px) = args
+        .iter()
+        .position(|a| a == "--verify-max-error")
+        .and_then(|i| args.get(i + 1))
+    {
+        so.verify.ransac.max_error = px.parse().map_err(|_| "--verify-max-error needs pixels")?;
+    }
+    if args.iter().any(|a| a == "--init-only") {
+        // No view passes registration: the model is the initial pair alone.
+        so.mapper.abs_pose_min_num_inliers = usize::MAX;
+    }
     if unknown {
         so.mapper.refine_intrinsics = IntrinsicsRefinement::focal_and_distortion();
     }
@@ -98,27 +112,46 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 .map(|v| (p, v))
         }) {
             let (i, j) = (p.view1 as usize - 1, p.view2 as usize - 1);
-            // Correct: the first keypoint, back-projected with the true depth, lands within 2 px of the second.
-            let correct = truth_pose(i).zip(truth_pose(j)).map_or(0, |(pa, pb)| {
-                let rel = pb * pa.inverse();
-                let depth = &depths[i];
-                v.matches
-                    .iter()
-                    .filter(|m| {
-                        let a = &features[i].keypoints[m.idx1 as usize];
-                        let b = &features[j].keypoints[m.idx2 as usize];
-                        let Some(d) = depth.get(a.x as u32, a.y as u32).filter(|d| *d > 0.0) else {
-                            return false;
-                        };
-                        let ray = truth_cam
-                            .ray_in_cam(nalgebra::Point2::new(f64::from(a.x), f64::from(a.y)));
-                        let p = rel.transform_vector_point(&(ray / ray.z * f64::from(d)));
-                        truth_cam.project(&p).is_some_and(|x| {
-                            (x - nalgebra::Point2::new(f64::from(b.x), f64::from(b.y))).norm() < 2.0
+            // Per inlier: correct (the first keypoint, back-projected with the true depth, lands within 2 px
+            // of the second) and its distance to the true epipolar line, pixels.
+            let scored: Vec<(bool, f64)> = truth_pose(i)
+                .zip(truth_pose(j))
+                .map(|(pa, pb)| {
+                    let rel = pb * pa.inverse();
+                    let t = rel.translation;
+                    let tx = nalgebra::Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0);
+                    let k_inv = truth_cam.k_matrix().try_inverse().unwrap_or_default();
+                    let f = k_inv.transpose() * tx * rel.rotation_matrix() * k_inv;
+                    v.matches
+                        .iter()
+                        .map(|m| {
+                            let a = &features[i].keypoints[m.idx1 as usize];
+                            let b = &features[j].keypoints[m.idx2 as usize];
+                            let (xa, xb) = (
+                                nalgebra::Point2::new(f64::from(a.x), f64::from(a.y)),
+                                nalgebra::Point2::new(f64::from(b.x), f64::from(b.y)),
+                            );
+                            let ok = depths[i]
+                                .get(a.x as u32, a.y as u32)
+                                .filter(|d| *d > 0.0)
+                                .and_then(|d| {
+                                    let ray = truth_cam.ray_in_cam(xa);
+                                    truth_cam.project(
+                                        &rel.transform_vector_point(&(ray / ray.z * f64::from(d))),
+                                    )
+                                })
+                                .is_some_and(|x| (x - xb).norm() < 2.0);
+                            let line = f * xa.to_homogeneous();
+                            (ok, xb.to_homogeneous().dot(&line).abs() / line.xy().norm())
                         })
-                    })
-                    .count()
-            });
+                        .collect()
+                })
+                .unwrap_or_default();
+            let correct = scored.iter().filter(|s| s.0).count();
+            let epipolar_median = |want: bool| {
+                let d: Vec<f64> = scored.iter().filter(|s| s.0 == want).map(|s| s.1).collect();
+                median(&d)
+            };
             let g = sfm_init::verify_pair(
                 &cameras[&camera_of[i]],
                 &kp(i),
@@ -135,20 +168,33 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         e.rotation.angle_to(&rel.rotation).to_degrees()
                     });
             println!(
-                "pair {} {} putative {} verified {} true {} model {:?} rotation error {:?} q {:?}",
+                "pair {} {} putative {} verified {} true {} (epipolar distance median: true {:.2} px, \
+                 false {:.2} px) model {:?} rotation error {:?}",
                 p.view1,
                 p.view2,
                 p.matches.len(),
                 v.matches.len(),
                 correct,
+                epipolar_median(true),
+                epipolar_median(false),
                 g.model,
                 rot_err,
-                g.cam2_from_cam1
-                    .map(|p| p.rotation.coords.as_slice().to_vec())
             );
         }
     }
     let t = Instant::now();
+    let verified: Vec<_> = match args
+        .iter()
+        .position(|a| a == "--only-pair")
+        .and_then(|i| args.get(i + 1))
+    {
+        // The mapper sees that pair's verified matches only (no tracks through other views).
+        Some(pair) => verified
+            .into_iter()
+            .filter(|v| format!("{}-{}", v.view1, v.view2) == *pair)
+            .collect(),
+        None => verified,
+    };
     let input = mapper_input(&images, &cameras, &features, verified.clone());
     let report = reconstruct_sparse(&input, &so.mapper);
     let t_map = t.elapsed().as_secs_f64();
