@@ -93,6 +93,7 @@ fn main() {
             .depth
             .forward_features(
                 &feats[0],
+                Some(&depth),
                 &feats[1..],
                 &[depth.clone(), depth.clone()],
                 &k,

@@ -11,7 +11,7 @@ use sfm_core::{DepthMap, Rigid3};
 use crate::error::{Error, Result};
 use crate::frame::Frame;
 use crate::nn::pose_net::euler_sxyz;
-use crate::nn::{Networks, RelPose};
+use crate::nn::{DepthHypotheses, Networks, RelPose};
 use crate::train::data::{depth_tensor, image_tensor, relative_pose};
 
 fn cerr(e: candle_core::Error) -> Error {
@@ -66,7 +66,8 @@ pub fn frame_features(frames: &[Frame], nets: &Networks, pose: bool) -> Result<F
     })
 }
 
-/// Depth of frame `i` from its sources' previous depths (scene units) and the current poses; returns the
+/// Depth of frame `i` from its sources' previous depths (scene units), the current poses and, for
+/// hypotheses around the current depth, its own previous depth (a frame without one gets none); returns the
 /// depth and the per-pixel probability of the most likely plane (a confidence in [0, 1]).
 ///
 /// # Errors
@@ -89,6 +90,19 @@ pub fn learned_depth(
     }
     let dev = features.device.clone();
     let scale = frame_scale(f, nets);
+    let own = previous[i].resized_nearest(f.rgb.width, f.rgb.height);
+    let around_current = matches!(
+        nets.config.depth.hypotheses,
+        DepthHypotheses::AroundCurrent { .. }
+    );
+    if around_current && own.valid_count() == 0 {
+        // Nothing to refine around: the frame keeps no depth (as without sources).
+        return Ok((
+            DepthMap::invalid(f.rgb.width, f.rgb.height),
+            vec![0.0; w * h],
+        ));
+    }
+    let ref_depth = depth_tensor(&own, scale, &dev)?;
     let src_feats: Vec<Tensor> = sources.iter().map(|&j| features.depth[j].clone()).collect();
     let src_depths = sources
         .iter()
@@ -108,6 +122,7 @@ pub fn learned_depth(
         .depth
         .forward_features(
             &features.depth[i],
+            Some(&ref_depth),
             &src_feats,
             &src_depths,
             &net_intrinsics(f),

@@ -6,6 +6,7 @@
 
 pub mod depth_net;
 pub mod feature;
+pub mod fill;
 pub mod layers;
 pub mod ops;
 pub mod pose_net;
@@ -15,7 +16,7 @@ pub mod weights;
 
 use serde::{Deserialize, Serialize};
 
-pub use depth_net::{DepthNet, DepthNetConfig, DepthNetOutput};
+pub use depth_net::{DepthHypotheses, DepthNet, DepthNetConfig, DepthNetOutput};
 pub use feature::{FeatureConfig, FeatureExtractor};
 pub use layers::NormKind;
 pub use ops::SampleMode;
@@ -60,8 +61,8 @@ impl NetConfig {
         }
     }
 
-    /// The CPU configuration: feature width 8 (of 32), one block per residual layer, 24 planes with the
-    /// nearest at 1 net unit, a 3D CNN of width 8 without residual blocks, a context net of width 8; 3³ pose
+    /// The CPU configuration: feature width 8 (of 32), one block per residual layer, 24 depth hypotheses
+    /// per pixel around the current depth (×exp(±0.2), 1.7 % apart), a 3D CNN of width 8 without residual blocks, a context net of width 8; 3³ pose
     /// hypotheses per branch (0 and ±2/3·std per axis: ±0.02 rad, ±0.1·‖t‖) with widths 8/8/16/32 and one
     /// pooled bin; GroupNorm throughout. Sized for ≤ 1 s per frame and iteration at 320x240 on 2 cores.
     pub fn lite() -> Self {
@@ -86,6 +87,7 @@ impl NetConfig {
                 norm: NormKind::Group(4),
                 sample: SampleMode::Bilinear,
                 round_half_pixel: true,
+                hypotheses: DepthHypotheses::AroundCurrent { log_range: 0.2 },
             },
             pose: PoseNetConfig {
                 features,

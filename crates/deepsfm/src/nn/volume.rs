@@ -79,6 +79,36 @@ pub fn plane_depths(num_planes: usize, min_depth: f64) -> Vec<f64> {
         .collect()
 }
 
+/// The depths a D-CV sweeps: one slice per entry.
+#[derive(Clone, Copy, Debug)]
+pub enum Sweep<'a> {
+    /// Fronto-parallel planes at these depths (the official D-CV).
+    Planes(&'a [f64]),
+    /// Per pixel, the reference's current depth (`center`, `h x w` at the feature resolution, > 0) times each
+    /// of `factors`.
+    AroundDepth {
+        /// Depth per feature-map pixel, row-major.
+        center: &'a [f32],
+        /// Multipliers, one slice each.
+        factors: &'a [f64],
+    },
+}
+
+impl Sweep<'_> {
+    /// Number of slices.
+    pub fn len(&self) -> usize {
+        match self {
+            Sweep::Planes(p) => p.len(),
+            Sweep::AroundDepth { factors, .. } => factors.len(),
+        }
+    }
+
+    /// Whether there are no slices.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 /// Depth cost volume of one source: `1 x (2C+2) x L x h x w`. `ref_feat`, `src_feat` are `1 x C x h x w`;
 /// `src_depth` is the source's depth at full resolution (`1 x 1 x H x W`), resized here to `h x w`; `k` is the
 /// full-resolution intrinsics and `factor` the feature stride.
@@ -90,12 +120,12 @@ pub fn depth_volume(
     k: &Matrix3<f64>,
     factor: f64,
     pose: &RelPose,
-    planes: &[f64],
+    sweep: Sweep<'_>,
     mode: SampleMode,
     round_half_pixel: bool,
 ) -> Result<Tensor> {
     let (_, _, h, w) = ref_feat.dims4()?;
-    let l = planes.len();
+    let l = sweep.len();
     let kf = scale_intrinsics(k, factor);
     let k_inv = kf
         .try_inverse()
@@ -106,16 +136,41 @@ pub fn depth_volume(
         .collect();
     let mut grid = Vec::with_capacity(l * h * w);
     let mut proj = Vec::with_capacity(l * h * w);
-    for &d in planes {
-        project_points(
-            rays.iter().map(|r| r * d),
-            &kf,
-            pose,
-            (h, w),
-            round_half_pixel,
-            &mut grid,
-            &mut proj,
-        );
+    match sweep {
+        Sweep::Planes(planes) => {
+            for &d in planes {
+                project_points(
+                    rays.iter().map(|r| r * d),
+                    &kf,
+                    pose,
+                    (h, w),
+                    round_half_pixel,
+                    &mut grid,
+                    &mut proj,
+                );
+            }
+        }
+        Sweep::AroundDepth { center, factors } => {
+            if center.len() != h * w {
+                candle_core::bail!(
+                    "depth volume: {} centre depths for a {w}x{h} feature map",
+                    center.len()
+                );
+            }
+            for &s in factors {
+                project_points(
+                    rays.iter()
+                        .zip(center)
+                        .map(|(r, &c)| r * (f64::from(c) * s)),
+                    &kf,
+                    pose,
+                    (h, w),
+                    round_half_pixel,
+                    &mut grid,
+                    &mut proj,
+                );
+            }
+        }
     }
     assemble(
         ref_feat,
@@ -220,4 +275,68 @@ fn assemble(
         &[&ref_rep.contiguous()?, &warped_feat, &proj, &warped_depth],
         1,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn a_sweep_around_a_constant_depth_is_the_plane_sweep() {
+        let dev = Device::Cpu;
+        let (h, w) = (6, 8);
+        let feat = |seed: f32| {
+            let v: Vec<f32> = (0..4 * h * w).map(|i| (i as f32 * seed).sin()).collect();
+            Tensor::from_vec(v, (1, 4, h, w), &dev).unwrap_or_else(|e| panic!("{e}"))
+        };
+        let src_depth =
+            Tensor::full(3.0f32, (1, 1, 4 * h, 4 * w), &dev).unwrap_or_else(|e| panic!("{e}"));
+        let k = Matrix3::new(30.0, 0.0, 15.5, 0.0, 30.0, 11.5, 0.0, 0.0, 1.0);
+        let pose = RelPose {
+            r: *nalgebra::Rotation3::from_euler_angles(0.01, -0.02, 0.005).matrix(),
+            t: Vector3::new(0.3, -0.05, 0.02),
+        };
+        let centre = vec![2.0f32; h * w];
+        let volume = |sweep| {
+            depth_volume(
+                &feat(0.37),
+                &feat(0.91),
+                &src_depth,
+                &k,
+                4.0,
+                &pose,
+                sweep,
+                SampleMode::Bilinear,
+                true,
+            )
+            .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let planes = volume(Sweep::Planes(&[1.0, 2.0, 4.0]));
+        let around = volume(Sweep::AroundDepth {
+            center: &centre,
+            factors: &[0.5, 1.0, 2.0],
+        });
+        assert_eq!(planes.dims(), &[1, 10, 3, h, w]);
+        let diff = (planes - around)
+            .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert!(diff < 1e-5, "{diff}");
+        // A centre map of the wrong size is refused.
+        let err = depth_volume(
+            &feat(0.37),
+            &feat(0.91),
+            &src_depth,
+            &k,
+            4.0,
+            &pose,
+            Sweep::AroundDepth {
+                center: &centre[1..],
+                factors: &[1.0],
+            },
+            SampleMode::Bilinear,
+            true,
+        );
+        assert!(err.is_err());
+    }
 }

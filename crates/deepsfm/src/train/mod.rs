@@ -322,6 +322,7 @@ impl Trainer {
         let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
         let out = net.forward_features(
             &feats[0],
+            Some(&s.init_depths[0]),
             &feats[1..],
             &s.init_depths[1..],
             &s.k,
@@ -580,6 +581,7 @@ pub fn validate_sample(nets: &Networks, s: &Sample) -> candle_core::Result<Valid
     let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
     let out = net.forward_features(
         &feats[0],
+        Some(&s.init_depths[0]),
         &feats[1..],
         &s.init_depths[1..],
         &s.k,
