@@ -165,8 +165,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for it in &out.iterations {
         println!("iteration {}: {:?}", it.iteration, it);
     }
-    println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage |");
-    println!("|---|---|---|---|---|");
+    // The same scores on the pixels the initial sweep covered: like for like when an iteration adds pixels.
+    let on_sweep_pixels = |maps: &[DepthMap]| -> Vec<DepthMap> {
+        maps.iter()
+            .zip(&out.history[0])
+            .map(|(d, d0)| DepthMap {
+                depth: d
+                    .depth
+                    .iter()
+                    .zip(&d0.depth)
+                    .map(|(&x, &x0)| if DepthMap::is_valid_value(x0) { x } else { 0.0 })
+                    .collect(),
+                ..d.clone()
+            })
+            .collect()
+    };
+    println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage | abs_rel on the sweep's pixels (their coverage) |");
+    println!("|---|---|---|---|---|---|");
     for k in [0usize, 1, 2, 4, 6]
         .into_iter()
         .filter(|k| *k <= iterations)
@@ -175,8 +190,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             continue;
         };
         let s = &d.median_scaled;
+        let same = sfm::eval::depth_scores(&on_sweep_pixels(&out.history[k]), &truths, 1.0);
+        let same = same.map_or("-".to_string(), |x| {
+            format!("{:.4} ({:.3})", x.median_scaled.abs_rel, x.coverage)
+        });
         println!(
-            "| {} | {:.4} | {:.4} | {:.4} | {:.3} |",
+            "| {} | {:.4} | {:.4} | {:.4} | {:.3} | {same} |",
             if k == 0 {
                 "initial sweep".to_string()
             } else {
@@ -185,7 +204,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             s.abs_rel,
             s.log_rmse,
             s.delta[0],
-            d.coverage
+            d.coverage,
         );
     }
     Ok(())

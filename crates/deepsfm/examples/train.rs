@@ -216,8 +216,8 @@ fn main() {
                 v.abs_rel, v.delta1, v.rotation_deg, v.translation_rel
             ));
             bar.set_message(format!(
-                "val abs_rel {:.4} (init {:.4}), rot {:.3} deg (init {:.3})",
-                v.abs_rel, v.init_abs_rel, v.rotation_deg, v.init_rotation_deg
+                "val abs_rel {:.4} (input filled {:.4}), rot {:.3} deg (init {:.3})",
+                v.abs_rel, v.filled_init_abs_rel, v.rotation_deg, v.init_rotation_deg
             ));
             vals.push((row.step, v.clone()));
             last_val = Some(v);

@@ -86,7 +86,9 @@ impl NetConfig {
                 context: vec![(8, 1), (8, 2), (8, 4), (8, 8), (1, 1)],
                 norm: NormKind::Group(4),
                 sample: SampleMode::Bilinear,
-                round_half_pixel: true,
+                // The whole ±0.2 log-depth search spans about ±1 feature pixel at the training baselines:
+                // rounding to half pixels would leave it four distinct samples.
+                round_half_pixel: false,
                 hypotheses: DepthHypotheses::AroundCurrent { log_range: 0.2 },
             },
             pose: PoseNetConfig {

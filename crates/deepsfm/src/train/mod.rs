@@ -18,6 +18,7 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::nn::pose_net::euler_sxyz;
 use crate::nn::weights::{save_weights, varmap_tensors};
+use crate::nn::fill::fill_holes;
 use crate::nn::{NetConfig, Networks};
 use data::{make_sample, training_seed, validation_seed, DataOptions, Sample};
 
@@ -163,8 +164,13 @@ fn huber_masked(
 pub struct Validation {
     /// Mean abs_rel of the initial reference depth (the perturbed truth).
     pub init_abs_rel: f64,
-    /// Mean abs_rel of the depth net's output.
+    /// Mean abs_rel of the depth net's output (over every pixel with a true depth in range).
     pub abs_rel: f64,
+    /// ... over the pixels where the initial depth is valid (the pixels of `init_abs_rel`).
+    pub abs_rel_init_pixels: f64,
+    /// Mean abs_rel of the initial depth with its holes filled (push-pull), over the pixels of `abs_rel`:
+    /// what a net that returns its input would score.
+    pub filled_init_abs_rel: f64,
     /// Mean fraction of pixels with max(d/gt, gt/d) < 1.25.
     pub delta1: f64,
     /// Mean rotation error of the initial reference pose, degrees.
@@ -541,6 +547,8 @@ pub fn validate_networks(
         let m = validate_sample(nets, &s).map_err(cerr)?;
         v.init_abs_rel += m.init_abs_rel;
         v.abs_rel += m.abs_rel;
+        v.abs_rel_init_pixels += m.abs_rel_init_pixels;
+        v.filled_init_abs_rel += m.filled_init_abs_rel;
         v.delta1 += m.delta1;
         v.init_rotation_deg += m.init_rotation_deg;
         v.rotation_deg += m.rotation_deg;
@@ -552,6 +560,8 @@ pub fn validate_networks(
         for x in [
             &mut v.init_abs_rel,
             &mut v.abs_rel,
+            &mut v.abs_rel_init_pixels,
+            &mut v.filled_init_abs_rel,
             &mut v.delta1,
             &mut v.init_rotation_deg,
             &mut v.rotation_deg,
@@ -595,17 +605,21 @@ pub fn validate_sample(nets: &Networks, s: &Sample) -> candle_core::Result<Valid
         flat(&s.init_depths[0])?,
     );
     let mask = flat(&depth_mask(&s.gt_depths[0], &nets.config)?)?;
+    let filled = fill_holes(&init, w, h).unwrap_or_else(|| vec![0.0; init.len()]);
     let (mut ar, mut d1, mut iar, mut n, mut ni) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut ar_i, mut far) = (0.0, 0.0);
     for i in 0..gt.len() {
         if mask[i] < 0.5 {
             continue;
         }
         let (p, g) = (f64::from(pred[i]), f64::from(gt[i]));
         ar += (p - g).abs() / g;
+        far += (f64::from(filled[i]) - g).abs() / g;
         d1 += f64::from(u8::from((p / g).max(g / p) < 1.25));
         n += 1.0;
         if init[i] > 0.0 {
             iar += (f64::from(init[i]) - g).abs() / g;
+            ar_i += (p - g).abs() / g;
             ni += 1.0;
         }
     }
@@ -616,6 +630,8 @@ pub fn validate_sample(nets: &Networks, s: &Sample) -> candle_core::Result<Valid
     Ok(Validation {
         init_abs_rel: iar / f64::max(ni, 1.0),
         abs_rel: ar / f64::max(n, 1.0),
+        abs_rel_init_pixels: ar_i / f64::max(ni, 1.0),
+        filled_init_abs_rel: far / f64::max(n, 1.0),
         delta1: d1 / f64::max(n, 1.0),
         init_rotation_deg: rotation_deg(&truth.angles, &Vector3::zeros()),
         rotation_deg: rotation_deg(&truth.angles, &c.angles),
