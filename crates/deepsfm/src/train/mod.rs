@@ -16,9 +16,9 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
+use crate::nn::fill::fill_holes;
 use crate::nn::pose_net::euler_sxyz;
 use crate::nn::weights::{save_weights, varmap_tensors};
-use crate::nn::fill::fill_holes;
 use crate::nn::{NetConfig, Networks};
 use data::{make_sample, training_seed, validation_seed, DataOptions, Sample};
 
