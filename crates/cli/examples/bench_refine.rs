@@ -165,22 +165,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for it in &out.iterations {
         println!("iteration {}: {:?}", it.iteration, it);
     }
-    // The same scores on the pixels the initial sweep covered: like for like when an iteration adds pixels.
-    let on_sweep_pixels = |maps: &[DepthMap]| -> Vec<DepthMap> {
+    // Like for like: iteration k and the initial sweep scored on the pixels both have (an iteration both
+    // adds pixels and drops some).
+    let on_common_pixels = |maps: &[DepthMap], other: &[DepthMap]| -> Vec<DepthMap> {
         maps.iter()
-            .zip(&out.history[0])
-            .map(|(d, d0)| DepthMap {
+            .zip(other)
+            .map(|(d, o)| DepthMap {
                 depth: d
                     .depth
                     .iter()
-                    .zip(&d0.depth)
-                    .map(|(&x, &x0)| if DepthMap::is_valid_value(x0) { x } else { 0.0 })
+                    .zip(&o.depth)
+                    .map(|(&x, &y)| if DepthMap::is_valid_value(y) { x } else { 0.0 })
                     .collect(),
                 ..d.clone()
             })
             .collect()
     };
-    println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage | abs_rel on the sweep's pixels (their coverage) |");
+    println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage | abs_rel on the pixels it shares with the sweep: it / sweep (coverage) |");
     println!("|---|---|---|---|---|---|");
     for k in [0usize, 1, 2, 4, 6]
         .into_iter()
@@ -190,10 +191,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             continue;
         };
         let s = &d.median_scaled;
-        let same = sfm::eval::depth_scores(&on_sweep_pixels(&out.history[k]), &truths, 1.0);
-        let same = same.map_or("-".to_string(), |x| {
-            format!("{:.4} ({:.3})", x.median_scaled.abs_rel, x.coverage)
-        });
+        let (hk, h0) = (&out.history[k], &out.history[0]);
+        let it = sfm::eval::depth_scores(&on_common_pixels(hk, h0), &truths, 1.0);
+        let sweep = sfm::eval::depth_scores(&on_common_pixels(h0, hk), &truths, 1.0);
+        let same = match (it, sweep) {
+            (Some(a), Some(b)) => format!(
+                "{:.4} / {:.4} ({:.3})",
+                a.median_scaled.abs_rel, b.median_scaled.abs_rel, a.coverage
+            ),
+            _ => "-".to_string(),
+        };
         println!(
             "| {} | {:.4} | {:.4} | {:.4} | {:.3} | {same} |",
             if k == 0 {

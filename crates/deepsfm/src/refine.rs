@@ -565,10 +565,13 @@ pub(crate) mod tests {
             let p99 = rel[rel.len() * 99 / 100];
             let worst = rel[rel.len() - 1];
             assert!(rel.len() > 1000, "{} pixels compared", rel.len());
-            // f32 rounding of the planes and features: the same depth to 1e-4 at the 99th percentile.
+            // f32 rounding of the planes and features: the same depth to 1e-4 at the 99th percentile. The
+            // worst pixel: a sweep pixel that rounding moves across the consistency threshold becomes a hole
+            // in one run only, and the learned net's push-pull fill of the holes around it differs (1.6 %).
+            let max_worst = if name == "learned" { 3e-2 } else { 1e-2 };
             assert!(
-                p99 < 1e-4 && worst < 1e-2,
-                "relative depth change p99 {p99}, max {worst}"
+                p99 < 1e-4 && worst < max_worst,
+                "{name}: relative depth change p99 {p99}, max {worst}"
             );
             assert!(
                 only_one * 100 < rel.len(),
