@@ -90,19 +90,20 @@ pub fn learned_depth(
     }
     let dev = features.device.clone();
     let scale = frame_scale(f, nets);
-    let own = previous[i].resized_nearest(f.rgb.width, f.rgb.height);
-    let around_current = matches!(
-        nets.config.depth.hypotheses,
-        DepthHypotheses::AroundCurrent { .. }
-    );
-    if around_current && own.valid_count() == 0 {
-        // Nothing to refine around: the frame keeps no depth (as without sources).
-        return Ok((
-            DepthMap::invalid(f.rgb.width, f.rgb.height),
-            vec![0.0; w * h],
-        ));
-    }
-    let ref_depth = depth_tensor(&own, scale, &dev)?;
+    let ref_depth = match nets.config.depth.hypotheses {
+        DepthHypotheses::Planes => None,
+        DepthHypotheses::AroundCurrent { .. } => {
+            let own = previous[i].resized_nearest(f.rgb.width, f.rgb.height);
+            if own.valid_count() == 0 {
+                // Nothing to refine around: the frame keeps no depth (as without sources).
+                return Ok((
+                    DepthMap::invalid(f.rgb.width, f.rgb.height),
+                    vec![0.0; w * h],
+                ));
+            }
+            Some(depth_tensor(&own, scale, &dev)?)
+        }
+    };
     let src_feats: Vec<Tensor> = sources.iter().map(|&j| features.depth[j].clone()).collect();
     let src_depths = sources
         .iter()
@@ -122,7 +123,7 @@ pub fn learned_depth(
         .depth
         .forward_features(
             &features.depth[i],
-            Some(&ref_depth),
+            ref_depth.as_ref(),
             &src_feats,
             &src_depths,
             &net_intrinsics(f),

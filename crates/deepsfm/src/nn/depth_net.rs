@@ -87,11 +87,11 @@ impl DepthNetConfig {
     pub fn log_offsets(&self) -> Vec<f64> {
         match self.hypotheses {
             DepthHypotheses::Planes => Vec::new(),
+            DepthHypotheses::AroundCurrent { .. } if self.planes < 2 => vec![0.0; self.planes],
             DepthHypotheses::AroundCurrent { log_range } => {
-                let l = self.planes;
-                (0..l)
-                    .map(|i| log_range * (2.0 * i as f64 / (l.max(2) - 1) as f64 - 1.0))
-                    .map(|o| if l == 1 { 0.0 } else { o })
+                let last = (self.planes - 1) as f64;
+                (0..self.planes)
+                    .map(|i| log_range * (2.0 * i as f64 / last - 1.0))
                     .collect()
             }
         }
@@ -110,6 +110,34 @@ pub struct DepthNetOutput {
     pub depth: Tensor,
     /// Softmax of the refined cost over the planes at full resolution (`1 x L x H x W`).
     pub probability: Tensor,
+}
+
+/// The reference's depth with its holes filled, at the output size (`1 x 1 x H x W`) and at the feature
+/// size (`h x w`, row-major): the centres of [`DepthHypotheses::AroundCurrent`].
+fn centre_depth(
+    ref_depth: Option<&Tensor>,
+    size: (usize, usize),
+    (h, w): (usize, usize),
+) -> Result<(Tensor, Vec<f32>)> {
+    let d = ref_depth.ok_or_else(|| {
+        candle_core::Error::Msg(
+            "depth net: hypotheses around the current depth need the reference's depth".into(),
+        )
+    })?;
+    let (_, _, dh, dw) = d.dims4()?;
+    let filled = fill_holes(&d.flatten_all()?.to_vec1::<f32>()?, dw, dh).ok_or_else(|| {
+        candle_core::Error::Msg("depth net: the reference's depth has no valid pixel".into())
+    })?;
+    let full = Tensor::from_vec(filled, (1, 1, dh, dw), d.device())?;
+    let full = if (dh, dw) == size {
+        full
+    } else {
+        resize_bilinear(&full, size.0, size.1)?
+    };
+    let small = resize_bilinear(&full, h, w)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok((full, small))
 }
 
 /// The depth subnet.
@@ -224,31 +252,7 @@ impl DepthNet {
         // the feature resolution (the sweep's).
         let centre = match cfg.hypotheses {
             DepthHypotheses::Planes => None,
-            DepthHypotheses::AroundCurrent { .. } => {
-                let d = ref_depth.ok_or_else(|| {
-                    candle_core::Error::Msg(
-                        "depth net: hypotheses around the current depth need the reference's depth"
-                            .into(),
-                    )
-                })?;
-                let (_, _, dh, dw) = d.dims4()?;
-                let filled =
-                    fill_holes(&d.flatten_all()?.to_vec1::<f32>()?, dw, dh).ok_or_else(|| {
-                        candle_core::Error::Msg(
-                            "depth net: the reference's depth has no valid pixel".into(),
-                        )
-                    })?;
-                let full = Tensor::from_vec(filled, (1, 1, dh, dw), d.device())?;
-                let full = if (dh, dw) == size {
-                    full
-                } else {
-                    resize_bilinear(&full, size.0, size.1)?
-                };
-                let small = resize_bilinear(&full, h, w)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?;
-                Some((full, small))
-            }
+            DepthHypotheses::AroundCurrent { .. } => Some(centre_depth(ref_depth, size, (h, w))?),
         };
         let sweep = match &centre {
             None => Sweep::Planes(&planes),

@@ -107,6 +107,14 @@ impl Sweep<'_> {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// Depth of slice `slice` at feature-map pixel `pixel` (row-major).
+    fn depth(&self, slice: usize, pixel: usize) -> f64 {
+        match self {
+            Sweep::Planes(p) => p[slice],
+            Sweep::AroundDepth { center, factors } => f64::from(center[pixel]) * factors[slice],
+        }
+    }
 }
 
 /// Depth cost volume of one source: `1 x (2C+2) x L x h x w`. `ref_feat`, `src_feat` are `1 x C x h x w`;
@@ -136,41 +144,26 @@ pub fn depth_volume(
         .collect();
     let mut grid = Vec::with_capacity(l * h * w);
     let mut proj = Vec::with_capacity(l * h * w);
-    match sweep {
-        Sweep::Planes(planes) => {
-            for &d in planes {
-                project_points(
-                    rays.iter().map(|r| r * d),
-                    &kf,
-                    pose,
-                    (h, w),
-                    round_half_pixel,
-                    &mut grid,
-                    &mut proj,
-                );
-            }
+    if let Sweep::AroundDepth { center, .. } = sweep {
+        if center.len() != h * w {
+            candle_core::bail!(
+                "depth volume: {} centre depths for a {w}x{h} feature map",
+                center.len()
+            );
         }
-        Sweep::AroundDepth { center, factors } => {
-            if center.len() != h * w {
-                candle_core::bail!(
-                    "depth volume: {} centre depths for a {w}x{h} feature map",
-                    center.len()
-                );
-            }
-            for &s in factors {
-                project_points(
-                    rays.iter()
-                        .zip(center)
-                        .map(|(r, &c)| r * (f64::from(c) * s)),
-                    &kf,
-                    pose,
-                    (h, w),
-                    round_half_pixel,
-                    &mut grid,
-                    &mut proj,
-                );
-            }
-        }
+    }
+    for slice in 0..l {
+        project_points(
+            rays.iter()
+                .enumerate()
+                .map(|(i, r)| r * sweep.depth(slice, i)),
+            &kf,
+            pose,
+            (h, w),
+            round_half_pixel,
+            &mut grid,
+            &mut proj,
+        );
     }
     assemble(
         ref_feat,
@@ -310,33 +303,23 @@ mod tests {
                 SampleMode::Bilinear,
                 true,
             )
-            .unwrap_or_else(|e| panic!("{e}"))
         };
-        let planes = volume(Sweep::Planes(&[1.0, 2.0, 4.0]));
+        let planes = volume(Sweep::Planes(&[1.0, 2.0, 4.0])).unwrap_or_else(|e| panic!("{e}"));
         let around = volume(Sweep::AroundDepth {
             center: &centre,
             factors: &[0.5, 1.0, 2.0],
-        });
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(planes.dims(), &[1, 10, 3, h, w]);
         let diff = (planes - around)
             .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
             .unwrap_or_else(|e| panic!("{e}"));
         assert!(diff < 1e-5, "{diff}");
         // A centre map of the wrong size is refused.
-        let err = depth_volume(
-            &feat(0.37),
-            &feat(0.91),
-            &src_depth,
-            &k,
-            4.0,
-            &pose,
-            Sweep::AroundDepth {
-                center: &centre[1..],
-                factors: &[1.0],
-            },
-            SampleMode::Bilinear,
-            true,
-        );
+        let err = volume(Sweep::AroundDepth {
+            center: &centre[1..],
+            factors: &[1.0],
+        });
         assert!(err.is_err());
     }
 }
