@@ -6,6 +6,9 @@
 //! our matches in both cases.
 //! With `--refiner learned` the iterations run the learned networks (`--weights FILE`, default the embedded
 //! lite weights; the pose subnet only if the file says it was trained, or with `--poses`).
+//! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
+//! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
+//! `--local-hypotheses N`.
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses [--pose-temperature T]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
@@ -99,7 +102,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 .map(|p| (id, p.rgb.clone()))
         })
         .collect();
-    let options = RefineOptions {
+    let mut options = RefineOptions {
         max_size: size,
         num_sources: sources,
         iterations,
@@ -110,6 +113,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
+    // Ablations of the classical iteration: its geometric weight, and its readout.
+    options.sweep.geometric_weight = arg(&args, "--geo-weight", options.sweep.geometric_weight);
+    if arg(&args, "--readout", "wta".to_string()) == "soft" {
+        options.refine_readout.soft_temperature = Some(0.05);
+    }
+    if args.iter().any(|a| a == "--no-local") {
+        options.local_search = None;
+    }
+    options.local_search = options
+        .local_search
+        .map(|l| sfm_deepsfm::LocalSearchOptions {
+            half_range_planes: arg(&args, "--local-half-range", l.half_range_planes),
+            num_hypotheses: arg(&args, "--local-hypotheses", l.num_hypotheses),
+        });
     let learned = arg(&args, "--refiner", "classical".to_string()) == "learned";
     let weights: Option<PathBuf> = args
         .iter()

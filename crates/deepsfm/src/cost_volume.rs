@@ -6,7 +6,9 @@
 //! and, when the sources have depth maps, the geometric part compares the plane's depth seen from the
 //! source with the source's depth at the warped pixel, `|z_plane - z_source| / z_plane`. Per pixel the score
 //! of a plane is the mean over the best `top_k_sources` sources (robust to occlusion, as in COLMAP's
-//! multi-view photometric term).
+//! multi-view photometric term). The same volume can instead test per-pixel inverse depths around a
+//! current estimate (`Slices::AroundInverseDepth`), each pixel of a ZNCC window warped at its own depth:
+//! the refinement's finer search.
 
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -42,6 +44,36 @@ impl Default for SweepOptions {
     }
 }
 
+/// A search around each pixel's current inverse depth in steps finer than the plane sweep's: the
+/// sub-plane precision a parabola through three planes 1.4-14 % of depth apart cannot give.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LocalSearchOptions {
+    /// Half-width of the search, in plane steps of the frame's sweep (default 1).
+    pub half_range_planes: f32,
+    /// Hypotheses per pixel, uniform in inverse depth (default 9: quarter-plane steps).
+    pub num_hypotheses: usize,
+}
+
+impl Default for LocalSearchOptions {
+    fn default() -> Self {
+        Self {
+            half_range_planes: 1.0,
+            num_hypotheses: 9,
+        }
+    }
+}
+
+impl LocalSearchOptions {
+    /// Inverse-depth offsets for a sweep whose planes are `plane_step` apart.
+    pub fn offsets(&self, plane_step: f32) -> Vec<f32> {
+        let n = self.num_hypotheses.max(3);
+        let half = self.half_range_planes * plane_step;
+        (0..n)
+            .map(|k| -half + 2.0 * half * k as f32 / (n - 1) as f32)
+            .collect()
+    }
+}
+
 /// Scores (higher is better, ZNCC scale: at most 1) of every plane at every pixel of a reference frame.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CostVolume {
@@ -49,12 +81,48 @@ pub struct CostVolume {
     pub width: u32,
     /// Height.
     pub height: u32,
-    /// Inverse depth of each plane, increasing.
+    /// Inverse depth of each slice, increasing: of each plane, or the offset added to the pixel's
+    /// `base_inv_depth`.
     pub inv_depths: Vec<f32>,
+    /// For a search around per-pixel inverse depths: those (0 where the pixel has none).
+    pub base_inv_depth: Option<Vec<f32>>,
     /// `planes x height x width` scores; `f32::NEG_INFINITY` where no source sees the pixel.
     pub scores: Vec<f32>,
+    /// With the geometric term: the photometric (ZNCC) part of `scores`, same layout and sources.
+    pub photometric: Option<Vec<f32>>,
     /// Standard deviation of the reference's grey values in each pixel's window (texture measure).
     pub texture_std: Vec<f32>,
+}
+
+/// The inverse depths a cost volume tests, one slice each.
+#[derive(Clone, Copy, Debug)]
+pub enum Slices<'a> {
+    /// Fronto-parallel planes at these inverse depths (the plane sweep).
+    Planes(&'a [f32]),
+    /// Per pixel, its inverse depth `base[i]` plus each of `offsets` (a local search; pixels with
+    /// `base[i] <= 0` get no score).
+    AroundInverseDepth {
+        /// Inverse depth per reference pixel, row-major.
+        base: &'a [f32],
+        /// Offsets, increasing, one slice each.
+        offsets: &'a [f32],
+    },
+}
+
+impl Slices<'_> {
+    fn values(&self) -> &[f32] {
+        match self {
+            Slices::Planes(p) => p,
+            Slices::AroundInverseDepth { offsets, .. } => offsets,
+        }
+    }
+
+    fn base(&self) -> Option<&[f32]> {
+        match self {
+            Slices::Planes(_) => None,
+            Slices::AroundInverseDepth { base, .. } => Some(base),
+        }
+    }
 }
 
 /// `num` inverse depths uniform between `1/far` and `1/near`.
@@ -105,15 +173,17 @@ struct SourceWarp {
     t: Vector3<f64>,
 }
 
-/// Builds the cost volume of `reference` against `sources` over `inv_depths`; `source_depths[i]`, when
+/// Builds the cost volume of `reference` against `sources` over `slices`; `source_depths[i]`, when
 /// given, is source i's current depth map (at its frame's size) and adds the geometric term.
 pub fn depth_cost_volume(
     reference: &Frame,
     sources: &[&Frame],
     source_depths: Option<&[&DepthMap]>,
-    inv_depths: &[f32],
+    slices: Slices<'_>,
     options: &SweepOptions,
 ) -> CostVolume {
+    let inv_depths = slices.values();
+    let base = slices.base();
     let (w, h) = (
         reference.gray.width as usize,
         reference.gray.height as usize,
@@ -151,14 +221,26 @@ pub fn depth_cost_volume(
         })
         .collect();
     let k_src = options.top_k_sources.clamp(1, sources.len().max(1));
+    let geometric = source_depths.is_some();
     let mut scores = vec![f32::NEG_INFINITY; inv_depths.len() * n];
+    let mut photometric = vec![f32::NEG_INFINITY; if geometric { scores.len() } else { 0 }];
+    // Without the geometric term the photometric slices are empty chunks.
+    let photo_chunks: Vec<&mut [f32]> = if geometric {
+        photometric.chunks_mut(n).collect()
+    } else {
+        (0..inv_depths.len())
+            .map(|_| <&mut [f32]>::default())
+            .collect()
+    };
     scores
         .par_chunks_mut(n)
+        .zip(photo_chunks.into_par_iter())
         .zip(inv_depths.par_iter())
         .for_each_init(
             || vec![vec![0.0f32; n]; 6],
-            |bufs, (slice, &rho)| {
-                let mut best: Vec<[f32; 4]> = vec![[f32::NEG_INFINITY; 4]; n];
+            |bufs, ((slice, photo_slice), &slice_rho)| {
+                // Per pixel the best sources' (combined score, ZNCC), best first.
+                let mut best: Vec<[(f32, f32); 4]> = vec![[(f32::NEG_INFINITY, 0.0); 4]; n];
                 for (si, src) in sources.iter().enumerate() {
                     let SourceWarp { kr, kt, r: rm, t } = &geo[si];
                     let (sw, sh) = (src.gray.width as usize, src.gray.height as usize);
@@ -168,9 +250,14 @@ pub fn depth_cost_volume(
                     let depth_map = source_depths.and_then(|d| d.get(si));
                     for i in 0..n {
                         let ray = rays[i];
+                        let rho = match base {
+                            Some(b) if b[i] > 0.0 => b[i] + slice_rho,
+                            Some(_) => 0.0,
+                            None => slice_rho,
+                        };
                         let p = kr * ray + kt * f64::from(rho);
                         let (u, v) = ((p.x / p.z) as f32, (p.y / p.z) as f32);
-                        let s = if p.z > 1e-9 {
+                        let s = if p.z > 1e-9 && rho > 0.0 {
                             sample(&src.gray.data, sw, sh, u, v)
                         } else {
                             None
@@ -229,25 +316,29 @@ pub fn depth_cost_volume(
                         // Insert into the per-pixel best-k list (k <= 4).
                         let b = &mut best[i];
                         let mut j = k_src.min(4);
-                        if score > b[j - 1] {
+                        if score > b[j - 1].0 {
                             j -= 1;
-                            while j > 0 && score > b[j - 1] {
+                            while j > 0 && score > b[j - 1].0 {
                                 b[j] = b[j - 1];
                                 j -= 1;
                             }
-                            b[j] = score;
+                            b[j] = (score, zncc);
                         }
                     }
                 }
                 for (i, out) in slice.iter_mut().enumerate() {
-                    let b = &best[i];
-                    let vals: Vec<f32> = b[..k_src.min(4)]
-                        .iter()
-                        .copied()
-                        .filter(|v| v.is_finite())
-                        .collect();
-                    if !vals.is_empty() {
-                        *out = vals.iter().sum::<f32>() / vals.len() as f32;
+                    let vals = best[i][..k_src.min(4)].iter().filter(|v| v.0.is_finite());
+                    let (mut sum, mut sum_zncc, mut count) = (0.0f32, 0.0f32, 0usize);
+                    for v in vals {
+                        sum += v.0;
+                        sum_zncc += v.1;
+                        count += 1;
+                    }
+                    if count > 0 {
+                        *out = sum / count as f32;
+                        if let Some(p) = photo_slice.get_mut(i) {
+                            *p = sum_zncc / count as f32;
+                        }
                     }
                 }
             },
@@ -257,6 +348,8 @@ pub fn depth_cost_volume(
         height: h as u32,
         inv_depths: inv_depths.to_vec(),
         scores,
+        photometric: geometric.then_some(photometric),
+        base_inv_depth: base.map(<[f32]>::to_vec),
         texture_std: var_r.iter().map(|v| v.sqrt()).collect(),
     }
 }
@@ -264,7 +357,7 @@ pub fn depth_cost_volume(
 /// How a depth is read from the volume.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ReadoutOptions {
-    /// Pixels whose best score is below this are invalid (default 0.5).
+    /// Pixels whose photometric (ZNCC) score at the best plane is below this are invalid (default 0.5).
     pub min_score: f32,
     /// Pixels whose window has less grey-level standard deviation are invalid (default 0.01).
     pub min_texture_std: f32,
@@ -306,10 +399,14 @@ pub fn depth_from_volume(volume: &CostVolume, options: &ReadoutOptions) -> (Dept
                 }
             }
             *c = bs.max(-1.0);
-            if bs < options.min_score || volume.texture_std[i] < options.min_texture_std {
+            // The geometric term picks the depth; validity is photometric, so a source's wrong depth
+            // cannot delete a pixel (the consistency check removes what the sources disagree with).
+            let photo = volume.photometric.as_ref().map_or(bs, |p| p[best * n + i]);
+            if photo < options.min_score || volume.texture_std[i] < options.min_texture_std {
                 return;
             }
-            let rho = match options.soft_temperature {
+            let b = volume.base_inv_depth.as_ref().map_or(0.0, |b| b[i]);
+            let rho = b + match options.soft_temperature {
                 Some(t) => {
                     let lo = best.saturating_sub(options.soft_window);
                     let hi = (best + options.soft_window).min(l - 1);
@@ -356,4 +453,67 @@ pub fn depth_from_volume(volume: &CostVolume, options: &ReadoutOptions) -> (Dept
         },
         confidence,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::frames_from_reconstruction;
+    use crate::refine::tests::{images_by_view, scene_with_points};
+    use sfm_core::synthetic::SceneKind;
+
+    #[test]
+    fn a_search_around_a_constant_inverse_depth_equals_the_plane_sweep_there() {
+        let (rec, rendered) = scene_with_points(SceneKind::Room, 3, 40);
+        let images = images_by_view(&rendered);
+        let frames = frames_from_reconstruction(&rec, &images, 160).unwrap();
+        let sources = [&frames[1], &frames[2]];
+        let offsets = [-0.02f32, 0.0, 0.03];
+        let planes: Vec<f32> = offsets.iter().map(|o| 0.4 + o).collect();
+        let n = (frames[0].gray.width * frames[0].gray.height) as usize;
+        let base = vec![0.4f32; n];
+        let o = SweepOptions::default();
+        let a = depth_cost_volume(&frames[0], &sources, None, Slices::Planes(&planes), &o);
+        let b = depth_cost_volume(
+            &frames[0],
+            &sources,
+            None,
+            Slices::AroundInverseDepth {
+                base: &base,
+                offsets: &offsets,
+            },
+            &o,
+        );
+        let finite = a.scores.iter().filter(|s| s.is_finite()).count();
+        assert!(finite > a.scores.len() / 4, "{finite} scored");
+        let worst = a
+            .scores
+            .iter()
+            .zip(&b.scores)
+            .map(|(x, y)| {
+                if x.is_finite() {
+                    (x - y).abs()
+                } else {
+                    f32::from(y.is_finite())
+                }
+            })
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "largest difference {worst}");
+        let (da, _) = depth_from_volume(&a, &ReadoutOptions::default());
+        let (db, _) = depth_from_volume(&b, &ReadoutOptions::default());
+        let worst = da
+            .depth
+            .iter()
+            .zip(&db.depth)
+            .map(|(x, y)| (x - y).abs() / x.max(1e-6))
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "largest relative depth difference {worst}");
+    }
+
+    #[test]
+    fn local_offsets_span_the_asked_plane_steps() {
+        let o = LocalSearchOptions::default().offsets(0.02);
+        assert_eq!(o.len(), 9);
+        assert!((o[0] + 0.02).abs() < 1e-7 && (o[8] - 0.02).abs() < 1e-7 && o[4].abs() < 1e-7);
+    }
 }

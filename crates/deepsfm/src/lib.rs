@@ -18,8 +18,8 @@ pub mod train;
 
 pub use consistency::{consistent_depth, ConsistencyOptions};
 pub use cost_volume::{
-    depth_cost_volume, depth_from_volume, inverse_depth_planes, CostVolume, ReadoutOptions,
-    SweepOptions,
+    depth_cost_volume, depth_from_volume, inverse_depth_planes, CostVolume, LocalSearchOptions,
+    ReadoutOptions, Slices, SweepOptions,
 };
 pub use error::{Error, Result};
 pub use frame::{depth_range, frames_from_reconstruction, select_sources, undistort_resize, Frame};

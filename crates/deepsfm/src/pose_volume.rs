@@ -277,19 +277,13 @@ pub fn refine_pose(
 mod tests {
     use super::*;
     use crate::frame::frames_from_reconstruction;
-    use crate::refine::tests::scene_with_points;
+    use crate::refine::tests::{images_by_view, scene_with_points};
     use sfm_core::synthetic::SceneKind;
-    use sfm_core::{ImageF32, ViewId};
-    use std::collections::BTreeMap;
 
     #[test]
     fn the_true_pose_has_the_lowest_cost_and_a_perturbed_pose_moves_back() {
         let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
-        let images: BTreeMap<ViewId, ImageF32> = rendered
-            .iter()
-            .enumerate()
-            .map(|(i, r)| (i as u32 + 1, r.image.clone()))
-            .collect();
+        let images = images_by_view(&rendered);
         let frames = frames_from_reconstruction(&rec, &images, 320).unwrap();
         // True depth at the working resolution (the renders are 320x240 already).
         let depths: Vec<DepthMap> = rendered.iter().map(|r| r.depth.clone()).collect();

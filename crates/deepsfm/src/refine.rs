@@ -2,7 +2,9 @@
 //! initial depth per frame from a conventional plane sweep over its depth range (the paper's suggestion
 //! when no DeMoN is at hand), then K iterations that update every frame's depth from its depth cost volume
 //! — whose geometric part uses the sources' depths of the previous iteration — feeding each iteration's
-//! output to the next. This file holds the classical aggregator (fixed ZNCC features, no weights).
+//! output to the next. This file holds the classical aggregator (fixed ZNCC features, no weights): each
+//! iteration sweeps the planes again with the geometric term, then searches a quarter-plane grid around
+//! every pixel's new depth (`LocalSearchOptions`), and keeps what the consistency check confirms.
 
 use std::collections::BTreeMap;
 
@@ -12,7 +14,8 @@ use sfm_core::{DepthMap, ImageF32, Reconstruction, ViewId};
 
 use crate::consistency::{consistent_depth, ConsistencyOptions};
 use crate::cost_volume::{
-    depth_cost_volume, depth_from_volume, inverse_depth_planes, ReadoutOptions, SweepOptions,
+    depth_cost_volume, depth_from_volume, inverse_depth_planes, LocalSearchOptions, ReadoutOptions,
+    Slices, SweepOptions,
 };
 use crate::error::Result;
 use crate::frame::{frames_from_reconstruction, select_sources, Frame};
@@ -33,8 +36,11 @@ pub struct RefineOptions {
     pub sweep: SweepOptions,
     /// Readout of the initial sweep (winner-take-all with sub-plane fit).
     pub initial_readout: ReadoutOptions,
-    /// Readout of the iterations (soft-argmax around the best plane).
+    /// Readout of the iterations (default as the initial sweep's).
     pub refine_readout: ReadoutOptions,
+    /// After each iteration's sweep, a finer search around every pixel's new depth (same cost, same
+    /// readout; `None` skips it).
+    pub local_search: Option<LocalSearchOptions>,
     /// Multi-view consistency check applied to every frame's depth after each sweep (`None` keeps every
     /// pixel).
     pub consistency: Option<ConsistencyOptions>,
@@ -53,11 +59,8 @@ impl Default for RefineOptions {
             iterations: 2,
             sweep: SweepOptions::default(),
             initial_readout: ReadoutOptions::default(),
-            refine_readout: ReadoutOptions {
-                min_score: 0.5,
-                soft_temperature: Some(0.05),
-                ..ReadoutOptions::default()
-            },
+            refine_readout: ReadoutOptions::default(),
+            local_search: Some(LocalSearchOptions::default()),
             consistency: Some(ConsistencyOptions::default()),
             keep_history: false,
             pose: None,
@@ -192,7 +195,7 @@ pub fn refine_with(
         let t = std::time::Instant::now();
         let (next, scores, rot_change, cost_decrease) = match aggregator {
             Aggregator::Classical => {
-                let (next, scores) = sweep_all(
+                let (mut next, mut scores) = sweep_all(
                     &frames,
                     &sources,
                     Some(&depths),
@@ -200,6 +203,10 @@ pub fn refine_with(
                     &options.refine_readout,
                     tick,
                 );
+                if let Some(local) = &options.local_search {
+                    (next, scores) =
+                        local_search_all(&frames, &sources, &depths, &next, options, local);
+                }
                 let next = filter_all(&frames, &next, &sources, options);
                 let (rot, dec) = match &options.pose {
                     Some(p) => update_poses(&mut frames, &next, &sources, p),
@@ -337,12 +344,70 @@ fn sweep_all(
                 );
                 let src_depths: Option<Vec<&DepthMap>> =
                     previous.map(|p| sources[i].iter().map(|&j| &p[j]).collect());
-                let volume =
-                    depth_cost_volume(f, &src, src_depths.as_deref(), &planes, &options.sweep);
+                let volume = depth_cost_volume(
+                    f,
+                    &src,
+                    src_depths.as_deref(),
+                    Slices::Planes(&planes),
+                    &options.sweep,
+                );
                 depth_from_volume(&volume, readout)
             };
             tick();
             out
+        })
+        .collect()
+}
+
+/// The finer search around `current` (each frame's new depth) with the sources' `previous` depths in the
+/// geometric term; pixels without a depth stay without, and a pixel whose refined depth scores below
+/// the readout's threshold loses its depth.
+fn local_search_all(
+    frames: &[Frame],
+    sources: &[Vec<usize>],
+    previous: &[DepthMap],
+    current: &[DepthMap],
+    options: &RefineOptions,
+    local: &LocalSearchOptions,
+) -> (Vec<DepthMap>, Vec<Vec<f32>>) {
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let src: Vec<&Frame> = sources[i].iter().map(|&j| &frames[j]).collect();
+            let planes =
+                inverse_depth_planes(f.depth_range.0, f.depth_range.1, options.sweep.num_planes);
+            let step = planes[1] - planes[0];
+            // The ZNCC windows warp every pixel at its own depth, so the holes get interpolated
+            // depths to warp with (their result is dropped below).
+            let (w, h) = (current[i].width as usize, current[i].height as usize);
+            let base: Vec<f32> = crate::nn::fill::fill_holes(&current[i].depth, w, h)
+                .unwrap_or_default()
+                .iter()
+                .map(|&d| if d > 0.0 { 1.0 / d } else { 0.0 })
+                .collect();
+            if base.is_empty() {
+                return (current[i].clone(), vec![0.0; w * h]);
+            }
+            let offsets = local.offsets(step);
+            let src_depths: Vec<&DepthMap> = sources[i].iter().map(|&j| &previous[j]).collect();
+            let volume = depth_cost_volume(
+                f,
+                &src,
+                Some(&src_depths),
+                Slices::AroundInverseDepth {
+                    base: &base,
+                    offsets: &offsets,
+                },
+                &options.sweep,
+            );
+            let (mut depth, scores) = depth_from_volume(&volume, &options.refine_readout);
+            for (d, c) in depth.depth.iter_mut().zip(&current[i].depth) {
+                if *c <= 0.0 {
+                    *d = 0.0;
+                }
+            }
+            (depth, scores)
         })
         .collect()
 }
@@ -400,6 +465,15 @@ pub(crate) mod tests {
     use sfm_core::synthetic::dataset::ground_truth_model;
     use sfm_core::synthetic::{RenderedView, SceneKind, SceneOptions, SyntheticScene};
     use sfm_core::{Observation, Point3D, TrackElement};
+
+    /// The rendered views' images keyed by view id (1-based, in order).
+    pub(crate) fn images_by_view(rendered: &[RenderedView]) -> BTreeMap<ViewId, ImageF32> {
+        rendered
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (i as u32 + 1, r.image.clone()))
+            .collect()
+    }
 
     /// A rendered scene with its true model, plus sparse points sampled from the true depth (every
     /// `step`-th pixel of every view, observed by each view that sees it unoccluded).
@@ -467,6 +541,46 @@ pub(crate) mod tests {
     }
 
     /// Median absolute relative error over pixels valid in both, and the fraction of truth pixels covered.
+    #[test]
+    fn the_iterations_improve_on_the_initial_sweep_of_a_rendered_orbit() {
+        let (rec, rendered) = scene_with_points(SceneKind::Orbit, 16, 40);
+        let images = images_by_view(&rendered);
+        let options = RefineOptions {
+            keep_history: true,
+            ..Default::default()
+        };
+        let out = refine(&rec, &images, &options).unwrap();
+        // Mean over frames of the median abs_rel, and of the coverage, per iteration.
+        let scores: Vec<(f64, f64)> = out
+            .history
+            .iter()
+            .map(|depths| {
+                let s = out
+                    .frames
+                    .iter()
+                    .zip(depths)
+                    .map(|(f, d)| abs_rel(d, &rendered[f.view_id as usize - 1].depth));
+                let (e, c) = s.fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+                (e / out.frames.len() as f64, c / out.frames.len() as f64)
+            })
+            .collect();
+        eprintln!("{scores:?}");
+        let (sweep, last) = (scores[0], scores[scores.len() - 1]);
+        // Measured 2026-12-15: median abs_rel 0.0060 -> 0.0037, coverage 0.377 -> 0.350.
+        assert!(
+            last.0 < 0.75 * sweep.0,
+            "median abs_rel {} after, {} before",
+            last.0,
+            sweep.0
+        );
+        assert!(
+            last.1 > 0.85 * sweep.1,
+            "coverage {} after, {} before",
+            last.1,
+            sweep.1
+        );
+    }
+
     pub(crate) fn abs_rel(est: &DepthMap, truth: &DepthMap) -> (f64, f64) {
         let t = truth.resized_nearest(est.width, est.height);
         let mut rel = Vec::new();
@@ -486,11 +600,7 @@ pub(crate) mod tests {
     #[test]
     fn plane_sweep_and_refinement_recover_the_true_depth_of_a_rendered_room() {
         let (rec, rendered) = scene_with_points(SceneKind::Room, 6, 40);
-        let images: BTreeMap<ViewId, ImageF32> = rendered
-            .iter()
-            .enumerate()
-            .map(|(i, r)| (i as u32 + 1, r.image.clone()))
-            .collect();
+        let images = images_by_view(&rendered);
         let out = refine(&rec, &images, &RefineOptions::default()).unwrap();
         assert_eq!(out.depths.len(), 6);
         let mut worst: f64 = 0.0;
@@ -515,11 +625,7 @@ pub(crate) mod tests {
     #[test]
     fn refinement_is_scale_invariant() {
         let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
-        let images: BTreeMap<ViewId, ImageF32> = rendered
-            .iter()
-            .enumerate()
-            .map(|(i, r)| (i as u32 + 1, r.image.clone()))
-            .collect();
+        let images = images_by_view(&rendered);
         let mut scaled = rec.clone();
         for v in scaled.views.values_mut() {
             if let Some(p) = v.cam_from_world.as_mut() {
@@ -565,12 +671,17 @@ pub(crate) mod tests {
             let p99 = rel[rel.len() * 99 / 100];
             let worst = rel[rel.len() - 1];
             assert!(rel.len() > 1000, "{} pixels compared", rel.len());
-            // f32 rounding of the planes and features: the same depth to 1e-4 at the 99th percentile. The
-            // worst pixel: a sweep pixel that rounding moves across the consistency threshold becomes a hole
-            // in one run only, and the learned net's push-pull fill of the holes around it differs (1.6 %).
-            let max_worst = if name == "learned" { 3e-2 } else { 1e-2 };
+            // f32 rounding of the planes and features: the same depth to 1e-4 (learned) and 2e-4 (classical,
+            // measured 1.3e-4) at the 99th percentile. The worst pixel: a sweep pixel that rounding moves
+            // across the consistency threshold becomes a hole in one run only, and the push-pull fill of the
+            // holes around it (learned net's centres, classical finer search's warps) differs (1.6 %).
+            let (max_p99, max_worst) = if name == "learned" {
+                (1e-4, 3e-2)
+            } else {
+                (2e-4, 1e-2)
+            };
             assert!(
-                p99 < 1e-4 && worst < max_worst,
+                p99 < max_p99 && worst < max_worst,
                 "{name}: relative depth change p99 {p99}, max {worst}"
             );
             assert!(
