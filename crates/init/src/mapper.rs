@@ -1,6 +1,8 @@
 //! Incremental mapper, after COLMAP (Schönberger and Frahm, "Structure-from-Motion Revisited", CVPR 2016,
 //! §4.2-4.5): feature tracks from the verified matches; an initial pair with many inliers and enough
-//! parallax; then, one image at a time, P3P-RANSAC registration against the triangulated points, triangulation
+//! parallax; then, one image at a time, P3P-RANSAC registration against the triangulated points (of the
+//! best-connected candidates, the pose with the largest inlier ratio first, so that a view whose
+//! correspondences are dominated by repeated texture waits for more of the scene), triangulation
 //! of the new view's tracks, local bundle adjustment around it, and global bundle adjustment with
 //! retriangulation whenever the model has grown by a fixed ratio. Observations with a large reprojection error
 //! and points with too small a triangulation angle are filtered after every adjustment. Views that cannot be
@@ -69,6 +71,9 @@ pub struct MapperOptions {
     pub max_reproj_error_px: f64,
     /// Points need a triangulation angle of at least this, degrees (default 1.5).
     pub min_tri_angle_deg: f64,
+    /// Unregistered views, the best-connected first, whose poses are estimated before each registration;
+    /// the one with the largest PnP inlier ratio is added (default 8).
+    pub register_num_candidates: usize,
     /// Views in a local bundle adjustment, the new one included (default 6).
     pub local_ba_num_views: usize,
     /// Global bundle adjustment whenever the number of registered views has grown by this ratio (default 1.2).
@@ -94,6 +99,7 @@ impl Default for MapperOptions {
             abs_pose_min_inlier_ratio: 0.25,
             max_reproj_error_px: 4.0,
             min_tri_angle_deg: 1.5,
+            register_num_candidates: 8,
             local_ba_num_views: 6,
             global_ba_ratio: 1.2,
             ba: BundleOptions {
@@ -122,6 +128,15 @@ pub struct SparseReport {
     pub num_global_ba: usize,
     /// Number of local bundle adjustments run.
     pub num_local_ba: usize,
+}
+
+/// A pose found for an unregistered view, not yet added.
+struct Registration {
+    pose: Rigid3,
+    /// (keypoint index, track) per 2D-3D correspondence, and whether each is an inlier.
+    correspondences: Vec<(u32, usize)>,
+    inliers: Vec<bool>,
+    inlier_ratio: f64,
 }
 
 #[derive(Clone, Debug)]
@@ -484,14 +499,37 @@ impl<'a> Mapper<'a> {
                 .filter(|(n, _)| *n >= self.options.abs_pose_min_num_inliers)
                 .collect();
             candidates.sort_by_key(|&(n, v)| (std::cmp::Reverse(n), v));
-            let mut added = None;
-            for &(_, v) in &candidates {
-                if self.register(v) {
-                    added = Some(v);
+            // Of the best-connected candidates, the one whose pose has the largest inlier ratio goes
+            // first: a view that repeated texture makes ambiguous waits until more of the scene is known.
+            let mut best: Option<(ViewId, Registration)> = None;
+            for chunk in candidates.chunks(self.options.register_num_candidates.max(1)) {
+                let estimates: Vec<(ViewId, Option<Registration>)> = chunk
+                    .par_iter()
+                    .map(|&(_, v)| (v, self.estimate_pose(v)))
+                    .collect();
+                for (v, r) in estimates {
+                    match r {
+                        None => {
+                            failed_at.insert(v, registered);
+                        }
+                        Some(r) => {
+                            if best
+                                .as_ref()
+                                .is_none_or(|(_, b)| r.inlier_ratio > b.inlier_ratio)
+                            {
+                                best = Some((v, r));
+                            }
+                        }
+                    }
+                }
+                if best.is_some() {
                     break;
                 }
-                failed_at.insert(v, registered);
             }
+            let added = best.map(|(v, r)| {
+                self.commit_registration(v, r);
+                v
+            });
             let Some(v) = added else { break };
             self.triangulate_view(v);
             self.local_adjustment(v);
@@ -505,11 +543,9 @@ impl<'a> Mapper<'a> {
         }
     }
 
-    /// P3P-RANSAC registration of `view`; on success the pose is set and the inlier observations added.
-    fn register(&mut self, view: ViewId) -> bool {
-        let Some(camera) = self.camera(view).copied() else {
-            return false;
-        };
+    /// P3P-RANSAC pose of `view` from its 2D-3D correspondences; `None` when it has too few inliers.
+    fn estimate_pose(&self, view: ViewId) -> Option<Registration> {
+        let camera = self.camera(view).copied()?;
         let corr = self.correspondences(view);
         let mut points = Vec::with_capacity(corr.len());
         let mut observations = Vec::with_capacity(corr.len());
@@ -537,18 +573,26 @@ impl<'a> Mapper<'a> {
                 ..Default::default()
             },
         );
-        let Some(pose) = report.model else {
-            return false;
-        };
+        let pose = report.model?;
+        let inlier_ratio = report.num_inliers as f64 / points.len().max(1) as f64;
         if report.num_inliers < self.options.abs_pose_min_num_inliers
-            || (report.num_inliers as f64)
-                < self.options.abs_pose_min_inlier_ratio * points.len() as f64
+            || inlier_ratio < self.options.abs_pose_min_inlier_ratio
         {
-            return false;
+            return None;
         }
-        self.poses.insert(view, pose);
+        Some(Registration {
+            pose,
+            correspondences: corr,
+            inliers: report.inliers,
+            inlier_ratio,
+        })
+    }
+
+    /// Sets the pose of `view` and adds its inlier observations to their points.
+    fn commit_registration(&mut self, view: ViewId, r: Registration) {
+        self.poses.insert(view, r.pose);
         self.order.push(view);
-        for ((k, t), inlier) in corr.into_iter().zip(report.inliers) {
+        for ((k, t), inlier) in r.correspondences.into_iter().zip(r.inliers) {
             let e = TrackElement {
                 view_id: view,
                 observation_idx: k,
@@ -563,7 +607,6 @@ impl<'a> Mapper<'a> {
                 p.observed.push(e);
             }
         }
-        true
     }
 
     /// Triangulates the tracks through `view` that have no point yet.
