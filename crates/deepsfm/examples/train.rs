@@ -3,6 +3,7 @@
 //!     cargo run --release -p sfm-deepsfm --example train -- --out weights/lite.safetensors \
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
+//!         [--log-range X] [--depth-sigma X] [--source-rotation RAD]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -139,6 +140,18 @@ fn main() {
         let half_span = (n - 1.0) / n; // largest grid value in units of std
         options.config.pose.std_rot = r / half_span;
         options.config.pose.std_tr = t / half_span;
+    }
+    if let Some(s) = get("--log-range") {
+        // Half-width of the lite depth hypotheses around the current depth (log-depth).
+        let r: f64 = s.parse().expect("--log-range X");
+        options.config.depth.hypotheses =
+            sfm_deepsfm::nn::DepthHypotheses::AroundCurrent { log_range: r };
+    }
+    if let Some(s) = get("--depth-sigma") {
+        options.data.noise.depth_sigma = s.parse().expect("--depth-sigma X");
+    }
+    if let Some(s) = get("--source-rotation") {
+        options.data.noise.source_rotation = s.parse().expect("--source-rotation RAD");
     }
     let every_ckpt: usize = get("--checkpoint-every").map_or(100, |s| s.parse().expect("N"));
     let every_val: usize = get("--validate-every").map_or(250, |s| s.parse().expect("N"));
