@@ -183,6 +183,7 @@ pub fn refine_with(
         None,
         options,
         &options.initial_readout,
+        None,
         tick,
     );
     let mut depths = filter_all(&frames, &depths, &sources, options);
@@ -195,18 +196,15 @@ pub fn refine_with(
         let t = std::time::Instant::now();
         let (next, scores, rot_change, cost_decrease) = match aggregator {
             Aggregator::Classical => {
-                let (mut next, mut scores) = sweep_all(
+                let (next, scores) = sweep_all(
                     &frames,
                     &sources,
                     Some(&depths),
                     options,
                     &options.refine_readout,
+                    options.local_search.as_ref(),
                     tick,
                 );
-                if let Some(local) = &options.local_search {
-                    (next, scores) =
-                        local_search_all(&frames, &sources, &depths, &next, options, local);
-                }
                 let next = filter_all(&frames, &next, &sources, options);
                 let (rot, dec) = match &options.pose {
                     Some(p) => update_poses(&mut frames, &next, &sources, p),
@@ -317,13 +315,15 @@ fn filter_all(
 }
 
 /// One depth update of every frame (frames one after another, planes in parallel inside, so memory holds
-/// one cost volume at a time).
+/// one cost volume at a time); with `local` (and `previous`), each frame's swept depth is then refined by
+/// the finer search.
 fn sweep_all(
     frames: &[Frame],
     sources: &[Vec<usize>],
     previous: Option<&[DepthMap]>,
     options: &RefineOptions,
     readout: &ReadoutOptions,
+    local: Option<&LocalSearchOptions>,
     tick: &(dyn Fn() + Sync),
 ) -> (Vec<DepthMap>, Vec<Vec<f32>>) {
     frames
@@ -351,7 +351,14 @@ fn sweep_all(
                     Slices::Planes(&planes),
                     &options.sweep,
                 );
-                depth_from_volume(&volume, readout)
+                let swept = depth_from_volume(&volume, readout);
+                match (local, &src_depths) {
+                    (Some(l), Some(d)) => {
+                        let offsets = l.offsets(planes[1] - planes[0]);
+                        local_search(f, &src, d, swept, &offsets, options)
+                    }
+                    _ => swept,
+                }
             };
             tick();
             out
@@ -359,57 +366,45 @@ fn sweep_all(
         .collect()
 }
 
-/// The finer search around `current` (each frame's new depth) with the sources' `previous` depths in the
-/// geometric term; pixels without a depth stay without, and a pixel whose refined depth scores below
-/// the readout's threshold loses its depth.
-fn local_search_all(
-    frames: &[Frame],
-    sources: &[Vec<usize>],
-    previous: &[DepthMap],
-    current: &[DepthMap],
+/// The finer search around `swept` (the frame's new depth and scores) over inverse-depth `offsets`, with
+/// the sources' previous depths in the geometric term; pixels without a depth stay without, and a pixel
+/// whose refined depth scores below the readout's threshold loses its depth.
+fn local_search(
+    f: &Frame,
+    src: &[&Frame],
+    src_depths: &[&DepthMap],
+    swept: (DepthMap, Vec<f32>),
+    offsets: &[f32],
     options: &RefineOptions,
-    local: &LocalSearchOptions,
-) -> (Vec<DepthMap>, Vec<Vec<f32>>) {
-    frames
+) -> (DepthMap, Vec<f32>) {
+    let current = &swept.0;
+    // The ZNCC windows warp every pixel at its own depth, so the holes get interpolated depths to warp
+    // with (their result is dropped below).
+    let (w, h) = (current.width as usize, current.height as usize);
+    let Some(filled) = crate::nn::fill::fill_holes(&current.depth, w, h) else {
+        return swept;
+    };
+    let base: Vec<f32> = filled
         .iter()
-        .enumerate()
-        .map(|(i, f)| {
-            let src: Vec<&Frame> = sources[i].iter().map(|&j| &frames[j]).collect();
-            let planes =
-                inverse_depth_planes(f.depth_range.0, f.depth_range.1, options.sweep.num_planes);
-            let step = planes[1] - planes[0];
-            // The ZNCC windows warp every pixel at its own depth, so the holes get interpolated
-            // depths to warp with (their result is dropped below).
-            let (w, h) = (current[i].width as usize, current[i].height as usize);
-            let base: Vec<f32> = crate::nn::fill::fill_holes(&current[i].depth, w, h)
-                .unwrap_or_default()
-                .iter()
-                .map(|&d| if d > 0.0 { 1.0 / d } else { 0.0 })
-                .collect();
-            if base.is_empty() {
-                return (current[i].clone(), vec![0.0; w * h]);
-            }
-            let offsets = local.offsets(step);
-            let src_depths: Vec<&DepthMap> = sources[i].iter().map(|&j| &previous[j]).collect();
-            let volume = depth_cost_volume(
-                f,
-                &src,
-                Some(&src_depths),
-                Slices::AroundInverseDepth {
-                    base: &base,
-                    offsets: &offsets,
-                },
-                &options.sweep,
-            );
-            let (mut depth, scores) = depth_from_volume(&volume, &options.refine_readout);
-            for (d, c) in depth.depth.iter_mut().zip(&current[i].depth) {
-                if *c <= 0.0 {
-                    *d = 0.0;
-                }
-            }
-            (depth, scores)
-        })
-        .collect()
+        .map(|&d| if d > 0.0 { 1.0 / d } else { 0.0 })
+        .collect();
+    let volume = depth_cost_volume(
+        f,
+        src,
+        Some(src_depths),
+        Slices::AroundInverseDepth {
+            base: &base,
+            offsets,
+        },
+        &options.sweep,
+    );
+    let (mut depth, scores) = depth_from_volume(&volume, &options.refine_readout);
+    for (d, c) in depth.depth.iter_mut().zip(&current.depth) {
+        if *c <= 0.0 {
+            *d = 0.0;
+        }
+    }
+    (depth, scores)
 }
 
 fn report(
