@@ -40,7 +40,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             cx: cam.cx,
             cy: cam.cy,
         }),
-        model: CameraModel::Pinhole,
+        // Unknown intrinsics: the model `sfm reconstruct` estimates by default (one focal length and k1).
+        model: if unknown {
+            CameraModel::SimpleRadial
+        } else {
+            CameraModel::Pinhole
+        },
         single_camera: true,
     };
     let (cameras, camera_of) = assign_cameras(&photos, &options)?;

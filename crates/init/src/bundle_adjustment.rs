@@ -62,7 +62,7 @@ impl Default for BundleOptions {
 /// focal length and distortion, not the principal point (poorly constrained).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct IntrinsicsRefinement {
-    /// Focal length(s).
+    /// Focal length (PINHOLE: fx, with fy following at the same aspect ratio).
     pub focal_length: bool,
     /// Principal point.
     pub principal_point: bool,
@@ -89,8 +89,10 @@ impl IntrinsicsRefinement {
         let mut free = Vec::new();
         match camera {
             Camera::Pinhole(_) => {
+                // One focal length, the aspect ratio fy / fx held: a free aspect ratio is barely
+                // constrained and drifts (1.7 % on a 16-view orbit from the 1.2 x width prior).
                 if self.focal_length {
-                    free.extend([0, 1]);
+                    free.push(0);
                 }
                 if self.principal_point {
                     free.extend([2, 3]);
@@ -167,7 +169,9 @@ fn project_with_jacobians(
         Camera::Pinhole(c) => {
             let px = Vector2::new(c.fx * n.x + c.cx, c.fy * n.y + c.cy);
             let j = Matrix2x3::from_rows(&[jn.row(0) * c.fx, jn.row(1) * c.fy]);
-            let ji = nalgebra::Matrix2x4::new(n.x, 0.0, 1.0, 0.0, 0.0, n.y, 0.0, 1.0);
+            // Column 0: fx with fy = fx * (fy / fx) following it (see `free_params`); column 1 unused.
+            let aspect = c.fy / c.fx;
+            let ji = nalgebra::Matrix2x4::new(n.x, 0.0, 1.0, 0.0, aspect * n.y, 0.0, 0.0, 1.0);
             Some((px, j, ji))
         }
         Camera::SimpleRadial(c) => {
@@ -640,7 +644,10 @@ pub fn bundle_adjust(
             let mut valid = true;
             if refine_intrinsics {
                 for (c, camera) in candidate.cameras.iter_mut().enumerate() {
-                    let d = steps[nv + c];
+                    let mut d = steps[nv + c];
+                    if let Camera::Pinhole(k) = camera {
+                        d[1] = d[0] * k.fy / k.fx;
+                    }
                     let params: Vec<f64> = camera
                         .params()
                         .iter()
@@ -960,5 +967,34 @@ mod tests {
             &BundleOptions::default(),
         );
         assert!(rf.final_rmse_px > 1.05 * r.final_rmse_px, "{rf:?} vs {r:?}");
+    }
+
+    #[test]
+    fn a_pinhole_focal_length_is_recovered_with_its_aspect_ratio_held() {
+        let truth_camera = Camera::Pinhole(sfm_core::camera::PinholeCamera {
+            width: 640,
+            height: 480,
+            fx: 525.0,
+            fy: 525.0,
+            cx: 320.0,
+            cy: 240.0,
+        });
+        let (truth, noisy) = problem_with_camera(0.3, 6, truth_camera);
+        let mut start = BundleProblem {
+            cameras: vec![
+                Camera::from_colmap("PINHOLE", 640, 480, &[556.5, 556.5, 320.0, 240.0]).unwrap(),
+            ],
+            view_cameras: vec![0; noisy.poses.len()],
+            ..noisy
+        };
+        let config = BundleConfig {
+            intrinsics: IntrinsicsRefinement::focal_and_distortion(),
+            ..Default::default()
+        };
+        let r = bundle_adjust(&mut start, &config, &BundleOptions::default());
+        let p = start.cameras[0].params();
+        assert!((p[0] - 525.0).abs() < 0.01 * 525.0, "fx {}", p[0]);
+        assert!((p[1] / p[0] - 1.0).abs() < 1e-12, "aspect {}", p[1] / p[0]);
+        assert!(r.final_rmse_px < 1.02 * truth.rmse_px(), "{r:?}");
     }
 }
