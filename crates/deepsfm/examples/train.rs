@@ -3,11 +3,13 @@
 //!     cargo run --release -p sfm-deepsfm --example train -- --out weights/lite.safetensors \
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
-//!         [--log-range X] [--depth-sigma X] [--source-rotation RAD]
+//!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
-//! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid).
+//! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid). `--init sweep` takes the
+//! initial depths from the refinement's plane sweep instead of the perturbed truth; `--huber-beta` sets the
+//! depth loss's transition (network units, default 0.1).
 //!
 //! Writes OUT (weights only, with the validation figures in its metadata), OUT.ckpt (weights + optimiser
 //! state, for `--resume`), OUT.csv (one row per step, validation columns every `--validate-every` steps)
@@ -149,6 +151,17 @@ fn main() {
     }
     if let Some(s) = get("--depth-sigma") {
         options.data.noise.depth_sigma = s.parse().expect("--depth-sigma X");
+    }
+    if let Some(s) = get("--init") {
+        // Initial depths: the perturbed truth (default) or the refinement's initial plane sweep.
+        options.data.noise.depth_source = match s.as_str() {
+            "perturbed" => sfm_deepsfm::train::data::InitDepth::Perturbed,
+            "sweep" => sfm_deepsfm::train::data::InitDepth::PlaneSweep,
+            _ => panic!("--init perturbed|sweep"),
+        };
+    }
+    if let Some(s) = get("--huber-beta") {
+        options.huber_beta = s.parse().expect("--huber-beta X (network units)");
     }
     if let Some(s) = get("--source-rotation") {
         options.data.noise.source_rotation = s.parse().expect("--source-rotation RAD");

@@ -104,7 +104,7 @@ pub fn depth_range(reconstruction: &Reconstruction, view: ViewId) -> Option<(f32
 }
 
 /// The 2nd to 98th percentile of positive depths, widened by 20 % on both sides; `None` below 5 depths.
-fn widened_percentile_range(mut depths: Vec<f64>) -> Option<(f32, f32)> {
+pub(crate) fn widened_percentile_range(mut depths: Vec<f64>) -> Option<(f32, f32)> {
     if depths.len() < 5 {
         return None;
     }

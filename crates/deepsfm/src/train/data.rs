@@ -6,10 +6,16 @@
 use candle_core::{Device, Tensor};
 use nalgebra::{Matrix3, Vector3};
 use sfm_core::rng::Rng;
-use sfm_core::synthetic::{RenderOptions, SceneKind, SceneOptions, SyntheticScene};
-use sfm_core::{DepthMap, ImageF32, Rigid3};
+use sfm_core::synthetic::{RenderOptions, RenderedView, SceneKind, SceneOptions, SyntheticScene};
+use sfm_core::{DepthMap, ImageF32, PinholeCamera, Rigid3};
 
+use crate::consistency::{consistent_depth, ConsistencyOptions};
+use crate::cost_volume::{
+    depth_cost_volume, depth_from_volume, inverse_depth_planes, ReadoutOptions, Slices,
+    SweepOptions,
+};
 use crate::error::{Error, Result};
+use crate::frame::{widened_percentile_range, Frame};
 use crate::nn::pose_net::euler_sxyz;
 use crate::nn::{PoseCorrection, RelPose};
 
@@ -28,6 +34,21 @@ pub struct InitNoise {
     pub reference_rotation: f64,
     /// ... and translation within this fraction of ‖t‖ per axis (default 0.1).
     pub reference_translation: f64,
+    /// Where the initial depths come from (default: the truth perturbed by `depth_sigma` and
+    /// `hole_fraction`).
+    pub depth_source: InitDepth,
+}
+
+/// The origin of a sample's initial depths.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum InitDepth {
+    /// The truth with a smooth multiplicative error and blob-shaped holes.
+    #[default]
+    Perturbed,
+    /// The refinement's initial plane sweep: each view against the other two at the true poses (64
+    /// planes over its depth range, 7x7 ZNCC, parabolic readout) and the multi-view consistency check —
+    /// what the learned iterations are given at inference, quantisation, outliers and holes included.
+    PlaneSweep,
 }
 
 impl Default for InitNoise {
@@ -38,6 +59,7 @@ impl Default for InitNoise {
             source_rotation: 0.003,
             reference_rotation: 0.02,
             reference_translation: 0.1,
+            depth_source: InitDepth::Perturbed,
         }
     }
 }
@@ -192,6 +214,63 @@ fn perturb_depth(depth: &DepthMap, noise: &InitNoise, rng: &mut Rng) -> DepthMap
     }
 }
 
+/// [`InitDepth::PlaneSweep`] for the rendered views.
+fn swept_depths(
+    rendered: &[RenderedView],
+    camera: &PinholeCamera,
+    seed: u64,
+) -> Result<Vec<DepthMap>> {
+    let frames = rendered
+        .iter()
+        .zip(0..)
+        .map(|(v, id)| {
+            let depths = v
+                .depth
+                .depth
+                .iter()
+                .filter(|d| **d > 0.0)
+                .map(|d| f64::from(*d))
+                .collect();
+            let depth_range = widened_percentile_range(depths).ok_or_else(|| {
+                Error::Invalid(format!("sample {seed}: a view sees almost nothing"))
+            })?;
+            Ok(Frame {
+                view_id: id,
+                name: String::new(),
+                camera: *camera,
+                cam_from_world: v.cam_from_world,
+                gray: v.image.to_gray(),
+                rgb: v.image.clone(),
+                depth_range,
+            })
+        })
+        .collect::<Result<Vec<Frame>>>()?;
+    let sweep = SweepOptions::default();
+    let others = |i: usize| (0..frames.len()).filter(move |&j| j != i);
+    let depths: Vec<DepthMap> = frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let sources: Vec<&Frame> = others(i).map(|j| &frames[j]).collect();
+            let planes = inverse_depth_planes(f.depth_range.0, f.depth_range.1, sweep.num_planes);
+            let volume = depth_cost_volume(f, &sources, None, Slices::Planes(&planes), &sweep);
+            depth_from_volume(&volume, &ReadoutOptions::default()).0
+        })
+        .collect();
+    Ok((0..frames.len())
+        .map(|i| {
+            let sources: Vec<usize> = others(i).collect();
+            consistent_depth(
+                &frames,
+                &depths,
+                i,
+                &sources,
+                &ConsistencyOptions::default(),
+            )
+        })
+        .collect())
+}
+
 /// The 2nd percentile of the valid depths ×0.8 (the frames' near depth, as `frame::depth_range`).
 fn near_depth(depth: &DepthMap) -> Option<f64> {
     let mut v: Vec<f32> = depth
@@ -284,17 +363,20 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
             }
         })
         .collect();
+    let initial: Vec<DepthMap> = match noise.depth_source {
+        InitDepth::Perturbed => rendered
+            .iter()
+            .map(|v| perturb_depth(&v.depth, noise, &mut rng))
+            .collect(),
+        InitDepth::PlaneSweep => swept_depths(&rendered, &cam, seed)?,
+    };
     let mut images = Vec::new();
     let mut gt_depths = Vec::new();
     let mut init_depths = Vec::new();
-    for v in &rendered {
+    for (v, d) in rendered.iter().zip(&initial) {
         images.push(image_tensor(&v.image, device)?);
         gt_depths.push(depth_tensor(&v.depth, scale, device)?);
-        init_depths.push(depth_tensor(
-            &perturb_depth(&v.depth, noise, &mut rng),
-            scale,
-            device,
-        )?);
+        init_depths.push(depth_tensor(d, scale, device)?);
     }
     Ok(Sample {
         images,
@@ -343,5 +425,39 @@ mod tests {
         v.sort_by(f32::total_cmp);
         let near = f64::from(v[v.len() / 50]) * 0.8;
         assert!((near - 1.1).abs() < 1e-3, "{near}");
+    }
+
+    #[test]
+    fn a_plane_sweep_initial_depth_is_close_to_the_truth_where_it_has_one() {
+        let options = DataOptions {
+            noise: InitNoise {
+                depth_source: InitDepth::PlaneSweep,
+                ..InitNoise::default()
+            },
+            ..DataOptions::default()
+        };
+        let s = make_sample(validation_seed(0), &options, &Device::Cpu)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let values = |t: &Tensor| {
+            t.flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let (init, gt) = (values(&s.init_depths[0]), values(&s.gt_depths[0]));
+        let pairs: Vec<(f32, f32)> = init
+            .iter()
+            .zip(&gt)
+            .filter(|(d, g)| **d > 0.0 && **g > 0.0)
+            .map(|(d, g)| (*d, *g))
+            .collect();
+        let coverage = pairs.len() as f64 / gt.iter().filter(|g| **g > 0.0).count() as f64;
+        let abs_rel = pairs
+            .iter()
+            .map(|(d, g)| f64::from((d - g).abs() / g))
+            .sum::<f64>()
+            / pairs.len() as f64;
+        // Measured: coverage 0.764, abs_rel 0.0236 on this sample.
+        assert!(coverage > 0.65 && coverage < 0.9, "coverage {coverage}");
+        assert!(abs_rel < 0.035, "abs_rel {abs_rel}");
     }
 }
