@@ -4,7 +4,7 @@
 # with the true pinhole intrinsics held fixed, both scored by `sfm eval` against the renderer's truth. Also runs
 # ours with unknown focal length (COLMAP's prior 1.2 x width, refined). Prints a markdown table.
 #
-#   scripts/bench_sparse.sh [WORKDIR] [SCENES...]     (default target/bench-sparse; room:20 orbit:24 orbit:16 facade:12 room:40)
+#   scripts/bench_sparse.sh [WORKDIR] [SCENES...]     (default target/bench-sparse; room:20 orbit:24 orbit:16 orbit:12 facade:12 room:40)
 #
 # Needs Debian's `colmap` (apt-get install colmap); without it only our rows are printed.
 set -euo pipefail
@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 work=${1:-target/bench-sparse}
 shift || true
 scenes=("$@")
-[ ${#scenes[@]} -gt 0 ] || scenes=(room:20 orbit:24 orbit:16 facade:12 room:40)
+[ ${#scenes[@]} -gt 0 ] || scenes=(room:20 orbit:24 orbit:16 orbit:12 facade:12 room:40)
 cargo build --release -q -p sfm --example bench_sparse
 cargo build --release -q -p sfm
 sfm=target/release/sfm

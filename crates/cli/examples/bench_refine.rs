@@ -21,14 +21,15 @@ use sfm::photos::{
 };
 use sfm::progress::Progress;
 use sfm::sparse::{
-    extract_features, mapper_input, match_features, verify_matches, working_images, SparseOptions,
+    extract_features, map_views, mapper_input, match_features, verify_matches, working_images,
+    SparseOptions,
 };
 use sfm_core::io::colmap::read_text_model;
 use sfm_core::io::npy::read_depth_npy;
 use sfm_core::rng::Rng;
 use sfm_core::{DepthMap, ImageF32, Rigid3, ViewId};
 use sfm_deepsfm::{refine_with, Aggregator, RefineOptions};
-use sfm_init::{reconstruct_sparse, triangulate_known_poses};
+use sfm_init::triangulate_known_poses;
 
 fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
     args.iter()
@@ -71,8 +72,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let features = extract_features(&images, &so.features, &progress)?;
     let putative = match_features(&features, &so, &progress);
     let verified = verify_matches(&cameras, &camera_of, &features, &putative, &so, &progress);
-    let input = mapper_input(&images, &cameras, &features, verified);
     let sparse = if init == "noisy" {
+        let input = mapper_input(&images, &cameras, &features, verified);
         let mut rng = Rng::new(7);
         let poses: BTreeMap<ViewId, Rigid3> = input
             .views
@@ -90,7 +91,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .collect();
         triangulate_known_poses(&input, &poses, false, &so.mapper).reconstruction
     } else {
-        reconstruct_sparse(&input, &so.mapper).reconstruction
+        map_views(&images, &cameras, &features, verified, &so, &progress)
+            .0
+            .reconstruction
     };
     let view_images: BTreeMap<ViewId, ImageF32> = sparse
         .views

@@ -1,9 +1,11 @@
 //! Sparse reconstruction on a rendered data set (`sfm synth` layout): per-step wall time and pose accuracy
-//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided] [--pairs] [--out MODEL_DIR] [--seed S]`;
+//! against the ground truth. `cargo run --release -p sfm --example bench_sparse -- DATASET [--unknown-focal] [--guided | --no-guided-fallback] [--pairs] [--out MODEL_DIR] [--seed S]`;
+//! `--guided` re-matches every pair along its epipolar geometry before mapping, `--no-guided-fallback` never
+//! (default: only when the first mapping leaves views unregistered; "map" then includes the second round);
 //! `--pairs` prints, per verified pair, its true correspondences (by the true depth), the inliers' distance to
 //! the true epipolar lines, the two-view model and its rotation error, then the registration order;
 //! `--verify-max-error PX` sets the verification threshold, `--only-pair A-B` maps that pair's matches alone,
-//! `--init-only` stops after the initial pair.
+//! `--init-only` stops after the initial pair, `--min-inlier-ratio R` sets the mapper's PnP inlier ratio.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -13,11 +15,12 @@ use sfm::photos::{
 };
 use sfm::progress::Progress;
 use sfm::sparse::{
-    extract_features, mapper_input, match_features, verify_matches, working_images, SparseOptions,
+    extract_features, map_views, match_features, verify_matches, working_images, GuidedMatching,
+    SparseOptions,
 };
 use sfm_core::alignment::{max, median, pose_errors};
 use sfm_core::io::colmap::read_text_model;
-use sfm_init::{reconstruct_sparse, IntrinsicsRefinement};
+use sfm_init::IntrinsicsRefinement;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
@@ -51,7 +54,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (cameras, camera_of) = assign_cameras(&photos, &options)?;
     let images = working_images(&photos, &camera_of);
     let mut so = SparseOptions {
-        guided_matching: guided,
+        guided_matching: if guided {
+            GuidedMatching::Always
+        } else if args.iter().any(|a| a == "--no-guided-fallback") {
+            GuidedMatching::Off
+        } else {
+            GuidedMatching::WhenUnregistered
+        },
         ..Default::default()
     };
     if let Some(seed) = args
@@ -69,6 +78,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .and_then(|i| args.get(i + 1))
     {
         so.verify.ransac.max_error = px.parse().map_err(|_| "--verify-max-error needs pixels")?;
+    }
+    if let Some(r) = args
+        .iter()
+        .position(|a| a == "--min-inlier-ratio")
+        .and_then(|i| args.get(i + 1))
+    {
+        so.mapper.abs_pose_min_inlier_ratio =
+            r.parse().map_err(|_| "--min-inlier-ratio needs a number")?;
     }
     if args.iter().any(|a| a == "--init-only") {
         // No view passes registration: the model is the initial pair alone.
@@ -200,8 +217,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .collect(),
         None => verified,
     };
-    let input = mapper_input(&images, &cameras, &features, verified.clone());
-    let report = reconstruct_sparse(&input, &so.mapper);
+    if args
+        .iter()
+        .any(|a| a == "--only-pair" || a == "--init-only")
+    {
+        so.guided_matching = GuidedMatching::Off;
+    }
+    let (report, guided_rematch) = map_views(
+        &images,
+        &cameras,
+        &features,
+        verified.clone(),
+        &so,
+        &progress,
+    );
     let t_map = t.elapsed().as_secs_f64();
     let e = pose_errors(&report.reconstruction, &truth);
     if let Some(i) = args.iter().position(|a| a == "--out") {
@@ -217,7 +246,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         t_feat + t_match + t_verify + t_map
     );
     println!(
-        "initial pair {:?}, unregistered {:?}",
+        "initial pair {:?}, unregistered {:?}, guided re-match {guided_rematch}",
         report.initial_pair, report.unregistered
     );
     if args.iter().any(|a| a == "--pairs") {

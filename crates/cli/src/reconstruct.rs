@@ -25,7 +25,8 @@ use crate::error::{Error, Result};
 use crate::photos::{assign_cameras, list_photos, load_photos, view_stem, CameraOptions, Photo};
 use crate::progress::{Progress, ProgressMode};
 use crate::sparse::{
-    extract_features, mapper_input, match_features, verify_matches, working_images, SparseOptions,
+    extract_features, map_views, mapper_input, match_features, verify_matches, working_images,
+    SparseOptions,
 };
 use crate::workspace::{check_writable, stage_key, InputRecord, Workspace};
 
@@ -195,6 +196,9 @@ pub struct Report {
     pub putative_pairs: usize,
     /// Pairs that passed verification.
     pub verified_pairs: usize,
+    /// Whether the sparse model comes from the mapper's second run on guided re-matches (the first left
+    /// images unregistered; [`crate::sparse::GuidedMatching::WhenUnregistered`]).
+    pub guided_rematch: bool,
     /// Registered images.
     pub registered: usize,
     /// Images that could not be registered.
@@ -549,22 +553,36 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     );
     let t = Instant::now();
     let cached = ws.is_done("init", &init_key);
+    if cached {
+        report.guided_rematch = previous["guided_rematch"].as_bool().unwrap_or(false);
+    }
     let sparse: Reconstruction = match cached
         .then(|| read_text_model(&ws.dir.join("sparse")).ok())
         .flatten()
     {
         Some(r) => r,
         None => {
-            let input = mapper_input(&images, &cameras, &features, verified);
-            let task = progress.stage("init", images.len());
             let sr = match &known {
                 Some(poses) => {
-                    triangulate_known_poses(&input, poses, false, &sparse_options.mapper)
+                    let input = mapper_input(&images, &cameras, &features, verified);
+                    let task = progress.stage("init", images.len());
+                    let sr = triangulate_known_poses(&input, poses, false, &sparse_options.mapper);
+                    task.set(sr.reconstruction.num_registered());
+                    sr
                 }
-                None => sfm_init::reconstruct_sparse(&input, &sparse_options.mapper),
+                None => {
+                    let (sr, guided) = map_views(
+                        &images,
+                        &cameras,
+                        &features,
+                        verified,
+                        &sparse_options,
+                        &progress,
+                    );
+                    report.guided_rematch = guided;
+                    sr
+                }
             };
-            task.set(sr.reconstruction.num_registered());
-            drop(task);
             if sr.reconstruction.num_registered() < 2 {
                 return Err(Error::Stage {
                     stage: "init",

@@ -1,5 +1,6 @@
 //! Photos to sparse poses: SIFT features per image, putative matching of the selected pairs, geometric
-//! verification with one round of guided matching (COLMAP's `guided_matching`), and the incremental mapper.
+//! verification (with one round of guided matching, COLMAP's `guided_matching`, when the first mapping leaves
+//! views unregistered), and the incremental mapper.
 //! Each step is a function over plain types so the pipeline, the stage subcommands and the benchmarks share
 //! them.
 
@@ -59,10 +60,26 @@ pub struct SparseOptions {
     pub verify: VerifyOptions,
     /// The mapper.
     pub mapper: MapperOptions,
-    /// Re-match each verified pair along its epipolar geometry and verify again (default false, as in
-    /// COLMAP: on the 20-view room walk it adds about 10 % inliers and moves the median rotation error from
-    /// 0.048 to 0.039 degrees, for three times the verification time; `examples/bench_sparse --guided`).
-    pub guided_matching: bool,
+    /// When verified pairs are re-matched along their epipolar geometry (default
+    /// [`GuidedMatching::WhenUnregistered`]).
+    pub guided_matching: GuidedMatching,
+}
+
+/// When each verified pair is re-matched along its epipolar geometry and verified again (COLMAP's
+/// `guided_matching`, off there by default).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum GuidedMatching {
+    /// Never.
+    Off,
+    /// Every pair, before the mapper: three times the verification time; median rotation error 0.052° →
+    /// 0.039° on the 20-view room walk, 0.015° → 0.018–0.028° on the orbits (`examples/bench_sparse
+    /// --guided`, 2026-12-15).
+    Always,
+    /// Only when the mapper leaves views unregistered: every putative pair is then verified again with
+    /// guided matching and the mapper rerun, and the model with more registered views kept. The 12-view
+    /// orbit (30° apart) goes from 8/12 views at a 36° median error to 12/12 at 0.07°.
+    #[default]
+    WhenUnregistered,
 }
 
 /// Features of every image, in order (rayon over images).
@@ -120,8 +137,9 @@ fn points(f: &Features) -> Vec<Point2<f64>> {
         .collect()
 }
 
-/// Geometric verification of every putative pair, with one guided re-matching along the verified epipolar
-/// geometry; returns the inlier matches of the pairs that are not degenerate.
+/// Geometric verification of every putative pair (with [`GuidedMatching::Always`], then one guided
+/// re-matching along the verified epipolar geometry); returns the inlier matches of the pairs that are not
+/// degenerate.
 pub fn verify_matches(
     cameras: &BTreeMap<CameraId, Camera>,
     camera_of: &[CameraId],
@@ -143,9 +161,11 @@ pub fn verify_matches(
                 return None;
             }
             let mut inliers = g.inliers;
-            if let (true, Some(f), TwoViewModel::Calibrated | TwoViewModel::Uncalibrated) =
-                (options.guided_matching, g.fundamental, g.model)
-            {
+            if let (true, Some(f), TwoViewModel::Calibrated | TwoViewModel::Uncalibrated) = (
+                options.guided_matching == GuidedMatching::Always,
+                g.fundamental,
+                g.model,
+            ) {
                 let guided = match_guided(
                     &features[i].keypoints,
                     &features[i].descriptors,
@@ -223,6 +243,85 @@ pub fn mapper_input(
     }
 }
 
+/// A camera's focal length moved by more than this fraction in self-calibration triggers a second mapping
+/// from the refined intrinsics (see [`map_views`]).
+const SELF_CALIBRATION_RERUN_FRACTION: f64 = 0.01;
+
+/// The incremental mapper on the verified matches, then:
+/// - with [`GuidedMatching::WhenUnregistered`], when it leaves views unregistered, once more on every pair
+///   re-verified with guided matching (the model with more registered views is kept);
+/// - when the intrinsics are refined and a focal length moved by more than 1 %, once more from the refined
+///   cameras (kept if it registers at least as many views): the early registrations, made with the prior
+///   focal length (1.2 x width), are then made with nearly the right one. On the 12-view orbit with unknown
+///   focal length this turns 12/12 views at a 9.3° median error (one view 125° off) into 12/12 at 0.07°.
+///
+/// Returns the report and whether its model is from the guided re-matches.
+pub fn map_views(
+    images: &[WorkingImage],
+    cameras: &BTreeMap<CameraId, Camera>,
+    features: &[Features],
+    verified: Vec<PairMatches>,
+    options: &SparseOptions,
+    progress: &Progress,
+) -> (SparseReport, bool) {
+    let map =
+        |cameras: &BTreeMap<CameraId, Camera>, verified: Vec<PairMatches>, label: &'static str| {
+            let task = progress.stage(label, images.len());
+            let input = mapper_input(images, cameras, features, verified);
+            let report = reconstruct_sparse(&input, &options.mapper);
+            task.set(report.reconstruction.num_registered());
+            (report, input.pairs)
+        };
+    let (mut report, mut pairs) = map(cameras, verified, "init");
+    let mut guided = false;
+    if options.guided_matching == GuidedMatching::WhenUnregistered
+        && !report.unregistered.is_empty()
+    {
+        tracing::info!(
+            "{} of {} views unregistered: matching again along the verified epipolar geometry",
+            report.unregistered.len(),
+            images.len()
+        );
+        let guided_options = SparseOptions {
+            guided_matching: GuidedMatching::Always,
+            ..*options
+        };
+        let camera_of: Vec<CameraId> = images.iter().map(|i| i.camera_id).collect();
+        let putative = match_features(features, &guided_options, progress);
+        let rematched = verify_matches(
+            cameras,
+            &camera_of,
+            features,
+            &putative,
+            &guided_options,
+            progress,
+        );
+        let (second, second_pairs) = map(cameras, rematched, "init (guided)");
+        if second.reconstruction.num_registered() > report.reconstruction.num_registered() {
+            (report, pairs, guided) = (second, second_pairs, true);
+        }
+    }
+    let refined = &report.reconstruction.cameras;
+    let moved = cameras.iter().any(|(id, c)| {
+        refined.get(id).is_some_and(|r| {
+            let (f0, f1) = (c.focal_lengths().0, r.focal_lengths().0);
+            (f1 - f0).abs() > SELF_CALIBRATION_RERUN_FRACTION * f0
+        })
+    });
+    if options.mapper.refine_intrinsics.focal_length && moved {
+        tracing::info!("mapping again from the self-calibrated focal length");
+        let start: BTreeMap<CameraId, Camera> = cameras
+            .iter()
+            .map(|(id, c)| (*id, refined.get(id).copied().unwrap_or(*c)))
+            .collect();
+        let (second, _) = map(&start, pairs, "init (calibrated)");
+        if second.reconstruction.num_registered() >= report.reconstruction.num_registered() {
+            report = second;
+        }
+    }
+    (report, guided)
+}
+
 /// Runs features, matching, verification and mapping on `images`.
 ///
 /// # Errors
@@ -237,9 +336,5 @@ pub fn sparse_from_images(
     let putative = match_features(&features, options, progress);
     let camera_of: Vec<CameraId> = images.iter().map(|i| i.camera_id).collect();
     let verified = verify_matches(cameras, &camera_of, &features, &putative, options, progress);
-    let input = mapper_input(images, cameras, &features, verified);
-    let task = progress.stage("init", images.len());
-    let report = reconstruct_sparse(&input, &options.mapper);
-    task.set(report.reconstruction.num_registered());
-    Ok(report)
+    Ok(map_views(images, cameras, &features, verified, options, progress).0)
 }

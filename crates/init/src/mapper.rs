@@ -65,7 +65,9 @@ pub struct MapperOptions {
     pub abs_pose_max_error_px: f64,
     /// PnP needs at least this many inliers (default 30).
     pub abs_pose_min_num_inliers: usize,
-    /// ... and at least this fraction of the 2D-3D correspondences (default 0.25).
+    /// ... and at least this fraction of the 2D-3D correspondences (default 0.1; COLMAP 0.25). Views go in
+    /// by inlier ratio, so a low ratio only lets in the last ones: on the 12-view orbit the correct poses of
+    /// the last three have 13-25 % inliers (their tracks run through repeated texture).
     pub abs_pose_min_inlier_ratio: f64,
     /// Observations reprojecting further than this are removed, pixels (default 4).
     pub max_reproj_error_px: f64,
@@ -96,7 +98,7 @@ impl Default for MapperOptions {
             init_num_candidates: 30,
             abs_pose_max_error_px: 8.0,
             abs_pose_min_num_inliers: 30,
-            abs_pose_min_inlier_ratio: 0.25,
+            abs_pose_min_inlier_ratio: 0.1,
             max_reproj_error_px: 4.0,
             min_tri_angle_deg: 1.5,
             register_num_candidates: 8,
