@@ -75,8 +75,9 @@ pub enum GuidedMatching {
     /// 0.039° on the 20-view room walk, 0.015° → 0.018–0.028° on the orbits (`examples/bench_sparse
     /// --guided`, 2026-12-15).
     Always,
-    /// Only when the mapper leaves views unregistered: every putative pair is then verified again with
-    /// guided matching and the mapper rerun, and the model with more registered views kept. The 12-view
+    /// Only when the mapper leaves views unregistered that share a verified pair of at least 100 inliers
+    /// with another view: every putative pair is then verified again with guided matching and the mapper
+    /// rerun, and the model with more registered views kept. The 12-view
     /// orbit (30° apart) goes from 8/12 views at a 36° median error to 12/12 at 0.07°.
     #[default]
     WhenUnregistered,
@@ -243,13 +244,18 @@ pub fn mapper_input(
     }
 }
 
+/// An unregistered view triggers the guided second round only with a verified pair of at least this many
+/// inliers (see [`map_views`]).
+const GUIDED_RERUN_MIN_PAIR_INLIERS: usize = 100;
+
 /// A camera's focal length moved by more than this fraction in self-calibration triggers a second mapping
 /// from the refined intrinsics (see [`map_views`]).
 const SELF_CALIBRATION_RERUN_FRACTION: f64 = 0.01;
 
 /// The incremental mapper on the verified matches, then:
-/// - with [`GuidedMatching::WhenUnregistered`], when it leaves views unregistered, once more on every pair
-///   re-verified with guided matching (the model with more registered views is kept);
+/// - with [`GuidedMatching::WhenUnregistered`], when it leaves views unregistered that have a verified pair
+///   of at least 100 inliers, once more on every pair re-verified with guided matching (the model with more
+///   registered views is kept);
 /// - when the intrinsics are refined and a focal length moved by more than 1 %, once more from the refined
 ///   cameras (kept if it registers at least as many views): the early registrations, made with the prior
 ///   focal length (1.2 x width), are then made with nearly the right one. On the 12-view orbit with unknown
@@ -274,9 +280,14 @@ pub fn map_views(
         };
     let (mut report, mut pairs) = map(cameras, verified, "init");
     let mut guided = false;
-    if options.guided_matching == GuidedMatching::WhenUnregistered
-        && !report.unregistered.is_empty()
-    {
+    // Only views that clearly overlap the others are worth the second round: an unrelated photo added to
+    // the example set gets at most 69 (spurious) verified inliers, the unregistered orbit-12 views 152-373.
+    let overlapping = report.unregistered.iter().any(|v| {
+        pairs.iter().any(|p| {
+            (p.view1 == *v || p.view2 == *v) && p.matches.len() >= GUIDED_RERUN_MIN_PAIR_INLIERS
+        })
+    });
+    if options.guided_matching == GuidedMatching::WhenUnregistered && overlapping {
         tracing::info!(
             "{} of {} views unregistered: matching again along the verified epipolar geometry",
             report.unregistered.len(),
