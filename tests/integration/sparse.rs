@@ -9,16 +9,28 @@ use sfm::photos::{
     assign_cameras, list_photos, load_photos, CameraModel, CameraOptions, Intrinsics,
 };
 use sfm::progress::Progress;
-use sfm::sparse::{sparse_from_images, working_images, SparseOptions};
+use sfm::sparse::{
+    extract_features, map_views, match_features, verify_matches, working_images, SparseOptions,
+};
 use sfm_core::alignment::{max, median, pose_errors};
 use sfm_core::io::colmap::read_text_model;
 use sfm_init::IntrinsicsRefinement;
 
-/// Renders an orbit of `views`, reconstructs it (with the true intrinsics, or estimating a SIMPLE_RADIAL
-/// camera from the 1.2 x width prior as `sfm reconstruct` does) and returns the unregistered views and the
-/// per-view rotation errors in degrees.
+/// What [`orbit`] returns.
+struct Outcome {
+    /// Names of the views left unregistered.
+    unregistered: Vec<String>,
+    /// Rotation error of each registered view, degrees.
+    rotation_deg: Vec<f64>,
+    /// Whether the model is from the guided second round.
+    guided: bool,
+}
+
+/// Renders an orbit of `views` (plus, with `unrelated`, a photograph of something else at the same size),
+/// reconstructs it (with the true intrinsics, or estimating a SIMPLE_RADIAL camera from the 1.2 x width
+/// prior as `sfm reconstruct` does) and scores it.
 #[allow(clippy::unwrap_used)] // test helper: a failure is the test failing
-fn orbit(views: usize, known_intrinsics: bool) -> (Vec<u32>, Vec<f64>) {
+fn orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Outcome {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("orbit");
     let cli = Cli::parse_from([
@@ -33,6 +45,17 @@ fn orbit(views: usize, known_intrinsics: bool) -> (Vec<u32>, Vec<f64>) {
         out.to_str().unwrap(),
     ]);
     sfm::run::run(cli).unwrap();
+    if unrelated {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let photo =
+            sfm_core::image::load_rgb_f32(&root.join("crates/core/assets/textures/astronaut.jpg"))
+                .unwrap();
+        sfm_core::image::save_png(
+            &photo.resized(640, 480).to_rgb8(),
+            &out.join("images/zz_unrelated.png"),
+        )
+        .unwrap();
+    }
     let truth = read_text_model(&out.join("sparse")).unwrap();
     let cam = truth.cameras.values().next().unwrap().pinhole();
     let progress = Progress::none();
@@ -58,20 +81,34 @@ fn orbit(views: usize, known_intrinsics: bool) -> (Vec<u32>, Vec<f64>) {
     if !known_intrinsics {
         so.mapper.refine_intrinsics = IntrinsicsRefinement::focal_and_distortion();
     }
-    let report = sparse_from_images(&images, &cameras, &so, &progress).unwrap();
+    let features = extract_features(&images, &so.features, &progress).unwrap();
+    let putative = match_features(&features, &so, &progress);
+    let verified = verify_matches(&cameras, &camera_of, &features, &putative, &so, &progress);
+    let (report, guided) = map_views(&images, &cameras, &features, verified, &so, &progress);
+    let unregistered = report
+        .unregistered
+        .iter()
+        .map(|v| report.reconstruction.views[v].name.clone())
+        .collect();
     let e = pose_errors(&report.reconstruction, &truth);
-    (report.unregistered, e.rotation_deg)
+    Outcome {
+        unregistered,
+        rotation_deg: e.rotation_deg,
+        guided,
+    }
 }
 
 #[test]
 fn a_sixteen_view_orbit_with_repeated_texture_registers_every_view_at_the_truth() {
-    let (unregistered, rotation_deg) = orbit(16, true);
+    let o = orbit(16, true, false);
     // Measured 2026-12-15: 16/16, rotation median 0.015 deg, max 0.043 deg. Registering by the number of
     // 2D-3D correspondences alone gave a 9.1 deg median (view 3 registered early on false matches).
-    assert!(unregistered.is_empty(), "{unregistered:?}");
+    assert!(o.unregistered.is_empty(), "{:?}", o.unregistered);
+    assert!(!o.guided);
     assert!(
-        median(&rotation_deg) < 0.05 && max(&rotation_deg) < 0.2,
-        "rotation errors {rotation_deg:?}"
+        median(&o.rotation_deg) < 0.05 && max(&o.rotation_deg) < 0.2,
+        "rotation errors {:?}",
+        o.rotation_deg
     );
 }
 
@@ -79,18 +116,35 @@ fn a_sixteen_view_orbit_with_repeated_texture_registers_every_view_at_the_truth(
 fn a_twelve_view_orbit_registers_every_view_with_known_and_with_estimated_intrinsics() {
     // Measured 2026-12-15: known intrinsics 12/12 at 0.074 deg median, 0.121 max (without the guided
     // re-matching fallback 8/12 at a 36 deg median; with COLMAP's PnP inlier ratio of 0.25, 9/12).
-    let (unregistered, rotation_deg) = orbit(12, true);
-    assert!(unregistered.is_empty(), "{unregistered:?}");
+    let o = orbit(12, true, false);
+    assert!(o.unregistered.is_empty(), "{:?}", o.unregistered);
+    assert!(o.guided, "the guided second round made it");
     assert!(
-        median(&rotation_deg) < 0.15 && max(&rotation_deg) < 0.3,
-        "known intrinsics: rotation errors {rotation_deg:?}"
+        median(&o.rotation_deg) < 0.15 && max(&o.rotation_deg) < 0.3,
+        "known intrinsics: rotation errors {:?}",
+        o.rotation_deg
     );
     // Estimated focal length: 12/12 at 0.071 deg median, 0.139 max (without the second mapping from the
     // self-calibrated focal length, 12/12 at a 9.3 deg median, one view 125 deg off).
-    let (unregistered, rotation_deg) = orbit(12, false);
-    assert!(unregistered.is_empty(), "{unregistered:?}");
+    let o = orbit(12, false, false);
+    assert!(o.unregistered.is_empty(), "{:?}", o.unregistered);
     assert!(
-        median(&rotation_deg) < 0.15 && max(&rotation_deg) < 0.3,
-        "estimated intrinsics: rotation errors {rotation_deg:?}"
+        median(&o.rotation_deg) < 0.15 && max(&o.rotation_deg) < 0.3,
+        "estimated intrinsics: rotation errors {:?}",
+        o.rotation_deg
+    );
+}
+
+#[test]
+fn an_unrelated_photo_is_reported_and_does_not_start_the_guided_round() {
+    let o = orbit(16, true, true);
+    // The photograph shares only spurious verified matches with the orbit (fewer than the 100 inliers that
+    // start the guided second round); the orbit registers as without it.
+    assert_eq!(o.unregistered, vec!["zz_unrelated.png".to_string()]);
+    assert!(!o.guided);
+    assert!(
+        o.rotation_deg.len() == 16 && median(&o.rotation_deg) < 0.05,
+        "rotation errors {:?}",
+        o.rotation_deg
     );
 }
