@@ -5,7 +5,8 @@
 //! `--pairs` prints, per verified pair, its true correspondences (by the true depth), the inliers' distance to
 //! the true epipolar lines, the two-view model and its rotation error, then the registration order;
 //! `--verify-max-error PX` sets the verification threshold, `--only-pair A-B` maps that pair's matches alone,
-//! `--init-only` stops after the initial pair, `--min-inlier-ratio R` sets the mapper's PnP inlier ratio.
+//! `--init-only` stops after the initial pair, `--min-inlier-ratio R` sets the mapper's PnP inlier ratio,
+//! `--abs-pose-max-error PX` its PnP inlier threshold.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -86,6 +87,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     {
         so.mapper.abs_pose_min_inlier_ratio =
             r.parse().map_err(|_| "--min-inlier-ratio needs a number")?;
+    }
+    if let Some(px) = args
+        .iter()
+        .position(|a| a == "--abs-pose-max-error")
+        .and_then(|i| args.get(i + 1))
+    {
+        so.mapper.abs_pose_max_error_px = px
+            .parse()
+            .map_err(|_| "--abs-pose-max-error needs pixels")?;
     }
     if args.iter().any(|a| a == "--init-only") {
         // No view passes registration: the model is the initial pair alone.

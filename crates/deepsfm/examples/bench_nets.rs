@@ -2,7 +2,7 @@
 //! not depend on their values).
 //!
 //!     cargo run --release -p sfm-deepsfm --example bench_nets -- [--config lite|official] [--size 320x240]
-//!         [--skip-pose] [--repeat N]
+//!         [--skip-pose] [--repeat N] [--feature-stride 2|4]
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::time::Instant;
@@ -31,8 +31,14 @@ fn main() {
             .and_then(|i| args.get(i + 1))
             .cloned()
     };
-    let config =
+    let mut config =
         NetConfig::by_name(&get("--config").unwrap_or_else(|| "lite".into())).expect("config");
+    if let Some(s) = get("--feature-stride") {
+        // 4 (the configurations' own) or 2: features and D-CV at half resolution.
+        let stride: usize = s.parse().expect("--feature-stride 2|4");
+        config.depth.features.stride = stride;
+        config.pose.features.stride = stride;
+    }
     let size = get("--size").unwrap_or_else(|| "320x240".into());
     let (w, h) = size
         .split_once('x')

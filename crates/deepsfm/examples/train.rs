@@ -149,6 +149,12 @@ fn main() {
         options.config.depth.hypotheses =
             sfm_deepsfm::nn::DepthHypotheses::AroundCurrent { log_range: r };
     }
+    if let Some(s) = get("--feature-stride") {
+        // 4 (official) or 2: the D-CV at half instead of quarter resolution.
+        let stride: usize = s.parse().expect("--feature-stride 2|4");
+        options.config.depth.features.stride = stride;
+        options.config.pose.features.stride = stride;
+    }
     if let Some(s) = get("--depth-sigma") {
         options.data.noise.depth_sigma = s.parse().expect("--depth-sigma X");
     }

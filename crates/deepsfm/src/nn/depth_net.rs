@@ -268,7 +268,7 @@ impl DepthNet {
                 feat,
                 depth,
                 k,
-                4.0,
+                self.features.stride() as f64,
                 pose,
                 sweep,
                 cfg.sample,

@@ -27,6 +27,14 @@ pub struct FeatureConfig {
     pub out: usize,
     /// Normalisation of every block.
     pub norm: NormKind,
+    /// Output stride: 4 (official; layer2 at stride 2) or 2 (layer2 at stride 1, pyramid windows
+    /// doubled). Weight files from before this option have 4.
+    #[serde(default = "official_stride")]
+    pub stride: usize,
+}
+
+fn official_stride() -> usize {
+    4
 }
 
 impl FeatureConfig {
@@ -40,11 +48,13 @@ impl FeatureConfig {
             last_mid: 128,
             out: 32,
             norm: NormKind::Batch,
+            stride: 4,
         }
     }
 }
 
-/// Pool windows of branch1..branch4 (at 1/4 resolution).
+/// Pool windows of branch1..branch4 at 1/4 resolution (scaled with the stride, so that they cover the same
+/// part of the image).
 const BRANCH_POOLS: [usize; 4] = [32, 16, 8, 4];
 
 struct BasicBlock {
@@ -102,11 +112,16 @@ pub struct FeatureExtractor {
     last0: ConvBn,
     last2: Conv2d,
     pool: bool,
+    pools: [usize; 4],
+    stride: usize,
 }
 
 impl FeatureExtractor {
     /// Builds the extractor at `vb` (the `feature_extraction` prefix); `pool` adds the pose net's 2x2 pool.
     pub fn new(vb: VarBuilder, config: &FeatureConfig, pool: bool) -> Result<Self> {
+        if config.stride != 2 && config.stride != 4 {
+            candle_core::bail!("feature stride must be 2 or 4, not {}", config.stride);
+        }
         let n = config.norm;
         let s = config.stem;
         let first = vb.pp("firstconv");
@@ -115,7 +130,7 @@ impl FeatureExtractor {
             ConvBn::new(first.pp("2"), s, s, 3, 1, 1, 1, n)?,
             ConvBn::new(first.pp("4"), s, s, 3, 1, 1, 1, n)?,
         ];
-        let strides = [1, 2, 1, 1];
+        let strides = [1, config.stride / 2, 1, 1];
         let dilations = [1, 1, 1, 2];
         let mut cin = s;
         let mut layers: [Vec<BasicBlock>; 4] = Default::default();
@@ -163,11 +178,22 @@ impl FeatureExtractor {
             last0: ConvBn::new(last.pp("0"), concat, config.last_mid, 3, 1, 1, 1, n)?,
             last2: Conv2d::new(last.pp("2"), config.last_mid, config.out, 1, 1, 0, 1, false)?,
             pool,
+            pools: BRANCH_POOLS.map(|p| p * 4 / config.stride),
+            stride: config.stride,
         })
     }
 
-    /// `B x 3 x H x W` normalised RGB (in [−1, 1]) to `B x out x H/4 x W/4` (or `/8` with `pool`).
-    /// H and W must be at least 128 (the widest pyramid window is 32 feature pixels).
+    /// The output stride: 4 or 2, times 2 with the pose net's pool.
+    pub fn stride(&self) -> usize {
+        if self.pool {
+            2 * self.stride
+        } else {
+            self.stride
+        }
+    }
+
+    /// `B x 3 x H x W` normalised RGB (in [−1, 1]) to `B x out x H/s x W/s`, s the [`Self::stride`].
+    /// H and W must be at least 128 (the widest pyramid window is 128 image pixels).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut y = x.clone();
         for conv in &self.stem {
@@ -186,15 +212,16 @@ impl FeatureExtractor {
             raw.ok_or_else(|| candle_core::Error::Msg("feature extractor: no layer2".into()))?;
         let skip = y;
         let (_, _, h, w) = skip.dims4()?;
-        if h < BRANCH_POOLS[0] || w < BRANCH_POOLS[0] {
+        if h < self.pools[0] || w < self.pools[0] {
             candle_core::bail!(
-                "feature map {w}x{h} is smaller than the 32-pixel pyramid window (input must be at least 128x128)"
+                "feature map {w}x{h} is smaller than the {}-pixel pyramid window (input must be at least 128x128)",
+                self.pools[0]
             );
         }
         let mut parts = vec![raw, skip.clone()];
         // Concatenation order: raw, skip, branch4, branch3, branch2, branch1.
         for k in (0..4).rev() {
-            let pooled = avg_pool2d(&skip, (BRANCH_POOLS[k], BRANCH_POOLS[k]))?;
+            let pooled = avg_pool2d(&skip, (self.pools[k], self.pools[k]))?;
             let b = self.branches[k].forward(&pooled)?.relu()?;
             parts.push(resize_bilinear(&b, h, w)?);
         }
@@ -205,5 +232,46 @@ impl FeatureExtractor {
         } else {
             Ok(out)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::NetConfig;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    fn output_dims(stride: usize, pool: bool) -> Result<(usize, usize, usize, usize)> {
+        let config = FeatureConfig {
+            stride,
+            ..NetConfig::lite().depth.features
+        };
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let net = FeatureExtractor::new(vb, &config, pool)?;
+        let image = Tensor::zeros((1, 3, 128, 160), DType::F32, &Device::Cpu)?;
+        let out = net.forward(&image)?;
+        assert_eq!(net.stride(), 128 / out.dims4()?.2);
+        out.dims4()
+    }
+
+    #[test]
+    fn the_stride_option_sets_the_feature_resolution() -> Result<()> {
+        assert_eq!(output_dims(4, false)?, (1, 8, 32, 40));
+        assert_eq!(output_dims(2, false)?, (1, 8, 64, 80));
+        assert_eq!(output_dims(2, true)?, (1, 8, 32, 40));
+        assert!(output_dims(3, false).is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn weight_files_without_a_stride_are_read_as_the_official_quarter_resolution() {
+        let mut json = serde_json::to_value(FeatureConfig::official()).unwrap_or_default();
+        if let Some(map) = json.as_object_mut() {
+            map.remove("stride");
+        }
+        let config: FeatureConfig = serde_json::from_value(json).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(config.stride, 4);
     }
 }

@@ -74,6 +74,7 @@ impl NetConfig {
             last_mid: 24,
             out: 8,
             norm: NormKind::Group(4),
+            stride: 4,
         };
         Self {
             name: "lite".into(),

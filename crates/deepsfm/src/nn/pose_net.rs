@@ -297,6 +297,7 @@ impl PoseNet {
             .collect();
         let mut rot_sum: Option<Tensor> = None;
         let mut tr_sum: Option<Tensor> = None;
+        let stride = self.features.stride() as f64;
         for ((feat, depth), pose) in source_feats.iter().zip(source_depths).zip(poses) {
             let rot_hyp: Vec<RelPose> = angles
                 .iter()
@@ -324,7 +325,7 @@ impl PoseNet {
                 feat,
                 depth,
                 k,
-                8.0,
+                stride,
                 &rot_hyp,
                 cfg.depth_sample,
             )?;
@@ -336,7 +337,7 @@ impl PoseNet {
                 feat,
                 depth,
                 k,
-                8.0,
+                stride,
                 &tr_hyp,
                 cfg.depth_sample,
             )?;
