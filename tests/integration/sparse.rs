@@ -9,9 +9,7 @@ use sfm::photos::{
     assign_cameras, list_photos, load_photos, CameraModel, CameraOptions, Intrinsics,
 };
 use sfm::progress::Progress;
-use sfm::sparse::{
-    extract_features, map_views, match_features, verify_matches, working_images, SparseOptions,
-};
+use sfm::sparse::{sparse_from_images, working_images, SparseOptions};
 use sfm_core::alignment::{max, median, pose_errors};
 use sfm_core::io::colmap::read_text_model;
 use sfm_init::IntrinsicsRefinement;
@@ -24,6 +22,22 @@ struct Outcome {
     rotation_deg: Vec<f64>,
     /// Whether the model is from the guided second round.
     guided: bool,
+}
+
+impl Outcome {
+    /// Every view registered, with rotation errors below these bounds (degrees).
+    fn assert_all_registered_within(&self, median_deg: f64, max_deg: f64, what: &str) {
+        assert!(
+            self.unregistered.is_empty(),
+            "{what}: {:?}",
+            self.unregistered
+        );
+        assert!(
+            median(&self.rotation_deg) < median_deg && max(&self.rotation_deg) < max_deg,
+            "{what}: rotation errors {:?}",
+            self.rotation_deg
+        );
+    }
 }
 
 /// Renders an orbit of `views` (plus, with `unrelated`, a photograph of something else at the same size),
@@ -81,10 +95,7 @@ fn orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Outcome {
     if !known_intrinsics {
         so.mapper.refine_intrinsics = IntrinsicsRefinement::focal_and_distortion();
     }
-    let features = extract_features(&images, &so.features, &progress).unwrap();
-    let putative = match_features(&features, &so, &progress);
-    let verified = verify_matches(&cameras, &camera_of, &features, &putative, &so, &progress);
-    let (report, guided) = map_views(&images, &cameras, &features, verified, &so, &progress);
+    let (report, guided) = sparse_from_images(&images, &cameras, &so, &progress).unwrap();
     let unregistered = report
         .unregistered
         .iter()
@@ -103,13 +114,8 @@ fn a_sixteen_view_orbit_with_repeated_texture_registers_every_view_at_the_truth(
     let o = orbit(16, true, false);
     // Measured 2026-12-15: 16/16, rotation median 0.015 deg, max 0.043 deg. Registering by the number of
     // 2D-3D correspondences alone gave a 9.1 deg median (view 3 registered early on false matches).
-    assert!(o.unregistered.is_empty(), "{:?}", o.unregistered);
+    o.assert_all_registered_within(0.05, 0.2, "16 views");
     assert!(!o.guided);
-    assert!(
-        median(&o.rotation_deg) < 0.05 && max(&o.rotation_deg) < 0.2,
-        "rotation errors {:?}",
-        o.rotation_deg
-    );
 }
 
 #[test]
@@ -117,22 +123,12 @@ fn a_twelve_view_orbit_registers_every_view_with_known_and_with_estimated_intrin
     // Measured 2026-12-15: known intrinsics 12/12 at 0.074 deg median, 0.121 max (without the guided
     // re-matching fallback 8/12 at a 36 deg median; with COLMAP's PnP inlier ratio of 0.25, 9/12).
     let o = orbit(12, true, false);
-    assert!(o.unregistered.is_empty(), "{:?}", o.unregistered);
+    o.assert_all_registered_within(0.15, 0.3, "known intrinsics");
     assert!(o.guided, "the guided second round made it");
-    assert!(
-        median(&o.rotation_deg) < 0.15 && max(&o.rotation_deg) < 0.3,
-        "known intrinsics: rotation errors {:?}",
-        o.rotation_deg
-    );
     // Estimated focal length: 12/12 at 0.071 deg median, 0.139 max (without the second mapping from the
     // self-calibrated focal length, 12/12 at a 9.3 deg median, one view 125 deg off).
     let o = orbit(12, false, false);
-    assert!(o.unregistered.is_empty(), "{:?}", o.unregistered);
-    assert!(
-        median(&o.rotation_deg) < 0.15 && max(&o.rotation_deg) < 0.3,
-        "estimated intrinsics: rotation errors {:?}",
-        o.rotation_deg
-    );
+    o.assert_all_registered_within(0.15, 0.3, "estimated intrinsics");
 }
 
 #[test]

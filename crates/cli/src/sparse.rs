@@ -333,7 +333,8 @@ pub fn map_views(
     (report, guided)
 }
 
-/// Runs features, matching, verification and mapping on `images`.
+/// Runs features, matching, verification and mapping ([`map_views`]) on `images`; returns the report and
+/// whether the model is from the guided second round.
 ///
 /// # Errors
 /// As [`extract_features`].
@@ -342,10 +343,12 @@ pub fn sparse_from_images(
     cameras: &BTreeMap<CameraId, Camera>,
     options: &SparseOptions,
     progress: &Progress,
-) -> crate::Result<SparseReport> {
+) -> crate::Result<(SparseReport, bool)> {
     let features = extract_features(images, &options.features, progress)?;
     let putative = match_features(&features, options, progress);
     let camera_of: Vec<CameraId> = images.iter().map(|i| i.camera_id).collect();
     let verified = verify_matches(cameras, &camera_of, &features, &putative, options, progress);
-    Ok(map_views(images, cameras, &features, verified, options, progress).0)
+    Ok(map_views(
+        images, cameras, &features, verified, options, progress,
+    ))
 }

@@ -35,9 +35,7 @@ fn main() {
         NetConfig::by_name(&get("--config").unwrap_or_else(|| "lite".into())).expect("config");
     if let Some(s) = get("--feature-stride") {
         // 4 (the configurations' own) or 2: features and D-CV at half resolution.
-        let stride: usize = s.parse().expect("--feature-stride 2|4");
-        config.depth.features.stride = stride;
-        config.pose.features.stride = stride;
+        config = config.with_feature_stride(s.parse().expect("--feature-stride 2|4"));
     }
     let size = get("--size").unwrap_or_else(|| "320x240".into());
     let (w, h) = size

@@ -152,8 +152,7 @@ fn main() {
     if let Some(s) = get("--feature-stride") {
         // 4 (official) or 2: the D-CV at half instead of quarter resolution.
         let stride: usize = s.parse().expect("--feature-stride 2|4");
-        options.config.depth.features.stride = stride;
-        options.config.pose.features.stride = stride;
+        options.config = options.config.clone().with_feature_stride(stride);
     }
     if let Some(s) = get("--depth-sigma") {
         options.data.noise.depth_sigma = s.parse().expect("--depth-sigma X");

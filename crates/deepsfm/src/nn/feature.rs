@@ -112,7 +112,6 @@ pub struct FeatureExtractor {
     last0: ConvBn,
     last2: Conv2d,
     pool: bool,
-    pools: [usize; 4],
     stride: usize,
 }
 
@@ -178,7 +177,6 @@ impl FeatureExtractor {
             last0: ConvBn::new(last.pp("0"), concat, config.last_mid, 3, 1, 1, 1, n)?,
             last2: Conv2d::new(last.pp("2"), config.last_mid, config.out, 1, 1, 0, 1, false)?,
             pool,
-            pools: BRANCH_POOLS.map(|p| p * 4 / config.stride),
             stride: config.stride,
         })
     }
@@ -190,6 +188,11 @@ impl FeatureExtractor {
         } else {
             self.stride
         }
+    }
+
+    /// Pool windows of branch1..branch4 at this stride.
+    fn pools(&self) -> [usize; 4] {
+        BRANCH_POOLS.map(|p| p * 4 / self.stride)
     }
 
     /// `B x 3 x H x W` normalised RGB (in [−1, 1]) to `B x out x H/s x W/s`, s the [`Self::stride`].
@@ -212,16 +215,17 @@ impl FeatureExtractor {
             raw.ok_or_else(|| candle_core::Error::Msg("feature extractor: no layer2".into()))?;
         let skip = y;
         let (_, _, h, w) = skip.dims4()?;
-        if h < self.pools[0] || w < self.pools[0] {
+        let pools = self.pools();
+        if h < pools[0] || w < pools[0] {
             candle_core::bail!(
                 "feature map {w}x{h} is smaller than the {}-pixel pyramid window (input must be at least 128x128)",
-                self.pools[0]
+                pools[0]
             );
         }
         let mut parts = vec![raw, skip.clone()];
         // Concatenation order: raw, skip, branch4, branch3, branch2, branch1.
         for k in (0..4).rev() {
-            let pooled = avg_pool2d(&skip, (self.pools[k], self.pools[k]))?;
+            let pooled = avg_pool2d(&skip, (pools[k], pools[k]))?;
             let b = self.branches[k].forward(&pooled)?.relu()?;
             parts.push(resize_bilinear(&b, h, w)?);
         }

@@ -107,6 +107,14 @@ impl NetConfig {
         }
     }
 
+    /// Both subnets' feature extractors at output stride `stride` (4, the configurations' own, or 2: the
+    /// D-CV at half resolution; see [`FeatureConfig::stride`]).
+    pub fn with_feature_stride(mut self, stride: usize) -> Self {
+        self.depth.features.stride = stride;
+        self.pose.features.stride = stride;
+        self
+    }
+
     /// The configuration called `name` ("official" or "lite").
     pub fn by_name(name: &str) -> Option<Self> {
         match name {
