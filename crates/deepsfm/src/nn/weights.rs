@@ -104,7 +104,17 @@ impl Networks {
         path: &Path,
         device: &Device,
     ) -> Result<Self> {
-        let expected = Self::expected(config)?;
+        // A configuration that cannot be built (from a file's metadata) is that file's problem.
+        let expected = Self::expected(config).map_err(|e| match e {
+            Error::Invalid(reason) => weights_error(
+                path,
+                format!(
+                    "its '{}' configuration does not build: {reason}",
+                    config.name
+                ),
+            ),
+            e => e,
+        })?;
         let mut tensors: HashMap<String, Tensor> = tensors
             .into_iter()
             .filter(|(k, _)| !k.ends_with("num_batches_tracked"))
@@ -488,6 +498,20 @@ mod tests {
         .unwrap_or_default();
         assert!(
             msg.contains("'official'") && msg.contains("wrong shape"),
+            "{msg}"
+        );
+        // A configuration in the metadata that does not build (a feature stride of 3).
+        let tensors = varmap_tensors(&varmap).unwrap_or_else(|e| panic!("{e}"));
+        let odd = dir.path().join("odd.safetensors");
+        let odd_config = config.clone().with_feature_stride(3);
+        save_weights(&odd, &tensors, &odd_config, &BTreeMap::new())
+            .unwrap_or_else(|e| panic!("{e}"));
+        let msg = Networks::load(&odd, &Device::Cpu)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            msg.contains("odd.safetensors") && msg.contains("stride must be 2 or 4"),
             "{msg}"
         );
     }
