@@ -2,7 +2,7 @@
 //! not depend on their values).
 //!
 //!     cargo run --release -p sfm-deepsfm --example bench_nets -- [--config lite|official] [--size 320x240]
-//!         [--skip-pose] [--repeat N] [--feature-stride 2|4]
+//!         [--skip-pose] [--repeat N] [--feature-stride 2|4] [--zncc-radius R]
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::time::Instant;
@@ -36,6 +36,10 @@ fn main() {
     if let Some(s) = get("--feature-stride") {
         // 4 (the configurations' own) or 2: features and D-CV at half resolution.
         config = config.with_feature_stride(s.parse().expect("--feature-stride 2|4"));
+    }
+    if let Some(r) = get("--zncc-radius") {
+        // The depth net's full-resolution photometric channel (0 = none).
+        config.depth.zncc_radius = r.parse().expect("--zncc-radius R");
     }
     let size = get("--size").unwrap_or_else(|| "320x240".into());
     let (w, h) = size
@@ -103,6 +107,7 @@ fn main() {
                 &k,
                 &poses,
                 (h, w),
+                Some((&images[0], &images[1..])),
             )
             .unwrap();
         let t_depth = t.elapsed().as_secs_f64();

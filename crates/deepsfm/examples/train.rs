@@ -4,12 +4,14 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
+//!         [--zncc-radius R]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
 //! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid). `--init sweep` takes the
 //! initial depths from the refinement's plane sweep instead of the perturbed truth; `--huber-beta` sets the
-//! depth loss's transition (network units, default 0.1).
+//! depth loss's transition (network units, default 0.1). `--zncc-radius R` gives the depth net the
+//! full-resolution photometric channel with (2R+1)² windows (`DepthNetConfig::zncc_radius`).
 //!
 //! Writes OUT (weights only, with the validation figures in its metadata), OUT.ckpt (weights + optimiser
 //! state, for `--resume`), OUT.csv (one row per step, validation columns every `--validate-every` steps)
@@ -153,6 +155,9 @@ fn main() {
         // 4 (official) or 2: the D-CV at half instead of quarter resolution.
         let stride: usize = s.parse().expect("--feature-stride 2|4");
         options.config = options.config.clone().with_feature_stride(stride);
+    }
+    if let Some(s) = get("--zncc-radius") {
+        options.config.depth.zncc_radius = s.parse().expect("--zncc-radius R");
     }
     if let Some(s) = get("--depth-sigma") {
         options.data.noise.depth_sigma = s.parse().expect("--depth-sigma X");

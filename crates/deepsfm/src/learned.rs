@@ -29,9 +29,11 @@ fn frame_scale(f: &Frame, nets: &Networks) -> f64 {
     f64::from(f.depth_range.0).max(1e-12) / nets.config.near_depth
 }
 
-/// The frames' images as tensors and their depth-net and pose-net features.
+/// The frames' depth-net and pose-net features, and their images as tensors where the depth net's
+/// photometric channel needs them.
 pub struct FrameFeatures {
     depth: Vec<Tensor>,
+    images: Vec<Tensor>,
     pose: Vec<Tensor>,
     device: Device,
 }
@@ -46,6 +48,8 @@ pub fn frame_features(frames: &[Frame], nets: &Networks, pose: bool) -> Result<F
     let mut depth = Vec::with_capacity(frames.len());
     let with_pose = pose;
     let mut pose_feats = Vec::with_capacity(frames.len());
+    let keep_images = nets.config.depth.zncc_radius > 0;
+    let mut images = Vec::new();
     for f in frames {
         if f.rgb.width < 128 || f.rgb.height < 128 {
             return Err(Error::Invalid(format!(
@@ -58,9 +62,13 @@ pub fn frame_features(frames: &[Frame], nets: &Networks, pose: bool) -> Result<F
         if with_pose {
             pose_feats.push(nets.pose.features(&image).map_err(cerr)?);
         }
+        if keep_images {
+            images.push(image);
+        }
     }
     Ok(FrameFeatures {
         depth,
+        images,
         pose: pose_feats,
         device: dev,
     })
@@ -119,6 +127,15 @@ pub fn learned_depth(
         .iter()
         .map(|&j| relative_pose(&frames[j].cam_from_world, &f.cam_from_world, scale))
         .collect();
+    let photometric = features.images.get(i).map(|r| {
+        (
+            r,
+            sources
+                .iter()
+                .filter_map(|&j| features.images.get(j).cloned())
+                .collect::<Vec<_>>(),
+        )
+    });
     let out = nets
         .depth
         .forward_features(
@@ -129,6 +146,7 @@ pub fn learned_depth(
             &net_intrinsics(f),
             &poses,
             (h, w),
+            photometric.as_ref().map(|(r, s)| (*r, s.as_slice())),
         )
         .map_err(cerr)?;
     let d = out

@@ -138,7 +138,7 @@ fn official_psnet_matches_pytorch() {
     ];
     let out = nets
         .depth
-        .forward_features(&ref_feat, None, &src, &depths, &k, &poses, (128, 128))
+        .forward_features(&ref_feat, None, &src, &depths, &k, &poses, (128, 128), None)
         .unwrap();
     assert_close("cost", &out.cost, &fx["output.cost"]);
     assert_close(

@@ -15,6 +15,7 @@ use super::feature::{FeatureConfig, FeatureExtractor};
 use super::fill::fill_holes;
 use super::layers::{Conv2d, Conv3d, Conv3dNorm, NormKind};
 use super::ops::{leaky_relu, resize_bilinear, softmax, SampleMode};
+use super::photometric::{gray_of, pool_volume, zncc_volume};
 use super::volume::{depth_volume, plane_depths, RelPose, Sweep};
 
 /// Where the depth subnet's hypotheses lie.
@@ -56,6 +57,13 @@ pub struct DepthNetConfig {
     /// The hypotheses (default the official planes; weight files from before this option have planes).
     #[serde(default)]
     pub hypotheses: DepthHypotheses,
+    /// Window radius of the full-resolution photometric channel ([`super::photometric`]; 0 = none, the
+    /// official net and files from before this option): with hypotheses around the current depth, each
+    /// source's ZNCC per hypothesis, pooled to the feature resolution, is one more D-CV channel, and their
+    /// mean over the sources, times the learned `zncc_gain`, is added to the upsampled costs before the
+    /// soft-argmax.
+    #[serde(default)]
+    pub zncc_radius: usize,
 }
 
 impl DepthNetConfig {
@@ -80,6 +88,7 @@ impl DepthNetConfig {
             sample: SampleMode::Bilinear,
             round_half_pixel: true,
             hypotheses: DepthHypotheses::Planes,
+            zncc_radius: 0,
         }
     }
 
@@ -149,7 +158,16 @@ pub struct DepthNet {
     classify0: Conv3dNorm,
     classify2: Conv3d,
     context: Vec<Conv2d>,
+    zncc_gain: Option<Tensor>,
     config: DepthNetConfig,
+}
+
+/// The full-resolution photometric evidence of one forward pass.
+struct Photometric {
+    /// Per source, `1 x 1 x L x h x w`: the ZNCC pooled to the feature resolution.
+    pooled: Vec<Tensor>,
+    /// `1 x L x H x W`: the mean ZNCC over the sources times the gain.
+    full: Tensor,
 }
 
 impl DepthNet {
@@ -161,8 +179,20 @@ impl DepthNet {
         let k3 = (3, 3);
         let p1 = (1, 1);
         let d0 = vb.pp("n_dres0");
+        let photometric = config.zncc_radius > 0;
+        if photometric && config.hypotheses == DepthHypotheses::Planes {
+            candle_core::bail!("the photometric channel needs hypotheses around the current depth");
+        }
         let dres0 = [
-            Conv3dNorm::new(d0.pp("0"), 2 * c + 2, wd, k3, p1, n, false)?,
+            Conv3dNorm::new(
+                d0.pp("0"),
+                2 * c + 2 + usize::from(photometric),
+                wd,
+                k3,
+                p1,
+                n,
+                false,
+            )?,
             Conv3dNorm::new(d0.pp("2"), wd, wd, k3, p1, n, false)?,
         ];
         let dres = (1..=config.blocks)
@@ -200,6 +230,11 @@ impl DepthNet {
             classify0: Conv3dNorm::new(cl.pp("0"), wd, wd, k3, p1, n, false)?,
             classify2: Conv3d::new(cl.pp("2"), wd, 1, k3, p1, false)?,
             context,
+            zncc_gain: if photometric {
+                Some(vb.get_with_hints(1, "zncc_gain", candle_nn::Init::Const(10.0))?)
+            } else {
+                None
+            },
             config: config.clone(),
         })
     }
@@ -209,7 +244,63 @@ impl DepthNet {
         &self.config
     }
 
-    /// The 3D CNN on one D-CV: `1 x (2C+2) x L x h x w` to `1 x 1 x L x h x w`.
+    /// The full-resolution ZNCC volumes of `images` (reference, sources; `1 x 3 x H x W`) around `centre`
+    /// (`1 x 1 x H x W`, network units), pooled to the features' `(h, w)`.
+    fn photometric(
+        &self,
+        images: (&Tensor, &[Tensor]),
+        centre: &Tensor,
+        factors: &[f64],
+        k: &Matrix3<f64>,
+        poses: &[RelPose],
+        (h, w): (usize, usize),
+    ) -> Result<Photometric> {
+        let gain = self
+            .zncc_gain
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg("depth net: no photometric channel".into()))?;
+        let (reference, sources) = images;
+        let (_, _, hf, wf) = centre.dims4()?;
+        let (_, _, hr, wr) = reference.dims4()?;
+        if (hr, wr) != (hf, wf) || sources.len() != poses.len() {
+            candle_core::bail!(
+                "depth net: the photometric channel needs the reference and every source image at the output size"
+            );
+        }
+        let l = factors.len();
+        let dev = centre.device();
+        let gray_ref = gray_of(reference)?;
+        let centre_v = centre.flatten_all()?.to_vec1::<f32>()?;
+        let mut pooled = Vec::with_capacity(sources.len());
+        let mut mean = vec![0.0f32; l * hf * wf];
+        for (src, pose) in sources.iter().zip(poses) {
+            let gray_src = gray_of(src)?;
+            if gray_src.len() != gray_ref.len() {
+                candle_core::bail!("depth net: source image of another size than the reference");
+            }
+            let v = zncc_volume(
+                &gray_ref,
+                &gray_src,
+                (hf, wf),
+                &centre_v,
+                factors,
+                k,
+                pose,
+                self.config.zncc_radius,
+            );
+            let stride = self.features.stride();
+            let small = pool_volume(&v, l, (hf, wf), (h, w), stride);
+            pooled.push(Tensor::from_vec(small, (1, 1, l, h, w), dev)?);
+            for (m, x) in mean.iter_mut().zip(&v) {
+                *m += x / sources.len() as f32;
+            }
+        }
+        let full = Tensor::from_vec(mean, (1, l, hf, wf), dev)?.broadcast_mul(gain)?;
+        Ok(Photometric { pooled, full })
+    }
+
+    /// The 3D CNN on one D-CV: `1 x (2C+2) x L x h x w` (one more channel with the photometric channel) to
+    /// `1 x 1 x L x h x w`.
     pub fn aggregate(&self, volume: &Tensor) -> Result<Tensor> {
         let mut x = self.dres0[0].forward(volume)?.relu()?;
         x = self.dres0[1].forward(&x)?.relu()?;
@@ -223,7 +314,8 @@ impl DepthNet {
     /// depth, `1 x 1 x H x W`, 0 = unknown) is needed by [`DepthHypotheses::AroundCurrent`] and ignored by
     /// planes; `source_depths` are `1 x 1 x H x W` in network units, `k` the full-resolution intrinsics
     /// (pixel centres at integers), `poses` the sources' `source_from_reference` poses; `size` = (H, W) of
-    /// the output.
+    /// the output. `images` (the reference's and the sources' `1 x 3 x H x W` images) are needed by the
+    /// photometric channel (`zncc_radius > 0`) and ignored without it.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_features(
         &self,
@@ -234,6 +326,7 @@ impl DepthNet {
         k: &Matrix3<f64>,
         poses: &[RelPose],
         size: (usize, usize),
+        images: Option<(&Tensor, &[Tensor])>,
     ) -> Result<DepthNetOutput> {
         let cfg = &self.config;
         if source_feats.is_empty()
@@ -261,8 +354,27 @@ impl DepthNet {
                 factors: &factors,
             },
         };
+        let photometric = match (&self.zncc_gain, &centre) {
+            (None, _) => None,
+            (Some(_), Some((full, _))) => {
+                let images = images.ok_or_else(|| {
+                    candle_core::Error::Msg(
+                        "depth net: the photometric channel needs the images".into(),
+                    )
+                })?;
+                Some(self.photometric(images, full, &factors, k, poses, (h, w))?)
+            }
+            (Some(_), None) => {
+                candle_core::bail!("depth net: photometric channel without hypotheses")
+            }
+        };
         let mut sum: Option<Tensor> = None;
-        for ((feat, depth), pose) in source_feats.iter().zip(source_depths).zip(poses) {
+        for (si, ((feat, depth), pose)) in source_feats
+            .iter()
+            .zip(source_depths)
+            .zip(poses)
+            .enumerate()
+        {
             let volume = depth_volume(
                 ref_feat,
                 feat,
@@ -274,6 +386,10 @@ impl DepthNet {
                 cfg.sample,
                 cfg.round_half_pixel,
             )?;
+            let volume = match &photometric {
+                Some(p) => Tensor::cat(&[&volume, &p.pooled[si]], 1)?,
+                None => volume,
+            };
             let cost = self.aggregate(&volume)?;
             sum = Some(match sum {
                 None => cost,
@@ -293,8 +409,10 @@ impl DepthNet {
         }
         let cost_refined = (x.reshape((1, l, h, w))? + &cost)?;
         let centre_full = centre.as_ref().map(|(full, _)| full);
-        let (depth0, _) = self.regress(&cost, size, centre_full, &offsets)?;
-        let (depth, probability) = self.regress(&cost_refined, size, centre_full, &offsets)?;
+        let extra = photometric.as_ref().map(|p| &p.full);
+        let (depth0, _) = self.regress(&cost, size, centre_full, &offsets, extra)?;
+        let (depth, probability) =
+            self.regress(&cost_refined, size, centre_full, &offsets, extra)?;
         Ok(DepthNetOutput {
             cost,
             cost_refined,
@@ -305,16 +423,22 @@ impl DepthNet {
     }
 
     /// Upsamples a `1 x L x h x w` cost to `size` and regresses depth = min_depth·L / (Σ p_i·i + 1e-16), or
-    /// with a `centre` (`1 x 1 x H x W`) depth = centre·exp(Σ p_i·o_i).
+    /// with a `centre` (`1 x 1 x H x W`) depth = centre·exp(Σ p_i·o_i); `extra` (`1 x L x H x W`) is added to
+    /// the upsampled cost.
     fn regress(
         &self,
         cost: &Tensor,
         size: (usize, usize),
         centre: Option<&Tensor>,
         offsets: &[f64],
+        extra: Option<&Tensor>,
     ) -> Result<(Tensor, Tensor)> {
         let l = self.config.planes;
         let up = resize_bilinear(cost, size.0, size.1)?;
+        let up = match extra {
+            Some(e) => (up + e)?,
+            None => up,
+        };
         let p = softmax(&up, 1)?;
         if let Some(centre) = centre {
             let o: Vec<f32> = offsets.iter().map(|&x| x as f32).collect();
@@ -363,7 +487,7 @@ mod tests {
         .unwrap_or_else(|e| panic!("{e}"));
         let ratio = |cost: &Tensor| {
             let (d, _) = net
-                .regress(cost, (8, 8), Some(&centre), &offsets)
+                .regress(cost, (8, 8), Some(&centre), &offsets, None)
                 .unwrap_or_else(|e| panic!("{e}"));
             (d / &centre)
                 .and_then(|r| r.flatten_all()?.to_vec1::<f32>())
@@ -404,6 +528,7 @@ mod tests {
                 &k,
                 &[pose],
                 (128, 128),
+                None,
             )
         };
         let msg = |r| run(r).err().map(|e| e.to_string()).unwrap_or_default();
@@ -417,5 +542,78 @@ mod tests {
             .unwrap_or_else(|e| panic!("{e}"));
         // Whatever the weights, the output stays within the hypotheses: 2·exp(±0.2).
         assert!(v.iter().all(|d| *d >= 1.63 && *d <= 2.45), "{:?}", &v[..4]);
+    }
+
+    #[test]
+    fn with_zeroed_weights_the_photometric_channel_alone_finds_the_true_depth() {
+        let dev = Device::Cpu;
+        let size = (128usize, 128usize);
+        let (r, s, k, pose) = crate::nn::photometric::tests::textured_plane(size);
+        let image = |g: &[f32]| {
+            Tensor::from_vec(g.to_vec(), (1, 1, size.0, size.1), &dev)
+                .and_then(|t| t.repeat((1, 3, 1, 1)))
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let (ref_image, src_image) = (image(&r), image(&s));
+        let mut config = NetConfig::lite().depth;
+        config.hypotheses = DepthHypotheses::AroundCurrent { log_range: 0.1 };
+        config.zncc_radius = 3;
+        let run = |gain: f32| {
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+            let net = DepthNet::new(vb, &config).unwrap_or_else(|e| panic!("{e}"));
+            // Every learned weight zero: flat learned costs, only gain·ZNCC decides.
+            for (name, var) in varmap
+                .data()
+                .lock()
+                .unwrap_or_else(|e| panic!("{e}"))
+                .iter()
+            {
+                let t = var.as_tensor();
+                let v = if name == "zncc_gain" {
+                    Tensor::full(gain, t.shape(), &dev)
+                } else {
+                    t.zeros_like()
+                };
+                var.set(&v.unwrap_or_else(|e| panic!("{e}")))
+                    .unwrap_or_else(|e| panic!("{e}"));
+            }
+            // The current depth 5 % too far everywhere.
+            let current = Tensor::full(2.1f32, (1, 1, size.0, size.1), &dev)
+                .unwrap_or_else(|e| panic!("{e}"));
+            let feats: Vec<Tensor> = [&ref_image, &src_image]
+                .iter()
+                .map(|i| net.features(i).unwrap_or_else(|e| panic!("{e}")))
+                .collect();
+            let out = net
+                .forward_features(
+                    &feats[0],
+                    Some(&current),
+                    &feats[1..],
+                    std::slice::from_ref(&current),
+                    &k,
+                    &[pose],
+                    size,
+                    Some((&ref_image, std::slice::from_ref(&src_image))),
+                )
+                .unwrap_or_else(|e| panic!("{e}"));
+            let d = out
+                .depth
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .unwrap_or_else(|e| panic!("{e}"));
+            // Median over the pixels the source sees, away from the borders.
+            let mut inner: Vec<f32> = (0..d.len())
+                .filter(|i| (20..120).contains(&(i % size.1)) && (8..120).contains(&(i / size.1)))
+                .map(|i| d[i])
+                .collect();
+            inner.sort_by(f32::total_cmp);
+            inner[inner.len() / 2]
+        };
+        // Without the photometric term the flat cost keeps the current depth; with it the depth is
+        // within half a hypothesis step (0.2 / 23 in log depth) of the truth, 2.
+        assert!((run(0.0) - 2.1).abs() < 1e-3);
+        let found = run(200.0);
+        assert!((found - 2.0).abs() / 2.0 < 0.005, "{found}");
     }
 }

@@ -9,6 +9,7 @@ pub mod feature;
 pub mod fill;
 pub mod layers;
 pub mod ops;
+pub mod photometric;
 pub mod pose_net;
 pub mod unfold;
 pub mod volume;
@@ -91,6 +92,7 @@ impl NetConfig {
                 // rounding to half pixels would leave it four distinct samples.
                 round_half_pixel: false,
                 hypotheses: DepthHypotheses::AroundCurrent { log_range: 0.2 },
+                zncc_radius: 0,
             },
             pose: PoseNetConfig {
                 features,

@@ -334,6 +334,7 @@ impl Trainer {
             &s.k,
             &poses,
             (h, w),
+            Some((&s.images[0], &s.images[1..])),
         )?;
         let mask = depth_mask(&s.gt_depths[0], &self.options.config)?;
         let beta = self.options.huber_beta;
@@ -597,6 +598,7 @@ pub fn validate_sample(nets: &Networks, s: &Sample) -> candle_core::Result<Valid
         &s.k,
         &poses,
         (h, w),
+        Some((&s.images[0], &s.images[1..])),
     )?;
     let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
     let (pred, gt, init) = (

@@ -1,0 +1,209 @@
+//! A classical photometric channel for the learned D-CV (our hybrid; not in DeepSFM): per source and
+//! per-pixel depth hypothesis, the windowed zero-mean normalised cross-correlation (ZNCC) of the reference's
+//! grey image with the source warped at each pixel's own hypothesis depth, at the image's full resolution —
+//! the score of plane-sweep stereo (Collins, CVPR 1996; COLMAP's patch-match photometric term) that
+//! [`crate::cost_volume`] uses for the classical aggregator. The learned D-CV sees its features at 1/4
+//! resolution, where errors of a per cent of depth are a fraction of a feature pixel (MODEL.md); this
+//! channel carries the full-resolution evidence.
+
+use candle_core::{Result, Tensor};
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+use super::volume::RelPose;
+use crate::box_filter::box_mean;
+
+/// Grey values (the mean of the channels) of a `1 x C x H x W` image tensor, row-major.
+///
+/// # Errors
+/// A tensor that is not 4-D.
+pub fn gray_of(image: &Tensor) -> Result<Vec<f32>> {
+    image.mean_keepdim(1)?.flatten_all()?.to_vec1::<f32>()
+}
+
+/// Bilinear sample of a `w` x `h` plane at (u, v) with pixel centres at integers; `None` outside.
+fn sample(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> Option<f32> {
+    if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
+        return None;
+    }
+    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
+    let top = data[y0 * w + x0] * (1.0 - fx) + data[y0 * w + x1] * fx;
+    let bottom = data[y1 * w + x0] * (1.0 - fx) + data[y1 * w + x1] * fx;
+    Some(top * (1.0 - fy) + bottom * fy)
+}
+
+/// ZNCC in [−1, 1] per hypothesis and pixel (`factors.len() x h x w`, row-major) of `reference` against
+/// `source` (grey, both `h x w`), each reference pixel warped at depth `centre[i]·factors[l]` (network
+/// units; `k` with pixel centres at integers, `pose` = source_from_reference) and its window's pixels at
+/// their own depths. 0 (no evidence) where the window is not wholly inside the source or flat.
+#[allow(clippy::too_many_arguments)]
+pub fn zncc_volume(
+    reference: &[f32],
+    source: &[f32],
+    (h, w): (usize, usize),
+    centre: &[f32],
+    factors: &[f64],
+    k: &Matrix3<f64>,
+    pose: &RelPose,
+    radius: usize,
+) -> Vec<f32> {
+    let n = h * w;
+    let kinv = k.try_inverse().unwrap_or_else(Matrix3::identity);
+    let rays: Vec<Vector3<f64>> = (0..n)
+        .map(|i| kinv * Vector3::new((i % w) as f64, (i / w) as f64, 1.0))
+        .collect();
+    let (kr, kt) = (k * pose.r, k * pose.t);
+    let mut scratch = vec![0.0f32; n];
+    let mut mean_r = reference.to_vec();
+    box_mean(&mut mean_r, w, h, radius, &mut scratch);
+    let mut var_r: Vec<f32> = reference.iter().map(|v| v * v).collect();
+    box_mean(&mut var_r, w, h, radius, &mut scratch);
+    for (v, m) in var_r.iter_mut().zip(&mean_r) {
+        *v = (*v - m * m).max(0.0);
+    }
+    let mut out = vec![0.0f32; factors.len() * n];
+    out.par_chunks_mut(n)
+        .zip(factors.par_iter())
+        .for_each(|(slice, &factor)| {
+            let mut warped = vec![0.0f32; n];
+            let mut valid = vec![0.0f32; n];
+            for i in 0..n {
+                let z = f64::from(centre[i]) * factor;
+                let p = kr * (rays[i] * z) + kt;
+                let s = if z > 0.0 && p.z > 1e-9 {
+                    sample(source, w, h, p.x / p.z, p.y / p.z)
+                } else {
+                    None
+                };
+                if let Some(v) = s {
+                    warped[i] = v;
+                    valid[i] = 1.0;
+                }
+            }
+            let mut ww: Vec<f32> = warped.iter().map(|v| v * v).collect();
+            let mut rw: Vec<f32> = warped.iter().zip(reference).map(|(a, b)| a * b).collect();
+            let mut scratch = vec![0.0f32; n];
+            for plane in [&mut warped, &mut valid, &mut ww, &mut rw] {
+                box_mean(plane, w, h, radius, &mut scratch);
+            }
+            for i in 0..n {
+                let var_w = (ww[i] - warped[i] * warped[i]).max(0.0);
+                let denom = var_r[i] * var_w;
+                if valid[i] < 0.999 || denom < 1e-10 {
+                    continue;
+                }
+                slice[i] = ((rw[i] - mean_r[i] * warped[i]) / denom.sqrt()).clamp(-1.0, 1.0);
+            }
+        });
+    out
+}
+
+/// Mean of each `stride x stride` cell of an `l x h x w` volume, to `l x hs x ws` (cells clipped at the
+/// border; a cell without pixels is 0).
+pub fn pool_volume(
+    volume: &[f32],
+    l: usize,
+    (h, w): (usize, usize),
+    (hs, ws): (usize, usize),
+    stride: usize,
+) -> Vec<f32> {
+    let mut out = vec![0.0f32; l * hs * ws];
+    for (slice, small) in volume.chunks(h * w).zip(out.chunks_mut(hs * ws)) {
+        for (j, o) in small.iter_mut().enumerate() {
+            let (y0, x0) = ((j / ws) * stride, (j % ws) * stride);
+            let (y1, x1) = ((y0 + stride).min(h), (x0 + stride).min(w));
+            if y0 >= y1 || x0 >= x1 {
+                continue;
+            }
+            let sum: f32 = (y0..y1)
+                .map(|y| slice[y * w + x0..y * w + x1].iter().sum::<f32>())
+                .sum();
+            *o = sum / ((y1 - y0) * (x1 - x0)) as f32;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A textured plane at depth 2 seen by a reference and a source 0.2 units to its right (focal length
+    /// 60 px, pixel centres at integers): the grey images (`h x w`), K and source_from_reference.
+    pub(crate) fn textured_plane(
+        (h, w): (usize, usize),
+    ) -> (Vec<f32>, Vec<f32>, Matrix3<f64>, RelPose) {
+        let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+        let k = Matrix3::new(60.0, 0.0, cx, 0.0, 60.0, cy, 0.0, 0.0, 1.0);
+        let pose = RelPose {
+            r: Matrix3::identity(),
+            t: Vector3::new(-0.2, 0.0, 0.0),
+        };
+        // Texture as a function of the point on the plane z = 2.
+        let tex = |x: f64, y: f64| {
+            ((23.0 * x).sin() * (17.0 * y).cos() + (41.0 * x + 9.0 * y).sin()) as f32
+        };
+        let render = |camera_x: f64| -> Vec<f32> {
+            (0..h * w)
+                .map(|i| {
+                    let (u, v) = ((i % w) as f64, (i / w) as f64);
+                    tex((u - cx) / 60.0 * 2.0 + camera_x, (v - cy) / 60.0 * 2.0)
+                })
+                .collect()
+        };
+        (render(0.0), render(0.2), k, pose)
+    }
+
+    #[test]
+    fn the_true_depth_scores_best() {
+        let size = (48, 64);
+        let (r, s, k, pose) = textured_plane(size);
+        let n = size.0 * size.1;
+        // Centre 5 % too far; the hypothesis 1/1.05 is the truth.
+        let centre = vec![2.1f32; n];
+        let factors = [0.8, 0.9, 1.0 / 1.05, 1.0, 1.1, 1.2];
+        let v = zncc_volume(&r, &s, size, &centre, &factors, &k, &pose, 3);
+        let mean = |l: usize| {
+            let slice = &v[l * n..(l + 1) * n];
+            // The pixels every hypothesis sees (the left part of the reference leaves the source).
+            let inner: Vec<f32> = (0..n)
+                .filter(|i| {
+                    i % size.1 >= 16 && i % size.1 < 60 && i / size.1 >= 4 && i / size.1 < 44
+                })
+                .map(|i| slice[i])
+                .collect();
+            inner.iter().sum::<f32>() / inner.len() as f32
+        };
+        let scores: Vec<f32> = (0..factors.len()).map(mean).collect();
+        assert!(scores[2] > 0.99, "{scores:?}");
+        for (l, s) in scores.iter().enumerate() {
+            if l != 2 {
+                assert!(*s < scores[2] - 0.03, "{scores:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn pooling_averages_cells_and_clips_the_border() {
+        // One 5 x 6 slice of 0..30, cells of 4: the last row and columns form partial cells.
+        let v: Vec<f32> = (0..30).map(|i| i as f32).collect();
+        let p = pool_volume(&v, 1, (5, 6), (2, 2), 4);
+        let cell = |ys: std::ops::Range<usize>, xs: std::ops::Range<usize>| {
+            let vals: Vec<f32> = ys
+                .flat_map(|y| xs.clone().map(move |x| (y * 6 + x) as f32))
+                .collect();
+            vals.iter().sum::<f32>() / vals.len() as f32
+        };
+        assert_eq!(
+            p,
+            vec![
+                cell(0..4, 0..4),
+                cell(0..4, 4..6),
+                cell(4..5, 0..4),
+                cell(4..5, 4..6)
+            ]
+        );
+    }
+}
