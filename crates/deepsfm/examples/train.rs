@@ -13,7 +13,7 @@
 //! depth loss's transition (network units, default 0.1). `--zncc-radius R` gives the depth net the
 //! full-resolution photometric channel with (2R+1)² windows (`DepthNetConfig::zncc_radius`).
 //!
-//! Writes OUT (weights only, with the validation figures in its metadata), OUT.ckpt (weights + optimiser
+//! Writes OUT (weights only, with the validation figures and sample options in its metadata), OUT.ckpt (weights + optimiser
 //! state, for `--resume`), OUT.csv (one row per step, validation columns every `--validate-every` steps)
 //! and OUT.png (training and validation curves).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
@@ -277,6 +277,10 @@ fn main() {
                 TrainNet::Both => "depth,pose",
             };
             meta.insert("trained".into(), trained.into());
+            meta.insert(
+                "validation_data".into(),
+                serde_json::to_string(&options.data).unwrap(),
+            );
             if let Some(v) = &last_val {
                 meta.insert("validation".into(), serde_json::to_string(v).unwrap());
             }

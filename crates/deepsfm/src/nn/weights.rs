@@ -520,7 +520,7 @@ mod tests {
 #[cfg(test)]
 mod shipped_tests {
     use super::*;
-    use crate::train::data::{make_sample, validation_seed, DataOptions};
+    use crate::train::data::{make_sample, validation_data, validation_seed};
 
     /// The embedded weights reproduce the model card's figures on validation sample 0 (stored in the
     /// file's metadata by `examples/model_card.rs`, and quoted in MODEL.md).
@@ -534,10 +534,7 @@ mod shipped_tests {
                 .unwrap_or_else(|| panic!("no validation_sample_0 in the shipped weights")),
         )
         .unwrap_or_else(|e| panic!("{e}"));
-        let data = DataOptions {
-            near_depth: nets.config.near_depth,
-            ..DataOptions::default()
-        };
+        let data = validation_data(&info.metadata, nets.config.near_depth);
         let s =
             make_sample(validation_seed(0), &data, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
         let v = crate::train::validate_sample(&nets, &s).unwrap_or_else(|e| panic!("{e}"));

@@ -3,8 +3,11 @@
 //! the seed), with the initial source depths and poses perturbed the way the initializer errs. Scene seeds
 //! of training samples are ≥ 2³², validation seeds < 2²⁰, so no validation scene is ever trained on.
 
+use std::collections::BTreeMap;
+
 use candle_core::{Device, Tensor};
 use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
 use sfm_core::rng::Rng;
 use sfm_core::synthetic::{RenderOptions, RenderedView, SceneKind, SceneOptions, SyntheticScene};
 use sfm_core::{DepthMap, ImageF32, PinholeCamera, Rigid3};
@@ -20,7 +23,7 @@ use crate::nn::pose_net::euler_sxyz;
 use crate::nn::{PoseCorrection, RelPose};
 
 /// How the initial state is perturbed.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct InitNoise {
     /// Standard deviation of the smooth multiplicative depth error (default 0.05; a plane sweep's
     /// typical error on rendered scenes is 2–8 %).
@@ -40,7 +43,7 @@ pub struct InitNoise {
 }
 
 /// The origin of a sample's initial depths.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum InitDepth {
     /// The truth with a smooth multiplicative error and blob-shaped holes.
     #[default]
@@ -65,7 +68,7 @@ impl Default for InitNoise {
 }
 
 /// Sample options.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DataOptions {
     /// Image width (default 160; at least 128).
     pub width: u32,
@@ -86,6 +89,18 @@ impl Default for DataOptions {
             near_depth: 1.1,
         }
     }
+}
+
+/// The sample options a weights file was validated with (its `validation_data` metadata, written by the
+/// `train` example), or the defaults at `near_depth` for files without it.
+pub fn validation_data(metadata: &BTreeMap<String, String>, near_depth: f64) -> DataOptions {
+    metadata
+        .get("validation_data")
+        .and_then(|json| serde_json::from_str(json).ok())
+        .unwrap_or(DataOptions {
+            near_depth,
+            ..DataOptions::default()
+        })
 }
 
 /// One sample in network units.
