@@ -4,14 +4,16 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R]
+//!         [--zncc-radius R] [--size WxH] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
 //! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid). `--init sweep` takes the
 //! initial depths from the refinement's plane sweep instead of the perturbed truth; `--huber-beta` sets the
 //! depth loss's transition (network units, default 0.1). `--zncc-radius R` gives the depth net the
-//! full-resolution photometric channel with (2R+1)² windows (`DepthNetConfig::zncc_radius`).
+//! full-resolution photometric channel with (2R+1)² windows (`DepthNetConfig::zncc_radius`). `--size` sets
+//! the sample size (default 160x128); `--from` starts from a weights file's values with a fresh optimiser
+//! (fine-tuning).
 //!
 //! Writes OUT (weights only, with the validation figures and sample options in its metadata), OUT.ckpt (weights + optimiser
 //! state, for `--resume`), OUT.csv (one row per step, validation columns every `--validate-every` steps)
@@ -159,6 +161,11 @@ fn main() {
     if let Some(s) = get("--zncc-radius") {
         options.config.depth.zncc_radius = s.parse().expect("--zncc-radius R");
     }
+    if let Some(s) = get("--size") {
+        let (w, h) = s.split_once('x').expect("--size WxH");
+        options.data.width = w.parse().expect("W");
+        options.data.height = h.parse().expect("H");
+    }
     if let Some(s) = get("--depth-sigma") {
         options.data.noise.depth_sigma = s.parse().expect("--depth-sigma X");
     }
@@ -185,7 +192,12 @@ fn main() {
     let mut trainer = if resume {
         Trainer::resume(options.clone(), &ckpt).unwrap_or_else(|e| panic!("{e}"))
     } else {
-        Trainer::new(options.clone()).unwrap_or_else(|e| panic!("{e}"))
+        let mut t = Trainer::new(options.clone()).unwrap_or_else(|e| panic!("{e}"));
+        if let Some(from) = get("--from") {
+            t.start_from(Path::new(&from))
+                .unwrap_or_else(|e| panic!("{e}"));
+        }
+        t
     };
     // The CSV keeps the rows up to the checkpoint's step (later ones are redone).
     let mut rows: Vec<(usize, f64, f64)> = Vec::new();

@@ -18,7 +18,7 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::nn::fill::fill_holes;
 use crate::nn::pose_net::euler_sxyz;
-use crate::nn::weights::{save_weights, varmap_tensors};
+use crate::nn::weights::{read_state_dict, save_weights, varmap_tensors};
 use crate::nn::{NetConfig, Networks};
 use data::{make_sample, training_seed, validation_seed, DataOptions, Sample};
 
@@ -503,6 +503,26 @@ impl Trainer {
         Ok(trainer)
     }
 
+    /// Starts from the weights of `path` (a weights file or checkpoint of the same configuration) with a
+    /// fresh optimiser at step 0: a fine-tuning run, e.g. at another image size.
+    ///
+    /// # Errors
+    /// [`Error::Weights`] when the file is unreadable or lacks a variable of the configuration.
+    pub fn start_from(&mut self, path: &Path) -> Result<()> {
+        let tensors = read_state_dict(path, &self.device)?;
+        for (name, var, _, _) in self.adam_depth.vars.iter().chain(&self.adam_pose.vars) {
+            let t = tensors.get(name).ok_or_else(|| Error::Weights {
+                path: path.to_path_buf(),
+                reason: format!("missing {name}"),
+            })?;
+            var.set(t).map_err(|e| Error::Weights {
+                path: path.to_path_buf(),
+                reason: format!("{name}: {e}"),
+            })?;
+        }
+        Ok(())
+    }
+
     /// Exports the weights alone (the shipped file), with `metadata`.
     ///
     /// # Errors
@@ -672,6 +692,53 @@ mod tests {
         let first = losses[..2].iter().sum::<f64>() / 2.0;
         let last = losses[6..].iter().sum::<f64>() / 2.0;
         assert!(last < 0.8 * first, "losses {losses:?}");
+    }
+
+    #[test]
+    fn a_fine_tuning_run_starts_from_the_given_weights() {
+        let mut first = Trainer::new(TrainOptions {
+            net: TrainNet::Depth,
+            ..small()
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
+        first.train_step().unwrap_or_else(|e| panic!("{e}"));
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join("w.safetensors");
+        first
+            .export(&path, &BTreeMap::new())
+            .unwrap_or_else(|e| panic!("{e}"));
+        let mut second = Trainer::new(TrainOptions {
+            seed: 99,
+            ..small()
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
+        let max_diff = |a: &Trainer, b: &Trainer| {
+            let (wa, wb) = (
+                a.weights().unwrap_or_else(|e| panic!("{e}")),
+                b.weights().unwrap_or_else(|e| panic!("{e}")),
+            );
+            wa.iter()
+                .map(|(k, t)| {
+                    (t - &wb[k])
+                        .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
+                        .unwrap_or(f32::INFINITY)
+                })
+                .fold(0.0f32, f32::max)
+        };
+        assert!(max_diff(&first, &second) > 1e-3);
+        second.start_from(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(second.step, 0);
+        assert_eq!(max_diff(&first, &second), 0.0);
+        // A file of another configuration is refused, naming it.
+        let mut other = small();
+        other.config.depth.zncc_radius = 3;
+        let mut third = Trainer::new(other).unwrap_or_else(|e| panic!("{e}"));
+        let err = third
+            .start_from(&path)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("w.safetensors"), "{err}");
     }
 
     #[test]
