@@ -666,12 +666,14 @@ pub(crate) mod tests {
             let p99 = rel[rel.len() * 99 / 100];
             let worst = rel[rel.len() - 1];
             assert!(rel.len() > 1000, "{} pixels compared", rel.len());
-            // f32 rounding of the planes and features: the same depth to 1e-4 (learned) and 2e-4 (classical,
-            // measured 1.3e-4) at the 99th percentile. The worst pixel: a sweep pixel that rounding moves
-            // across the consistency threshold becomes a hole in one run only, and the push-pull fill of the
-            // holes around it (learned net's centres, classical finer search's warps) differs (1.6 %).
+            // f32 rounding of the planes, features and sampled grey values: the same depth to 2e-4 at the
+            // 99th percentile (measured 1.3e-4 classical; 1.4e-4 learned, whose photometric channel's
+            // gain·ZNCC term, like the classical search, turns sampling differences into depth). The worst
+            // pixel: a sweep pixel that rounding moves across the consistency threshold becomes a hole in
+            // one run only, and the push-pull fill of the holes around it (learned net's centres, classical
+            // finer search's warps) differs (1.5-1.6 %).
             let (max_p99, max_worst) = if name == "learned" {
-                (1e-4, 3e-2)
+                (2e-4, 3e-2)
             } else {
                 (2e-4, 1e-2)
             };
