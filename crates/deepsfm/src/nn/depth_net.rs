@@ -60,8 +60,8 @@ pub struct DepthNetConfig {
     /// Window radius of the full-resolution photometric channel ([`super::photometric`]; 0 = none, the
     /// official net and files from before this option): with hypotheses around the current depth, each
     /// source's ZNCC per hypothesis, pooled to the feature resolution, is one more D-CV channel, and their
-    /// mean over the sources, times the learned `zncc_gain`, is added to the upsampled costs before the
-    /// soft-argmax.
+    /// mean over the sources, times the learned `zncc_gain` (initialised to 10), is added to the upsampled
+    /// costs before the soft-argmax.
     #[serde(default)]
     pub zncc_radius: usize,
 }
