@@ -461,6 +461,24 @@ pub(crate) mod tests {
     use sfm_core::synthetic::{RenderedView, SceneKind, SceneOptions, SyntheticScene};
     use sfm_core::{Observation, Point3D, TrackElement};
 
+    #[test]
+    fn an_iteration_report_reads_back_from_json_exactly() {
+        // A reused stage reports what was stored, so printing and parsing must be exact: without
+        // serde_json's float_roundtrip, 1.8345706069999999 parses as 1.834570607 (one ulp off).
+        let report = IterationReport {
+            iteration: 1,
+            valid_fraction: 0.703748067220052,
+            median_relative_change: 0.0031172261806204915,
+            mean_score: 0.8658465575305456,
+            median_rotation_change_deg: 1e-300,
+            mean_pose_cost_decrease: -0.1,
+            seconds: 1.8345706069999999,
+        };
+        let text = serde_json::to_string(&report).unwrap();
+        let back: IterationReport = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, report);
+    }
+
     /// The rendered views' images keyed by view id (1-based, in order).
     pub(crate) fn images_by_view(rendered: &[RenderedView]) -> BTreeMap<ViewId, ImageF32> {
         rendered
