@@ -97,6 +97,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .parse()
             .map_err(|_| "--abs-pose-max-error needs pixels")?;
     }
+    if let Some(pair) = args
+        .iter()
+        .position(|a| a == "--initial-pair")
+        .and_then(|i| args.get(i + 1))
+    {
+        let (a, b) = pair.split_once('-').ok_or("--initial-pair A-B")?;
+        so.mapper.initial_pair = Some((a.parse()?, b.parse()?));
+    }
     if args.iter().any(|a| a == "--init-only") {
         // No view passes registration: the model is the initial pair alone.
         so.mapper.abs_pose_min_num_inliers = usize::MAX;

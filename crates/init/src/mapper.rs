@@ -88,6 +88,8 @@ pub struct MapperOptions {
     pub refine_intrinsics: IntrinsicsRefinement,
     /// Seed of every RANSAC run.
     pub seed: u64,
+    /// Start from this pair instead of the best-scoring one (COLMAP's `init_image_id1/2`; default none).
+    pub initial_pair: Option<(ViewId, ViewId)>,
 }
 
 impl Default for MapperOptions {
@@ -110,6 +112,7 @@ impl Default for MapperOptions {
             },
             refine_intrinsics: IntrinsicsRefinement::default(),
             seed: 0,
+            initial_pair: None,
         }
     }
 }
@@ -369,6 +372,9 @@ impl<'a> Mapper<'a> {
                     && self.camera(p.view1).is_some()
                     && self.camera(p.view2).is_some()
                     && p.matches.len() >= 30
+                    && self.options.initial_pair.is_none_or(|(a, b)| {
+                        (a, b) == (p.view1, p.view2) || (b, a) == (p.view1, p.view2)
+                    })
             })
             .collect();
         candidates.sort_by_key(|p| std::cmp::Reverse(p.matches.len()));
@@ -1034,6 +1040,25 @@ mod tests {
             e.pair_rotation_deg[0] < 0.3 && e.pair_translation_deg[0] < 0.5,
             "{e:?}"
         );
+    }
+
+    #[test]
+    fn a_given_initial_pair_is_the_one_started_from() {
+        let s = scene(6, 0.0, 37);
+        let input = input_from(&s);
+        let chosen = reconstruct_sparse(&input, &MapperOptions::default()).initial_pair;
+        let other = (2, 5);
+        assert_ne!(chosen, Some(other));
+        let report = reconstruct_sparse(
+            &input,
+            &MapperOptions {
+                initial_pair: Some((5, 2)),
+                ..Default::default()
+            },
+        );
+        assert_eq!(report.initial_pair, Some(other));
+        assert_eq!(report.registration_order[..2], [2, 5]);
+        assert_eq!(report.reconstruction.num_registered(), 6);
     }
 
     #[test]
