@@ -1,7 +1,7 @@
 //! Photos to sparse poses on rendered orbits whose repeated textures (identical box faces, brick walls, the
 //! table's four equal sides) make PnP ambiguous: the views must all register at the truth, with 16 views
-//! (22.5° apart) and with 12 (30° apart, where points are mostly tracked through two views), with the
-//! intrinsics given and, for 12, estimated.
+//! (22.5° apart), with 12 (30° apart, where points are mostly tracked through two views; the intrinsics
+//! given and estimated) and with 10 (36° apart).
 
 use clap::Parser;
 use sfm::args::Cli;
@@ -9,7 +9,7 @@ use sfm::photos::{
     assign_cameras, list_photos, load_photos, CameraModel, CameraOptions, Intrinsics,
 };
 use sfm::progress::Progress;
-use sfm::sparse::{sparse_from_images, working_images, SparseOptions};
+use sfm::sparse::{sparse_from_images, working_images, Rematch, SparseOptions};
 use sfm_core::alignment::{max, median, pose_errors};
 use sfm_core::io::colmap::read_text_model;
 use sfm_init::IntrinsicsRefinement;
@@ -20,8 +20,8 @@ struct Outcome {
     unregistered: Vec<String>,
     /// Rotation error of each registered view, degrees.
     rotation_deg: Vec<f64>,
-    /// Whether the model is from the guided second round.
-    guided: bool,
+    /// Which further mapping round the model is from.
+    rematch: Rematch,
 }
 
 impl Outcome {
@@ -95,7 +95,7 @@ fn orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Outcome {
     if !known_intrinsics {
         so.mapper.refine_intrinsics = IntrinsicsRefinement::focal_and_distortion();
     }
-    let (report, guided) = sparse_from_images(&images, &cameras, &so, &progress).unwrap();
+    let (report, rematch) = sparse_from_images(&images, &cameras, &so, &progress).unwrap();
     let unregistered = report
         .unregistered
         .iter()
@@ -105,7 +105,7 @@ fn orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Outcome {
     Outcome {
         unregistered,
         rotation_deg: e.rotation_deg,
-        guided,
+        rematch,
     }
 }
 
@@ -115,16 +115,19 @@ fn a_sixteen_view_orbit_with_repeated_texture_registers_every_view_at_the_truth(
     // Measured 2026-12-15: 16/16, rotation median 0.015 deg, max 0.043 deg. Registering by the number of
     // 2D-3D correspondences alone gave a 9.1 deg median (view 3 registered early on false matches).
     o.assert_all_registered_within(0.05, 0.2, "16 views");
-    assert!(!o.guided);
+    assert_eq!(o.rematch, Rematch::default(), "one round");
 }
 
 #[test]
 fn a_twelve_view_orbit_registers_every_view_with_known_and_with_estimated_intrinsics() {
-    // Measured 2026-12-15: known intrinsics 12/12 at 0.074 deg median, 0.121 max (without the guided
-    // re-matching fallback 8/12 at a 36 deg median; with COLMAP's PnP inlier ratio of 0.25, 9/12).
+    // Measured 2026-12-15 (and 12-18): known intrinsics 12/12 at 0.074 deg median, 0.121 max (without the
+    // guided re-matching fallback 8/12 at a 36 deg median; with COLMAP's PnP inlier ratio of 0.25, 9/12).
     let o = orbit(12, true, false);
     o.assert_all_registered_within(0.15, 0.3, "known intrinsics");
-    assert!(o.guided, "the guided second round made it");
+    assert!(
+        o.rematch.guided && !o.rematch.tilted,
+        "the guided second round made it"
+    );
     // Estimated focal length: 12/12 at 0.071 deg median, 0.139 max (without the second mapping from the
     // self-calibrated focal length, 12/12 at a 9.3 deg median, one view 125 deg off).
     let o = orbit(12, false, false);
@@ -132,12 +135,22 @@ fn a_twelve_view_orbit_registers_every_view_with_known_and_with_estimated_intrin
 }
 
 #[test]
-fn an_unrelated_photo_is_reported_and_does_not_start_the_guided_round() {
+fn a_ten_view_orbit_registers_every_view_with_the_simulated_tilt() {
+    // 36° apart, a box's face looks more like its neighbour face in the next view than like itself.
+    // Measured 2026-12-18: 10/10 at 0.067 deg median, 0.091 max, from the round with the simulated tilt;
+    // without it 4/10 at a 7.4 deg median (the guided round registers no more).
+    let o = orbit(10, true, false);
+    o.assert_all_registered_within(0.1, 0.2, "10 views");
+    assert!(o.rematch.tilted && !o.rematch.guided);
+}
+
+#[test]
+fn an_unrelated_photo_is_reported_and_does_not_start_another_round() {
     let o = orbit(16, true, true);
     // The photograph shares only spurious verified matches with the orbit (fewer than the 100 inliers that
-    // start the guided second round); the orbit registers as without it.
+    // start another round); the orbit registers as without it.
     assert_eq!(o.unregistered, vec!["zz_unrelated.png".to_string()]);
-    assert!(!o.guided);
+    assert_eq!(o.rematch, Rematch::default());
     assert!(
         o.rotation_deg.len() == 16 && median(&o.rotation_deg) < 0.05,
         "rotation errors {:?}",

@@ -6,7 +6,9 @@
 //! the true epipolar lines, the two-view model and its rotation error, then the registration order;
 //! `--verify-max-error PX` sets the verification threshold, `--only-pair A-B` maps that pair's matches alone,
 //! `--init-only` stops after the initial pair, `--min-inlier-ratio R` sets the mapper's PnP inlier ratio,
-//! `--abs-pose-max-error PX` its PnP inlier threshold.
+//! `--abs-pose-max-error PX` its PnP inlier threshold, `--initial-pair A-B` the mapper's initial pair,
+//! `--tilt T` a simulated horizontal tilt of every image's features from the start (0: none),
+//! `--no-tilt-fallback` no second round with the simulated tilt when views are left unregistered.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -104,6 +106,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     {
         let (a, b) = pair.split_once('-').ok_or("--initial-pair A-B")?;
         so.mapper.initial_pair = Some((a.parse()?, b.parse()?));
+    }
+    if let Some(t) = args
+        .iter()
+        .position(|a| a == "--tilt")
+        .and_then(|i| args.get(i + 1))
+    {
+        // 0 turns the simulated tilt off.
+        let t: f32 = t.parse().map_err(|_| "--tilt needs a number")?;
+        so.features.horizontal_tilt = (t > 1.0).then_some(t);
+    }
+    if args.iter().any(|a| a == "--no-tilt-fallback") {
+        so.tilt_when_unregistered = None;
     }
     if args.iter().any(|a| a == "--init-only") {
         // No view passes registration: the model is the initial pair alone.
@@ -241,7 +255,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     {
         so.guided_matching = GuidedMatching::Off;
     }
-    let (report, guided_rematch) = map_views(
+    let (report, rematch) = map_views(
         &images,
         &cameras,
         &features,
@@ -264,8 +278,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         t_feat + t_match + t_verify + t_map
     );
     println!(
-        "initial pair {:?}, unregistered {:?}, guided re-match {guided_rematch}",
-        report.initial_pair, report.unregistered
+        "initial pair {:?}, unregistered {:?}, guided re-match {}, tilted re-match {}",
+        report.initial_pair, report.unregistered, rematch.guided, rematch.tilted
     );
     if args.iter().any(|a| a == "--pairs") {
         // Registration order with each view's rotation error relative to the first view, degrees.

@@ -199,6 +199,9 @@ pub struct Report {
     /// Whether the sparse model comes from the mapper's second run on guided re-matches (the first left
     /// images unregistered; [`crate::sparse::GuidedMatching::WhenUnregistered`]).
     pub guided_rematch: bool,
+    /// Whether the sparse model comes from the mapper's run on features with a simulated tilt (the first
+    /// left images unregistered; [`crate::sparse::SparseOptions::tilt_when_unregistered`]).
+    pub tilt_rematch: bool,
     /// Registered images.
     pub registered: usize,
     /// Images that could not be registered.
@@ -555,6 +558,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let cached = ws.is_done("init", &init_key);
     if cached {
         report.guided_rematch = previous["guided_rematch"].as_bool().unwrap_or(false);
+        report.tilt_rematch = previous["tilt_rematch"].as_bool().unwrap_or(false);
     }
     let sparse: Reconstruction = match cached
         .then(|| read_text_model(&ws.dir.join("sparse")).ok())
@@ -571,7 +575,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                     sr
                 }
                 None => {
-                    let (sr, guided) = map_views(
+                    let (sr, rematch) = map_views(
                         &images,
                         &cameras,
                         &features,
@@ -579,7 +583,8 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                         &sparse_options,
                         &progress,
                     );
-                    report.guided_rematch = guided;
+                    report.guided_rematch = rematch.guided;
+                    report.tilt_rematch = rematch.tilted;
                     sr
                 }
             };

@@ -1,6 +1,7 @@
 //! Photos to sparse poses: SIFT features per image, putative matching of the selected pairs, geometric
-//! verification (with one round of guided matching, COLMAP's `guided_matching`, when the first mapping leaves
-//! views unregistered), and the incremental mapper.
+//! verification, and the incremental mapper; when the first mapping leaves views unregistered, once more
+//! with simulated tilts (ASIFT-style, `sfm_features::affine`) and once more with guided matching (COLMAP's
+//! `guided_matching`).
 //! Each step is a function over plain types so the pipeline, the stage subcommands and the benchmarks share
 //! them.
 
@@ -10,8 +11,8 @@ use nalgebra::Point2;
 use rayon::prelude::*;
 use sfm_core::{Camera, CameraId, Features, ImageF32, PairMatches, ViewId};
 use sfm_features::{
-    automatic_pairs, detect_and_describe, match_descriptors, match_guided, AutomaticPairsOptions,
-    FeatureOptions, MatchOptions,
+    append, automatic_pairs, detect_and_describe, match_descriptors, match_guided, same_points,
+    simulate_tilt, AutomaticPairsOptions, FeatureOptions, MatchOptions, SamePoints,
 };
 use sfm_init::{
     reconstruct_sparse, verify_pair, MapperInput, MapperOptions, MapperView, SparseReport,
@@ -48,7 +49,7 @@ pub fn working_images(
 }
 
 /// Options of the sparse stages.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SparseOptions {
     /// Feature detection.
     pub features: FeatureOptions,
@@ -63,6 +64,24 @@ pub struct SparseOptions {
     /// When verified pairs are re-matched along their epipolar geometry (default
     /// [`GuidedMatching::WhenUnregistered`]).
     pub guided_matching: GuidedMatching,
+    /// When the first mapping leaves views unregistered, describe every image once more squeezed
+    /// horizontally by 1/t ([`sfm_features::affine`]), match, verify and map again (default √2; see
+    /// [`map_views`]). Not run when [`FeatureOptions::horizontal_tilt`] already simulates a tilt.
+    pub tilt_when_unregistered: Option<f32>,
+}
+
+impl Default for SparseOptions {
+    fn default() -> Self {
+        Self {
+            features: FeatureOptions::default(),
+            pairs: AutomaticPairsOptions::default(),
+            matching: MatchOptions::default(),
+            verify: VerifyOptions::default(),
+            mapper: MapperOptions::default(),
+            guided_matching: GuidedMatching::default(),
+            tilt_when_unregistered: Some(std::f32::consts::SQRT_2),
+        }
+    }
 }
 
 /// When each verified pair is re-matched along its epipolar geometry and verified again (COLMAP's
@@ -115,12 +134,19 @@ pub fn match_features(
     let ids: Vec<ViewId> = (1..=features.len() as ViewId).collect();
     let descriptors: Vec<_> = features.iter().map(|f| &f.descriptors).collect();
     let pairs = automatic_pairs(&ids, &descriptors, &options.pairs);
+    let same = same_points_of(features, options);
     let task = progress.stage("match", pairs.len());
     pairs
         .par_iter()
         .map(|&(a, b)| {
-            let (fa, fb) = (&features[a as usize - 1], &features[b as usize - 1]);
-            let m = match_descriptors(&fa.descriptors, &fb.descriptors, &options.matching);
+            let (i, j) = (a as usize - 1, b as usize - 1);
+            let (fa, fb) = (&features[i], &features[j]);
+            let m = match_descriptors(
+                &fa.descriptors,
+                &fb.descriptors,
+                pair_of(&same, i, j),
+                &options.matching,
+            );
             task.inc();
             PairMatches {
                 view1: a,
@@ -129,6 +155,21 @@ pub fn match_features(
             }
         })
         .collect()
+}
+
+/// With simulated tilts, which keypoints of each image are one point ([`same_points`]).
+fn same_points_of(features: &[Features], options: &SparseOptions) -> Option<Vec<Vec<u32>>> {
+    options
+        .features
+        .horizontal_tilt
+        .map(|_| features.iter().map(|f| same_points(&f.keypoints)).collect())
+}
+
+fn pair_of(same: &Option<Vec<Vec<u32>>>, i: usize, j: usize) -> Option<SamePoints<'_>> {
+    same.as_ref().map(|s| SamePoints {
+        first: &s[i],
+        second: &s[j],
+    })
 }
 
 fn points(f: &Features) -> Vec<Point2<f64>> {
@@ -150,6 +191,7 @@ pub fn verify_matches(
     progress: &Progress,
 ) -> Vec<PairMatches> {
     let kps: Vec<Vec<Point2<f64>>> = features.iter().map(points).collect();
+    let same = same_points_of(features, options);
     let task = progress.stage("verify", putative.len());
     let verified: Vec<Option<PairMatches>> = putative
         .par_iter()
@@ -172,8 +214,8 @@ pub fn verify_matches(
                     &features[i].descriptors,
                     &features[j].keypoints,
                     &features[j].descriptors,
-                    &f,
-                    options.verify.ransac.max_error,
+                    (&f, options.verify.ransac.max_error),
+                    pair_of(&same, i, j),
                     &options.matching,
                 );
                 if guided.len() > inliers.len() {
@@ -252,16 +294,65 @@ const GUIDED_RERUN_MIN_PAIR_INLIERS: usize = 100;
 /// from the refined intrinsics (see [`map_views`]).
 const SELF_CALIBRATION_RERUN_FRACTION: f64 = 0.01;
 
-/// The incremental mapper on the verified matches, then:
-/// - with [`GuidedMatching::WhenUnregistered`], when it leaves views unregistered that have a verified pair
-///   of at least 100 inliers, once more on every pair re-verified with guided matching (the model with more
-///   registered views is kept);
+/// What [`map_views`] ran beyond the first mapping and kept (the model is from that round).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Rematch {
+    /// Matched again with the simulated tilt ([`SparseOptions::tilt_when_unregistered`]).
+    pub tilted: bool,
+    /// Matched again along the verified epipolar geometry ([`GuidedMatching::WhenUnregistered`]).
+    pub guided: bool,
+}
+
+/// Whether some unregistered view clearly overlaps the others (a verified pair of at least 100 inliers):
+/// only then are the further rounds of [`map_views`] worth running. An unrelated photo added to the
+/// example set gets at most 69 (spurious) verified inliers, the unregistered orbit-12 views 152-373.
+fn overlapping_unregistered(report: &SparseReport, pairs: &[PairMatches]) -> bool {
+    report.unregistered.iter().any(|v| {
+        pairs.iter().any(|p| {
+            (p.view1 == *v || p.view2 == *v) && p.matches.len() >= GUIDED_RERUN_MIN_PAIR_INLIERS
+        })
+    })
+}
+
+/// Every image's features with the simulated view of `tilt` appended ([`sfm_features::simulate_tilt`]);
+/// `None` if an image fails (it did not before, so only on a backend failure, which is logged).
+fn with_simulated_tilt(
+    images: &[WorkingImage],
+    features: &[Features],
+    tilt: f32,
+    options: &FeatureOptions,
+    progress: &Progress,
+) -> Option<Vec<Features>> {
+    let task = progress.stage("features (tilted)", images.len());
+    images
+        .par_iter()
+        .zip(features)
+        .map(|(im, f)| {
+            let mut out = f.clone();
+            let simulated = simulate_tilt(&im.rgb, tilt, options)
+                .map_err(|e| tracing::warn!("{}: simulated tilt: {e}", im.name))
+                .ok()?;
+            append(&mut out, simulated);
+            task.inc();
+            Some(out)
+        })
+        .collect()
+}
+
+/// The incremental mapper on the verified matches, then, while it leaves views unregistered that clearly
+/// overlap the others (see [`overlapping_unregistered`]), once more on each of these, keeping a round's
+/// model when it registers more views:
+/// - with [`GuidedMatching::WhenUnregistered`], every pair re-verified with guided matching (the 12-view
+///   orbit, 30° apart, goes from 8/12 views at a 36° median error to 12/12 at 0.07°);
+/// - with [`SparseOptions::tilt_when_unregistered`], every image also described with the simulated tilt,
+///   matched and verified again (the 10-view orbit, 36° apart, goes from 4/10 views at a 7.4° median
+///   error to 10/10 at 0.07°). It comes second because it costs more: matching twice the keypoints;
 /// - when the intrinsics are refined and a focal length moved by more than 1 %, once more from the refined
 ///   cameras (kept if it registers at least as many views): the early registrations, made with the prior
 ///   focal length (1.2 x width), are then made with nearly the right one. On the 12-view orbit with unknown
 ///   focal length this turns 12/12 views at a 9.3° median error (one view 125° off) into 12/12 at 0.07°.
 ///
-/// Returns the report and whether its model is from the guided re-matches.
+/// Returns the report and which further rounds its model is from.
 pub fn map_views(
     images: &[WorkingImage],
     cameras: &BTreeMap<CameraId, Camera>,
@@ -269,25 +360,23 @@ pub fn map_views(
     verified: Vec<PairMatches>,
     options: &SparseOptions,
     progress: &Progress,
-) -> (SparseReport, bool) {
-    let map =
-        |cameras: &BTreeMap<CameraId, Camera>, verified: Vec<PairMatches>, label: &'static str| {
-            let task = progress.stage(label, images.len());
-            let input = mapper_input(images, cameras, features, verified);
-            let report = reconstruct_sparse(&input, &options.mapper);
-            task.set(report.reconstruction.num_registered());
-            (report, input.pairs)
-        };
-    let (mut report, mut pairs) = map(cameras, verified, "init");
-    let mut guided = false;
-    // Only views that clearly overlap the others are worth the second round: an unrelated photo added to
-    // the example set gets at most 69 (spurious) verified inliers, the unregistered orbit-12 views 152-373.
-    let overlapping = report.unregistered.iter().any(|v| {
-        pairs.iter().any(|p| {
-            (p.view1 == *v || p.view2 == *v) && p.matches.len() >= GUIDED_RERUN_MIN_PAIR_INLIERS
-        })
-    });
-    if options.guided_matching == GuidedMatching::WhenUnregistered && overlapping {
+) -> (SparseReport, Rematch) {
+    let map = |cameras: &BTreeMap<CameraId, Camera>,
+               features: &[Features],
+               verified: Vec<PairMatches>,
+               label: &'static str| {
+        let task = progress.stage(label, images.len());
+        let input = mapper_input(images, cameras, features, verified);
+        let report = reconstruct_sparse(&input, &options.mapper);
+        task.set(report.reconstruction.num_registered());
+        (report, input.pairs)
+    };
+    let camera_of: Vec<CameraId> = images.iter().map(|i| i.camera_id).collect();
+    let (mut report, mut pairs) = map(cameras, features, verified, "init");
+    let mut rematch = Rematch::default();
+    if options.guided_matching == GuidedMatching::WhenUnregistered
+        && overlapping_unregistered(&report, &pairs)
+    {
         tracing::info!(
             "{} of {} views unregistered: matching again along the verified epipolar geometry",
             report.unregistered.len(),
@@ -297,7 +386,6 @@ pub fn map_views(
             guided_matching: GuidedMatching::Always,
             ..*options
         };
-        let camera_of: Vec<CameraId> = images.iter().map(|i| i.camera_id).collect();
         let putative = match_features(features, &guided_options, progress);
         let rematched = verify_matches(
             cameras,
@@ -307,11 +395,50 @@ pub fn map_views(
             &guided_options,
             progress,
         );
-        let (second, second_pairs) = map(cameras, rematched, "init (guided)");
+        let (second, second_pairs) = map(cameras, features, rematched, "init (guided)");
         if second.reconstruction.num_registered() > report.reconstruction.num_registered() {
-            (report, pairs, guided) = (second, second_pairs, true);
+            (report, pairs) = (second, second_pairs);
+            rematch.guided = true;
         }
     }
+    // The features the kept model is from.
+    let mut tilted_features: Option<Vec<Features>> = None;
+    if let (Some(t), None) = (
+        options.tilt_when_unregistered,
+        options.features.horizontal_tilt,
+    ) {
+        if overlapping_unregistered(&report, &pairs) {
+            tracing::info!(
+                "{} of {} views unregistered: matching again with a simulated tilt of {t}",
+                report.unregistered.len(),
+                images.len()
+            );
+            let tilted = SparseOptions {
+                features: FeatureOptions {
+                    horizontal_tilt: Some(t),
+                    ..options.features
+                },
+                ..*options
+            };
+            if let Some(extended) =
+                with_simulated_tilt(images, features, t, &options.features, progress)
+            {
+                let putative = match_features(&extended, &tilted, progress);
+                let rematched =
+                    verify_matches(cameras, &camera_of, &extended, &putative, &tilted, progress);
+                let (third, third_pairs) = map(cameras, &extended, rematched, "init (tilted)");
+                if third.reconstruction.num_registered() > report.reconstruction.num_registered() {
+                    (report, pairs) = (third, third_pairs);
+                    tilted_features = Some(extended);
+                    rematch = Rematch {
+                        tilted: true,
+                        guided: false,
+                    };
+                }
+            }
+        }
+    }
+    let features = tilted_features.as_deref().unwrap_or(features);
     let refined = &report.reconstruction.cameras;
     let moved = cameras.iter().any(|(id, c)| {
         refined.get(id).is_some_and(|r| {
@@ -325,16 +452,16 @@ pub fn map_views(
             .iter()
             .map(|(id, c)| (*id, refined.get(id).copied().unwrap_or(*c)))
             .collect();
-        let (second, _) = map(&start, pairs, "init (calibrated)");
+        let (second, _) = map(&start, features, pairs, "init (calibrated)");
         if second.reconstruction.num_registered() >= report.reconstruction.num_registered() {
             report = second;
         }
     }
-    (report, guided)
+    (report, rematch)
 }
 
 /// Runs features, matching, verification and mapping ([`map_views`]) on `images`; returns the report and
-/// whether the model is from the guided second round.
+/// which further rounds its model is from.
 ///
 /// # Errors
 /// As [`extract_features`].
@@ -343,7 +470,7 @@ pub fn sparse_from_images(
     cameras: &BTreeMap<CameraId, Camera>,
     options: &SparseOptions,
     progress: &Progress,
-) -> crate::Result<(SparseReport, bool)> {
+) -> crate::Result<(SparseReport, Rematch)> {
     let features = extract_features(images, &options.features, progress)?;
     let putative = match_features(&features, options, progress);
     let camera_of: Vec<CameraId> = images.iter().map(|i| i.camera_id).collect();

@@ -96,7 +96,12 @@ struct PairScore {
 }
 
 fn score_pair(a: &RenderedView, b: &RenderedView, fa: &Features, fb: &Features) -> PairScore {
-    let m = match_descriptors(&fa.descriptors, &fb.descriptors, &MatchOptions::default());
+    let m = match_descriptors(
+        &fa.descriptors,
+        &fb.descriptors,
+        None,
+        &MatchOptions::default(),
+    );
     let (mut correct, mut known) = (0, 0);
     for x in &m {
         let (ka, kb) = (fa.keypoints[x.idx1 as usize], fb.keypoints[x.idx2 as usize]);
@@ -169,11 +174,11 @@ fn score(dir: &Path, names: &[String]) -> Res<()> {
         let a = Descriptors::new(128, data)?;
         let mut b = a.clone();
         b.data.rotate_left(128 * 17);
-        let _ = match_descriptors(&a, &b, &MatchOptions::default());
+        let _ = match_descriptors(&a, &b, None, &MatchOptions::default());
         let runs = 5;
         let t = Instant::now();
         for _ in 0..runs {
-            std::hint::black_box(match_descriptors(&a, &b, &MatchOptions::default()));
+            std::hint::black_box(match_descriptors(&a, &b, None, &MatchOptions::default()));
         }
         println!(
             "\nmatching 8192 x 8192 descriptors: {:.3} s (mean of {runs})",

@@ -4,6 +4,7 @@
 
 use sfm_core::{Features, ImageF32};
 
+use crate::affine::simulate_tilt;
 use crate::error::{Error, Result};
 use crate::sift::{sift, SiftOptions};
 
@@ -37,6 +38,9 @@ pub struct FeatureOptions {
     pub backend: Backend,
     /// SIFT settings, shared by all backends where they apply.
     pub sift: SiftOptions,
+    /// Also describe the image squeezed horizontally by 1/t ([`crate::affine`]; default none). The
+    /// keypoints of the simulated view follow the image's own; match with [`crate::affine::same_points`].
+    pub horizontal_tilt: Option<f32>,
 }
 
 /// Detects keypoints and computes descriptors on one image (grey or RGB in [0, 1]); keypoints are in the
@@ -55,6 +59,15 @@ pub fn detect_and_describe(image: &ImageF32, options: &FeatureOptions) -> Result
     if image.data.iter().any(|v| !v.is_finite()) {
         return Err(Error::InvalidImage("non-finite pixel values".into()));
     }
+    let mut features = describe(image, options)?;
+    if let Some(t) = options.horizontal_tilt {
+        crate::affine::append(&mut features, simulate_tilt(image, t, options)?);
+    }
+    Ok(features)
+}
+
+/// The image's own features, without simulated views.
+pub(crate) fn describe(image: &ImageF32, options: &FeatureOptions) -> Result<Features> {
     match options.backend {
         Backend::Sift => Ok(sift(image, &options.sift)),
         #[cfg(feature = "opencv")]

@@ -8,12 +8,13 @@
 //! let flat = ImageF32::filled(64, 64, 1, 0.5);
 //! let features = detect_and_describe(&flat, &FeatureOptions::default())?;
 //! assert!(features.keypoints.is_empty()); // nothing to detect on a flat image
-//! let matches = match_descriptors(&features.descriptors, &features.descriptors, &MatchOptions::default());
+//! let matches = match_descriptors(&features.descriptors, &features.descriptors, None, &MatchOptions::default());
 //! assert!(matches.is_empty());
 //! # Ok::<(), sfm_features::Error>(())
 //! ```
 #![deny(missing_docs)]
 
+pub mod affine;
 pub mod detect;
 pub mod error;
 #[cfg(feature = "kornia")]
@@ -27,8 +28,9 @@ pub mod sift;
 #[cfg(test)]
 mod test_support;
 
+pub use affine::{append, same_points, simulate_tilt};
 pub use detect::{detect_and_describe, Backend, FeatureOptions};
 pub use error::{Error, Result};
-pub use matcher::{match_descriptors, match_guided, MatchOptions};
+pub use matcher::{match_descriptors, match_guided, MatchOptions, SamePoints};
 pub use pairs::{automatic_pairs, exhaustive_pairs, sequential_pairs, AutomaticPairsOptions};
 pub use sift::{sift, SiftOptions, DESCRIPTOR_DIM};

@@ -3,6 +3,8 @@
 //! blocked matrix products (nalgebra, which calls matrixmultiply's vectorised sgemm), in parallel over blocks.
 //! Guided matching restricts candidates to an epipolar band given a fundamental matrix.
 
+use std::collections::HashSet;
+
 use nalgebra::{DMatrix, Matrix3, Vector3};
 use rayon::prelude::*;
 use sfm_core::{Descriptors, Keypoint, Match};
@@ -29,6 +31,18 @@ impl Default for MatchOptions {
 }
 
 const BLOCK: usize = 256;
+
+/// Which keypoints of each image describe the same point ([`crate::affine::same_points`]: per keypoint,
+/// the index of the one that stands for its point). The ratio test then compares a match with the
+/// nearest *other* point, the mutual check compares points, and matches name the standing keypoints
+/// (one match per pair of points, the most similar).
+#[derive(Clone, Copy, Debug)]
+pub struct SamePoints<'a> {
+    /// Of the first image.
+    pub first: &'a [u32],
+    /// Of the second image.
+    pub second: &'a [u32],
+}
 
 /// Unit-norm f32 copies of the descriptors, row-major.
 fn normalized(d: &Descriptors) -> Vec<f32> {
@@ -77,9 +91,22 @@ impl EpipolarBand {
 
 /// For every row of `a`, the best and second-best similarities in `b` among allowed candidates, and for
 /// every row of `b` its best row of `a`.
-fn best_neighbours(a: &[f32], b: &[f32], dim: usize, allowed: Option<&EpipolarBand>) -> Best {
+fn best_neighbours(
+    a: &[f32],
+    b: &[f32],
+    dim: usize,
+    allowed: Option<&EpipolarBand>,
+    same_in_b: Option<&[u32]>,
+) -> Best {
     let (na, nb) = (a.len() / dim, b.len() / dim);
     let bt = DMatrix::from_row_slice(nb, dim, b);
+    // The keypoints of each point of `b`, to leave out of the second-best search together.
+    let mut members: Vec<Vec<u32>> = vec![Vec::new(); if same_in_b.is_some() { nb } else { 0 }];
+    if let Some(same) = same_in_b {
+        for (j, &p) in same.iter().enumerate() {
+            members[p as usize].push(j as u32);
+        }
+    }
     let blocks: Vec<Best> = (0..na.div_ceil(BLOCK))
         .into_par_iter()
         .map(|blk| {
@@ -100,9 +127,22 @@ fn best_neighbours(a: &[f32], b: &[f32], dim: usize, allowed: Option<&EpipolarBa
                 let bi = col.iter().position(|&s| s == best);
                 let second = match bi {
                     Some(k) if best > f32::NEG_INFINITY => {
+                        // The best point's keypoints (just the best without `same_in_b`) set aside.
+                        let point: &[u32] = match same_in_b {
+                            Some(same) => &members[same[k] as usize],
+                            None => &[],
+                        };
+                        let kept: Vec<f32> = point.iter().map(|&j| col[j as usize]).collect();
+                        let best_kept = col[k];
                         col[k] = f32::NEG_INFINITY;
+                        for &j in point {
+                            col[j as usize] = f32::NEG_INFINITY;
+                        }
                         let second = max_of(col);
-                        col[k] = best;
+                        for (&j, &v) in point.iter().zip(&kept) {
+                            col[j as usize] = v;
+                        }
+                        col[k] = best_kept;
                         second
                     }
                     _ => f32::NEG_INFINITY,
@@ -157,8 +197,11 @@ fn angle(similarity: f32) -> f32 {
     similarity.clamp(-1.0, 1.0).acos()
 }
 
-fn select(best: &Best, o: &MatchOptions) -> Vec<Match> {
-    best.rows
+fn select(best: &Best, o: &MatchOptions, same: Option<SamePoints>) -> Vec<Match> {
+    let point1 = |i: u32| same.map_or(i, |s| s.first[i as usize]);
+    let point2 = |j: u32| same.map_or(j, |s| s.second[j as usize]);
+    let matches = best
+        .rows
         .iter()
         .enumerate()
         .filter_map(|(i, &(j, s1, s2))| {
@@ -169,24 +212,56 @@ fn select(best: &Best, o: &MatchOptions) -> Vec<Match> {
             if d1 > o.max_distance || d1 >= o.max_ratio * d2 {
                 return None;
             }
-            if o.cross_check && best.cols[j as usize].0 != i as u32 {
+            let back = best.cols[j as usize].0;
+            if o.cross_check && (back == u32::MAX || point1(back) != point1(i as u32)) {
                 return None;
             }
-            Some(Match {
-                idx1: i as u32,
-                idx2: j,
-            })
+            Some((point1(i as u32), point2(j), s1))
+        });
+    if same.is_none() {
+        return matches
+            .map(|(idx1, idx2, _)| Match { idx1, idx2 })
+            .collect();
+    }
+    // One match per point of either image: the most similar.
+    let mut all: Vec<(u32, u32, f32)> = matches.collect();
+    all.sort_by(|a, b| b.2.total_cmp(&a.2).then((a.0, a.1).cmp(&(b.0, b.1))));
+    let (mut used1, mut used2) = (HashSet::new(), HashSet::new());
+    let mut out: Vec<Match> = all
+        .into_iter()
+        .filter(|&(p, q, _)| {
+            let free = !used1.contains(&p) && !used2.contains(&q);
+            if free {
+                used1.insert(p);
+                used2.insert(q);
+            }
+            free
         })
-        .collect()
+        .map(|(idx1, idx2, _)| Match { idx1, idx2 })
+        .collect();
+    out.sort_by_key(|m| (m.idx1, m.idx2));
+    out
 }
 
 /// Putative matches between two descriptor sets.
-pub fn match_descriptors(a: &Descriptors, b: &Descriptors, options: &MatchOptions) -> Vec<Match> {
-    if a.is_empty() || b.is_empty() || a.dim != b.dim {
+pub fn match_descriptors(
+    a: &Descriptors,
+    b: &Descriptors,
+    same: Option<SamePoints>,
+    options: &MatchOptions,
+) -> Vec<Match> {
+    if a.is_empty() || b.is_empty() || a.dim != b.dim || !same_fits(same, a, b) {
         return Vec::new();
     }
     let (na, nb) = (normalized(a), normalized(b));
-    select(&best_neighbours(&na, &nb, a.dim, None), options)
+    let best = best_neighbours(&na, &nb, a.dim, None, same.map(|s| s.second));
+    select(&best, options, same)
+}
+
+/// Whether `same` has one entry per descriptor, each naming a keypoint of its image.
+fn same_fits(same: Option<SamePoints>, a: &Descriptors, b: &Descriptors) -> bool {
+    let fits = |s: &[u32], n: usize| s.len() == n && s.iter().all(|&p| (p as usize) < n);
+    same.is_none_or(|s| fits(s.first, a.len()) && fits(s.second, b.len()))
 }
 
 /// Guided matching: like [`match_descriptors`], but a candidate pair is considered only if keypoint 2 lies
@@ -196,11 +271,11 @@ pub fn match_guided(
     a: &Descriptors,
     keypoints2: &[Keypoint],
     b: &Descriptors,
-    fundamental: &Matrix3<f64>,
-    max_epipolar_error_px: f64,
+    (fundamental, max_epipolar_error_px): (&Matrix3<f64>, f64),
+    same: Option<SamePoints>,
     options: &MatchOptions,
 ) -> Vec<Match> {
-    if a.is_empty() || b.is_empty() || a.dim != b.dim {
+    if a.is_empty() || b.is_empty() || a.dim != b.dim || !same_fits(same, a, b) {
         return Vec::new();
     }
     let lines: Vec<Vector3<f64>> = keypoints1
@@ -220,7 +295,8 @@ pub fn match_guided(
         max_px: max_epipolar_error_px as f32,
     };
     let (na, nb) = (normalized(a), normalized(b));
-    select(&best_neighbours(&na, &nb, a.dim, Some(&band)), options)
+    let best = best_neighbours(&na, &nb, a.dim, Some(&band), same.map(|s| s.second));
+    select(&best, options, same)
 }
 
 #[cfg(test)]
@@ -249,7 +325,7 @@ mod tests {
         let a = random_descriptors(3000, &mut rng);
         let order = rng.sample_indices(3000, 3000);
         let b = perturbed(&a, &order, 20, &mut rng);
-        let m = match_descriptors(&a, &b, &MatchOptions::default());
+        let m = match_descriptors(&a, &b, None, &MatchOptions::default());
         let correct = m
             .iter()
             .filter(|m| order[m.idx2 as usize] == m.idx1 as usize)
@@ -261,8 +337,70 @@ mod tests {
         );
         let unrelated = random_descriptors(500, &mut rng);
         // Random descriptors are all about equally far: the ratio test rejects almost everything.
-        let m2 = match_descriptors(&a, &unrelated, &MatchOptions::default());
+        let m2 = match_descriptors(&a, &unrelated, None, &MatchOptions::default());
         assert!(m2.len() < 15, "{}", m2.len());
+    }
+
+    #[test]
+    fn a_point_described_twice_is_matched_once_by_its_first_keypoint() {
+        // Image 2 describes every point twice (as the simulated tilt does: originals, then a near copy).
+        let mut rng = Rng::new(3);
+        let a = random_descriptors(400, &mut rng);
+        let order = rng.sample_indices(400, 400);
+        let b1 = perturbed(&a, &order, 20, &mut rng);
+        let b2 = perturbed(&b1, &(0..400).collect::<Vec<_>>(), 3, &mut rng);
+        let b = Descriptors::new(128, [b1.data.clone(), b2.data].concat()).unwrap();
+        let same_a: Vec<u32> = (0..400).collect();
+        let same_b: Vec<u32> = (0..800).map(|j| j % 400).collect();
+        let correct = |m: &[Match]| {
+            m.iter()
+                .filter(|m| order[m.idx2 as usize % 400] == m.idx1 as usize)
+                .count()
+        };
+        // Without knowing, the copy is the second-nearest neighbour and the ratio test drops nearly all.
+        let plain = match_descriptors(&a, &b, None, &MatchOptions::default());
+        assert!(plain.len() < 40, "{}", plain.len());
+        let same = SamePoints {
+            first: &same_a,
+            second: &same_b,
+        };
+        let m = match_descriptors(&a, &b, Some(same), &MatchOptions::default());
+        assert!(
+            m.len() > 390 && correct(&m) == m.len(),
+            "{} of {}",
+            correct(&m),
+            m.len()
+        );
+        assert!(
+            m.iter().all(|m| m.idx2 < 400),
+            "matches name the first keypoint"
+        );
+        // Swapped, the duplicates are on the query side: still one match per point.
+        let swapped = SamePoints {
+            first: &same_b,
+            second: &same_a,
+        };
+        let m = match_descriptors(&b, &a, Some(swapped), &MatchOptions::default());
+        assert!(
+            m.len() > 390 && m.iter().all(|m| m.idx1 < 400),
+            "{}",
+            m.len()
+        );
+        let mut firsts: Vec<u32> = m.iter().map(|m| m.idx1).collect();
+        firsts.dedup();
+        assert_eq!(firsts.len(), m.len());
+        // A mismatched length or an index out of range is no match rather than a panic.
+        let short = SamePoints {
+            first: &same_a[..10],
+            second: &same_b,
+        };
+        assert!(match_descriptors(&a, &b, Some(short), &MatchOptions::default()).is_empty());
+        let out_of_range: Vec<u32> = (0..800).map(|j| j + 1).collect();
+        let bad = SamePoints {
+            first: &same_a,
+            second: &out_of_range,
+        };
+        assert!(match_descriptors(&a, &b, Some(bad), &MatchOptions::default()).is_empty());
     }
 
     #[test]
@@ -284,7 +422,7 @@ mod tests {
         for k in k2.iter_mut().skip(25) {
             k.y = 50.0; // off the epipolar line
         }
-        let m = match_guided(&k1, &a, &k2, &b, &f, 2.0, &MatchOptions::default());
+        let m = match_guided(&k1, &a, &k2, &b, (&f, 2.0), None, &MatchOptions::default());
         assert_eq!(m.len(), 25);
         assert!(m.iter().all(|m| m.idx1 == m.idx2 && m.idx2 < 25));
     }
@@ -302,7 +440,7 @@ mod rendered_tests {
             sift(&a.image, &SiftOptions::default()),
             sift(&b.image, &SiftOptions::default()),
         );
-        let q = pair_quality(&a, &b, &fa, &fb);
+        let q = pair_quality(&a, &b, &fa, &fb, None);
         let precision = q.correct as f64 / q.known.max(1) as f64;
         assert!(
             q.correct > 300,

@@ -80,7 +80,7 @@ mod tests {
             opencv_sift(&a.image, &so).unwrap(),
             opencv_sift(&b.image, &so).unwrap(),
         );
-        let q = pair_quality(&a, &b, &fa, &fb);
+        let q = pair_quality(&a, &b, &fa, &fb, None);
         assert!(q.correct > 150, "{} correct of {}", q.correct, q.matches);
     }
 }

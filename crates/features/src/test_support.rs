@@ -4,7 +4,7 @@ use sfm_core::synthetic::truth::corresponding_pixel;
 use sfm_core::synthetic::{RenderedView, SceneKind, SceneOptions, SyntheticScene};
 use sfm_core::Features;
 
-use crate::matcher::{match_descriptors, MatchOptions};
+use crate::matcher::{match_descriptors, MatchOptions, SamePoints};
 
 /// Frames 0 and 2 of the 480x360 room walk (about 0.35 m apart).
 pub(crate) fn rendered_room_pair() -> (RenderedView, RenderedView) {
@@ -25,14 +25,21 @@ pub(crate) struct PairQuality {
     pub correct: usize,
 }
 
-/// Matches `fa` to `fb` with the default options and scores them against the renderer's geometry.
+/// Matches `fa` to `fb` with the default options (and `same`) and scores them against the renderer's
+/// geometry.
 pub(crate) fn pair_quality(
     a: &RenderedView,
     b: &RenderedView,
     fa: &Features,
     fb: &Features,
+    same: Option<SamePoints>,
 ) -> PairQuality {
-    let m = match_descriptors(&fa.descriptors, &fb.descriptors, &MatchOptions::default());
+    let m = match_descriptors(
+        &fa.descriptors,
+        &fb.descriptors,
+        same,
+        &MatchOptions::default(),
+    );
     let (mut known, mut correct) = (0, 0);
     for x in &m {
         let (ka, kb) = (fa.keypoints[x.idx1 as usize], fb.keypoints[x.idx2 as usize]);
