@@ -1,7 +1,7 @@
 //! Photos to sparse poses on rendered orbits whose repeated textures (identical box faces, brick walls, the
 //! table's four equal sides) make PnP ambiguous: the views must all register at the truth, with 16 views
-//! (22.5° apart), with 12 (30° apart, where points are mostly tracked through two views; the intrinsics
-//! given and estimated) and with 10 (36° apart).
+//! (22.5° apart), with 14 (whose first model is complete but wrong), with 12 (30° apart, where points are
+//! mostly tracked through two views; the intrinsics given and estimated) and with 10 (36° apart).
 
 use clap::Parser;
 use sfm::args::Cli;
@@ -132,6 +132,16 @@ fn a_twelve_view_orbit_registers_every_view_with_known_and_with_estimated_intrin
     // self-calibrated focal length, 12/12 at a 9.3 deg median, one view 125 deg off).
     let o = orbit(12, false, false);
     o.assert_all_registered_within(0.15, 0.3, "estimated intrinsics");
+}
+
+#[test]
+fn a_fourteen_view_orbit_whose_first_model_is_wrong_is_mapped_again() {
+    // 25.7° apart, the first mapping registers 14/14 on coherent false matches, 32 deg off (median), and
+    // explains 32 % of the verified keypoints; the guided round's model is at the truth.
+    // Measured 2026-12-18: 14/14 at 0.027 deg median, 0.045 max.
+    let o = orbit(14, true, false);
+    o.assert_all_registered_within(0.1, 0.2, "14 views");
+    assert!(o.rematch.guided && !o.rematch.tilted);
 }
 
 #[test]

@@ -303,15 +303,56 @@ pub struct Rematch {
     pub guided: bool,
 }
 
-/// Whether some unregistered view clearly overlaps the others (a verified pair of at least 100 inliers):
-/// only then are the further rounds of [`map_views`] worth running. An unrelated photo added to the
-/// example set gets at most 69 (spurious) verified inliers, the unregistered orbit-12 views 152-373.
-fn overlapping_unregistered(report: &SparseReport, pairs: &[PairMatches]) -> bool {
-    report.unregistered.iter().any(|v| {
+/// A model explaining less of its verified matches than this calls for another round (see
+/// [`explained_fraction`]).
+const MIN_EXPLAINED_FRACTION: f64 = 0.5;
+
+/// The fraction of the keypoints in verified matches that the model observes. Where coherent false matches
+/// (repeated texture) built the model, most true matches fit nowhere: 0.14–0.32 on the orbits of 10–14
+/// views whose first mapping went wrong (the 14-view one registered 14/14 at a 32° median), 0.73–0.92 on
+/// the correct models of the orbits, room walks and facade (`examples/bench_sparse`, 2026-12-18).
+fn explained_fraction(report: &SparseReport, pairs: &[PairMatches]) -> f64 {
+    let matched: std::collections::HashSet<(ViewId, u32)> = pairs
+        .iter()
+        .flat_map(|p| {
+            p.matches
+                .iter()
+                .flat_map(|m| [(p.view1, m.idx1), (p.view2, m.idx2)])
+        })
+        .collect();
+    let observed: usize = report
+        .reconstruction
+        .points
+        .values()
+        .map(|p| p.track.len())
+        .sum();
+    observed as f64 / matched.len().max(1) as f64
+}
+
+/// Whether the model calls for another round: some unregistered view clearly overlaps the others (a
+/// verified pair of at least 100 inliers; an unrelated photo added to the example set gets at most 69
+/// spurious verified inliers, the unregistered orbit-12 views 152-373), or the model explains less than
+/// [`MIN_EXPLAINED_FRACTION`] of its verified matches.
+fn needs_another_round(report: &SparseReport, pairs: &[PairMatches]) -> bool {
+    let overlapping = report.unregistered.iter().any(|v| {
         pairs.iter().any(|p| {
             (p.view1 == *v || p.view2 == *v) && p.matches.len() >= GUIDED_RERUN_MIN_PAIR_INLIERS
         })
-    })
+    });
+    overlapping || explained_fraction(report, pairs) < MIN_EXPLAINED_FRACTION
+}
+
+/// Whether a round's model `(report, pairs)` is better than the kept one: more registered views, or as
+/// many and a larger explained fraction.
+fn better(
+    (report, pairs): (&SparseReport, &[PairMatches]),
+    (kept, kept_pairs): (&SparseReport, &[PairMatches]),
+) -> bool {
+    let (n, k) = (
+        report.reconstruction.num_registered(),
+        kept.reconstruction.num_registered(),
+    );
+    n > k || (n == k && explained_fraction(report, pairs) > explained_fraction(kept, kept_pairs))
 }
 
 /// Every image's features with the simulated view of `tilt` appended ([`sfm_features::simulate_tilt`]);
@@ -339,9 +380,9 @@ fn with_simulated_tilt(
         .collect()
 }
 
-/// The incremental mapper on the verified matches, then, while it leaves views unregistered that clearly
-/// overlap the others (see [`overlapping_unregistered`]), once more on each of these, keeping a round's
-/// model when it registers more views:
+/// The incremental mapper on the verified matches, then, while the model leaves views unregistered that
+/// clearly overlap the others or explains too little of the verified matches ([`needs_another_round`]),
+/// once more on each of these, keeping a round's model when it is [`better`]:
 /// - with [`GuidedMatching::WhenUnregistered`], every pair re-verified with guided matching (the 12-view
 ///   orbit, 30° apart, goes from 8/12 views at a 36° median error to 12/12 at 0.07°);
 /// - with [`SparseOptions::tilt_when_unregistered`], every image also described with the simulated tilt,
@@ -375,7 +416,7 @@ pub fn map_views(
     let (mut report, mut pairs) = map(cameras, features, verified, "init");
     let mut rematch = Rematch::default();
     if options.guided_matching == GuidedMatching::WhenUnregistered
-        && overlapping_unregistered(&report, &pairs)
+        && needs_another_round(&report, &pairs)
     {
         tracing::info!(
             "{} of {} views unregistered: matching again along the verified epipolar geometry",
@@ -396,7 +437,7 @@ pub fn map_views(
             progress,
         );
         let (second, second_pairs) = map(cameras, features, rematched, "init (guided)");
-        if second.reconstruction.num_registered() > report.reconstruction.num_registered() {
+        if better((&second, &second_pairs), (&report, &pairs)) {
             (report, pairs) = (second, second_pairs);
             rematch.guided = true;
         }
@@ -407,7 +448,7 @@ pub fn map_views(
         options.tilt_when_unregistered,
         options.features.horizontal_tilt,
     ) {
-        if overlapping_unregistered(&report, &pairs) {
+        if needs_another_round(&report, &pairs) {
             tracing::info!(
                 "{} of {} views unregistered: matching again with a simulated tilt of {t}",
                 report.unregistered.len(),
@@ -427,7 +468,7 @@ pub fn map_views(
                 let rematched =
                     verify_matches(cameras, &camera_of, &extended, &putative, &tilted, progress);
                 let (third, third_pairs) = map(cameras, &extended, rematched, "init (tilted)");
-                if third.reconstruction.num_registered() > report.reconstruction.num_registered() {
+                if better((&third, &third_pairs), (&report, &pairs)) {
                     (report, pairs) = (third, third_pairs);
                     tilted_features = Some(extended);
                     rematch = Rematch {
@@ -478,4 +519,69 @@ pub fn sparse_from_images(
     Ok(map_views(
         images, cameras, &features, verified, options, progress,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sfm_core::{Match, Point3D, Reconstruction, TrackElement};
+
+    fn report(tracks: &[&[(ViewId, u32)]], unregistered: &[ViewId]) -> SparseReport {
+        let mut reconstruction = Reconstruction::default();
+        for (i, t) in tracks.iter().enumerate() {
+            reconstruction.points.insert(
+                i as u64 + 1,
+                Point3D {
+                    position: nalgebra::Vector3::zeros(),
+                    color: [0; 3],
+                    error_px: 0.5,
+                    track: t
+                        .iter()
+                        .map(|&(view_id, observation_idx)| TrackElement {
+                            view_id,
+                            observation_idx,
+                        })
+                        .collect(),
+                },
+            );
+        }
+        SparseReport {
+            reconstruction,
+            unregistered: unregistered.to_vec(),
+            initial_pair: None,
+            registration_order: Vec::new(),
+            num_global_ba: 0,
+            num_local_ba: 0,
+        }
+    }
+
+    fn pair(view1: ViewId, view2: ViewId, n: u32) -> PairMatches {
+        PairMatches {
+            view1,
+            view2,
+            matches: (0..n).map(|i| Match { idx1: i, idx2: i }).collect(),
+        }
+    }
+
+    #[test]
+    fn a_model_that_explains_too_little_asks_for_another_round() {
+        // 120 matches between views 1 and 2: 240 keypoints.
+        let pairs = [pair(1, 2, 120)];
+        let tracks: Vec<Vec<(ViewId, u32)>> = (0..70).map(|i| vec![(1, i), (2, i)]).collect();
+        let refs: Vec<&[(ViewId, u32)]> = tracks.iter().map(|t| t.as_slice()).collect();
+        let good = report(&refs, &[]);
+        assert!((explained_fraction(&good, &pairs) - 140.0 / 240.0).abs() < 1e-12);
+        assert!(!needs_another_round(&good, &pairs));
+        let poor = report(&refs[..50], &[]);
+        assert!(needs_another_round(&poor, &pairs), "100 of 240 observed");
+        assert!(better((&good, &pairs), (&poor, &pairs)));
+        assert!(!better((&poor, &pairs), (&good, &pairs)));
+        // An unregistered view with a pair of 100 inliers asks too; with 99 (a spurious photo) not.
+        let with_third = [pair(1, 2, 120), pair(2, 3, 100)];
+        let tracks3: Vec<Vec<(ViewId, u32)>> = (0..120).map(|i| vec![(1, i), (2, i)]).collect();
+        let refs3: Vec<&[(ViewId, u32)]> = tracks3.iter().map(|t| t.as_slice()).collect();
+        assert!(needs_another_round(&report(&refs3, &[3]), &with_third));
+        let spurious = [pair(1, 2, 120), pair(2, 3, 99)];
+        assert!(!needs_another_round(&report(&refs3, &[3]), &spurious));
+    }
 }
