@@ -196,11 +196,12 @@ pub struct Report {
     pub putative_pairs: usize,
     /// Pairs that passed verification.
     pub verified_pairs: usize,
-    /// Whether the sparse model comes from the mapper's second run on guided re-matches (the first left
-    /// images unregistered; [`crate::sparse::GuidedMatching::WhenUnregistered`]).
+    /// Whether the sparse model comes from the mapper's run on guided re-matches (the first left images
+    /// unregistered or explained too little; [`crate::sparse::GuidedMatching::WhenUnregistered`]).
     pub guided_rematch: bool,
-    /// Whether the sparse model comes from the mapper's run on features with a simulated tilt (the first
-    /// left images unregistered; [`crate::sparse::SparseOptions::tilt_when_unregistered`]).
+    /// Whether the sparse model comes from the mapper's run on features with a simulated tilt (the earlier
+    /// models left images unregistered or explained too little;
+    /// [`crate::sparse::SparseOptions::tilt_when_unregistered`]).
     pub tilt_rematch: bool,
     /// Registered images.
     pub registered: usize,

@@ -1,7 +1,7 @@
 //! Photos to sparse poses: SIFT features per image, putative matching of the selected pairs, geometric
-//! verification, and the incremental mapper; when the first mapping leaves views unregistered, once more
-//! with simulated tilts (ASIFT-style, `sfm_features::affine`) and once more with guided matching (COLMAP's
-//! `guided_matching`).
+//! verification, and the incremental mapper; when the first model leaves views unregistered or explains
+//! too little of the verified matches, once more with guided matching (COLMAP's `guided_matching`) and
+//! then with simulated tilts (ASIFT-style, `sfm_features::affine`).
 //! Each step is a function over plain types so the pipeline, the stage subcommands and the benchmarks share
 //! them.
 
@@ -64,9 +64,9 @@ pub struct SparseOptions {
     /// When verified pairs are re-matched along their epipolar geometry (default
     /// [`GuidedMatching::WhenUnregistered`]).
     pub guided_matching: GuidedMatching,
-    /// When the first mapping leaves views unregistered, describe every image once more squeezed
-    /// horizontally by 1/t ([`sfm_features::affine`]), match, verify and map again (default √2; see
-    /// [`map_views`]). Not run when [`FeatureOptions::horizontal_tilt`] already simulates a tilt.
+    /// When the model (after the guided round) still calls for another round, describe every image once
+    /// more squeezed horizontally by 1/t ([`sfm_features::affine`]), match, verify and map again (default
+    /// √2; see [`map_views`]). Not run when [`FeatureOptions::horizontal_tilt`] already simulates a tilt.
     pub tilt_when_unregistered: Option<f32>,
 }
 
@@ -191,7 +191,12 @@ pub fn verify_matches(
     progress: &Progress,
 ) -> Vec<PairMatches> {
     let kps: Vec<Vec<Point2<f64>>> = features.iter().map(points).collect();
-    let same = same_points_of(features, options);
+    // Only guided matching matches descriptors here.
+    let same = if options.guided_matching == GuidedMatching::Always {
+        same_points_of(features, options)
+    } else {
+        None
+    };
     let task = progress.stage("verify", putative.len());
     let verified: Vec<Option<PairMatches>> = putative
         .par_iter()
@@ -286,9 +291,9 @@ pub fn mapper_input(
     }
 }
 
-/// An unregistered view triggers the guided second round only with a verified pair of at least this many
-/// inliers (see [`map_views`]).
-const GUIDED_RERUN_MIN_PAIR_INLIERS: usize = 100;
+/// An unregistered view calls for another mapping round only with a verified pair of at least this many
+/// inliers (see [`needs_another_round`]).
+const RERUN_MIN_PAIR_INLIERS: usize = 100;
 
 /// A camera's focal length moved by more than this fraction in self-calibration triggers a second mapping
 /// from the refined intrinsics (see [`map_views`]).
@@ -297,7 +302,8 @@ const SELF_CALIBRATION_RERUN_FRACTION: f64 = 0.01;
 /// What [`map_views`] ran beyond the first mapping and kept (the model is from that round).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Rematch {
-    /// Matched again with the simulated tilt ([`SparseOptions::tilt_when_unregistered`]).
+    /// Matched again with the simulated tilt ([`SparseOptions::tilt_when_unregistered`]; this model
+    /// replaces any guided one).
     pub tilted: bool,
     /// Matched again along the verified epipolar geometry ([`GuidedMatching::WhenUnregistered`]).
     pub guided: bool,
@@ -335,9 +341,9 @@ fn explained_fraction(report: &SparseReport, pairs: &[PairMatches]) -> f64 {
 /// [`MIN_EXPLAINED_FRACTION`] of its verified matches.
 fn needs_another_round(report: &SparseReport, pairs: &[PairMatches]) -> bool {
     let overlapping = report.unregistered.iter().any(|v| {
-        pairs.iter().any(|p| {
-            (p.view1 == *v || p.view2 == *v) && p.matches.len() >= GUIDED_RERUN_MIN_PAIR_INLIERS
-        })
+        pairs
+            .iter()
+            .any(|p| (p.view1 == *v || p.view2 == *v) && p.matches.len() >= RERUN_MIN_PAIR_INLIERS)
     });
     overlapping || explained_fraction(report, pairs) < MIN_EXPLAINED_FRACTION
 }
@@ -419,9 +425,11 @@ pub fn map_views(
         && needs_another_round(&report, &pairs)
     {
         tracing::info!(
-            "{} of {} views unregistered: matching again along the verified epipolar geometry",
+            "{} of {} views unregistered, {:.0} % of the verified keypoints explained: matching again \
+             along the verified epipolar geometry",
             report.unregistered.len(),
-            images.len()
+            images.len(),
+            100.0 * explained_fraction(&report, &pairs)
         );
         let guided_options = SparseOptions {
             guided_matching: GuidedMatching::Always,
@@ -450,9 +458,11 @@ pub fn map_views(
     ) {
         if needs_another_round(&report, &pairs) {
             tracing::info!(
-                "{} of {} views unregistered: matching again with a simulated tilt of {t}",
+                "{} of {} views unregistered, {:.0} % of the verified keypoints explained: matching \
+                 again with a simulated tilt of {t}",
                 report.unregistered.len(),
-                images.len()
+                images.len(),
+                100.0 * explained_fraction(&report, &pairs)
             );
             let tilted = SparseOptions {
                 features: FeatureOptions {

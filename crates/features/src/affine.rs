@@ -52,11 +52,17 @@ fn unsqueezed(simulated: Features, sx: f32) -> Features {
 }
 
 /// Features of `image` squeezed horizontally by 1/`tilt`, in the image's coordinates (none for a tilt of
-/// at most 1). `image` must already be valid ([`crate::detect_and_describe`] checks it).
+/// at most 1).
 ///
 /// # Errors
 /// As [`crate::detect_and_describe`].
 pub fn simulate_tilt(image: &ImageF32, tilt: f32, options: &FeatureOptions) -> Result<Features> {
+    crate::detect::check(image)?;
+    simulated(image, tilt, options)
+}
+
+/// [`simulate_tilt`] on an image already checked.
+pub(crate) fn simulated(image: &ImageF32, tilt: f32, options: &FeatureOptions) -> Result<Features> {
     if tilt.is_nan() || tilt <= 1.0 {
         return Ok(Features::default());
     }

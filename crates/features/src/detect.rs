@@ -4,7 +4,6 @@
 
 use sfm_core::{Features, ImageF32};
 
-use crate::affine::simulate_tilt;
 use crate::error::{Error, Result};
 use crate::sift::{sift, SiftOptions};
 
@@ -50,6 +49,16 @@ pub struct FeatureOptions {
 /// [`Error::InvalidImage`] for an empty image or non-finite pixel values; [`Error::BackendUnavailable`] for a
 /// backend this build lacks; [`Error::Backend`] when a backend library fails.
 pub fn detect_and_describe(image: &ImageF32, options: &FeatureOptions) -> Result<Features> {
+    check(image)?;
+    let mut features = describe(image, options)?;
+    if let Some(t) = options.horizontal_tilt {
+        crate::affine::append(&mut features, crate::affine::simulated(image, t, options)?);
+    }
+    Ok(features)
+}
+
+/// An error for an empty image or non-finite pixel values.
+pub(crate) fn check(image: &ImageF32) -> Result<()> {
     if image.width == 0 || image.height == 0 || image.data.is_empty() {
         return Err(Error::InvalidImage(format!(
             "empty image {}x{}",
@@ -59,11 +68,7 @@ pub fn detect_and_describe(image: &ImageF32, options: &FeatureOptions) -> Result
     if image.data.iter().any(|v| !v.is_finite()) {
         return Err(Error::InvalidImage("non-finite pixel values".into()));
     }
-    let mut features = describe(image, options)?;
-    if let Some(t) = options.horizontal_tilt {
-        crate::affine::append(&mut features, simulate_tilt(image, t, options)?);
-    }
-    Ok(features)
+    Ok(())
 }
 
 /// The image's own features, without simulated views.
