@@ -9,9 +9,15 @@ use sfm::photos::{
     assign_cameras, list_photos, load_photos, CameraModel, CameraOptions, Intrinsics,
 };
 use sfm::progress::Progress;
-use sfm::sparse::{sparse_from_images, working_images, Rematch, SparseOptions};
+use std::collections::BTreeMap;
+
+use sfm::sparse::{
+    extract_features, guided_rematch, match_features, sparse_from_images, verify_matches,
+    working_images, GuidedMatching, Rematch, SparseOptions, WorkingImage,
+};
 use sfm_core::alignment::{max, median, pose_errors};
 use sfm_core::io::colmap::read_text_model;
+use sfm_core::{Camera, CameraId, Reconstruction};
 use sfm_init::IntrinsicsRefinement;
 
 /// What [`orbit`] returns.
@@ -40,11 +46,19 @@ impl Outcome {
     }
 }
 
-/// Renders an orbit of `views` (plus, with `unrelated`, a photograph of something else at the same size),
-/// reconstructs it (with the true intrinsics, or estimating a SIMPLE_RADIAL camera from the 1.2 x width
-/// prior as `sfm reconstruct` does) and scores it.
+/// A rendered orbit's working images and cameras, with the truth.
+struct Rendered {
+    _dir: tempfile::TempDir,
+    images: Vec<WorkingImage>,
+    cameras: BTreeMap<CameraId, Camera>,
+    truth: Reconstruction,
+}
+
+/// Renders an orbit of `views` (plus, with `unrelated`, a photograph of something else at the same size)
+/// and loads it with the true intrinsics, or with a SIMPLE_RADIAL camera from the 1.2 x width prior as
+/// `sfm reconstruct` does.
 #[allow(clippy::unwrap_used)] // test helper: a failure is the test failing
-fn orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Outcome {
+fn render_orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Rendered {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("orbit");
     let cli = Cli::parse_from([
@@ -90,7 +104,24 @@ fn orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Outcome {
         single_camera: true,
     };
     let (cameras, camera_of) = assign_cameras(&photos, &options).unwrap();
-    let images = working_images(&photos, &camera_of);
+    Rendered {
+        _dir: dir,
+        images: working_images(&photos, &camera_of),
+        cameras,
+        truth,
+    }
+}
+
+/// Reconstructs a rendered orbit ([`render_orbit`]) and scores it.
+#[allow(clippy::unwrap_used)] // test helper: a failure is the test failing
+fn orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Outcome {
+    let Rendered {
+        images,
+        cameras,
+        truth,
+        ..
+    } = render_orbit(views, known_intrinsics, unrelated);
+    let progress = Progress::none();
     let mut so = SparseOptions::default();
     if !known_intrinsics {
         so.mapper.refine_intrinsics = IntrinsicsRefinement::focal_and_distortion();
@@ -165,5 +196,41 @@ fn an_unrelated_photo_is_reported_and_does_not_start_another_round() {
         o.rotation_deg.len() == 16 && median(&o.rotation_deg) < 0.05,
         "rotation errors {:?}",
         o.rotation_deg
+    );
+}
+
+#[test]
+fn guided_rematching_of_verified_pairs_equals_verifying_with_guided_matching() {
+    // The guided round re-matches along the fundamental matrices kept from the first verification instead
+    // of matching and verifying every putative pair again; the result must be the same.
+    let r = render_orbit(6, true, false);
+    let progress = Progress::none();
+    let so = SparseOptions::default();
+    let camera_of: Vec<CameraId> = r.images.iter().map(|i| i.camera_id).collect();
+    let features = extract_features(&r.images, &so.features, &progress).unwrap();
+    let putative = match_features(&features, &so, &progress);
+    let first = verify_matches(&r.cameras, &camera_of, &features, &putative, &so, &progress);
+    let with_f = first.iter().filter(|v| v.fundamental.is_some()).count();
+    assert!(
+        2 * with_f > first.len(),
+        "{with_f} of {} pairs with an epipolar model",
+        first.len()
+    );
+    let rematched = guided_rematch(&r.cameras, &camera_of, &features, &first, &so, &progress);
+    let always = SparseOptions {
+        guided_matching: GuidedMatching::Always,
+        ..so
+    };
+    let direct = verify_matches(
+        &r.cameras, &camera_of, &features, &putative, &always, &progress,
+    );
+    assert_eq!(rematched, direct);
+    let count =
+        |v: &[sfm_core::VerifiedPair]| v.iter().map(|p| p.matches.matches.len()).sum::<usize>();
+    assert!(
+        count(&rematched) as f64 > 1.05 * count(&first) as f64,
+        "guided matching finds more: {} vs {}",
+        count(&rematched),
+        count(&first)
     );
 }

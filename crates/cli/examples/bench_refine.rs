@@ -21,8 +21,8 @@ use sfm::photos::{
 };
 use sfm::progress::Progress;
 use sfm::sparse::{
-    extract_features, map_views, mapper_input, match_features, verify_matches, working_images,
-    SparseOptions,
+    extract_features, map_views, mapper_input, match_features, matches_of, verify_matches,
+    working_images, SparseOptions,
 };
 use sfm_core::io::colmap::read_text_model;
 use sfm_core::io::npy::read_depth_npy;
@@ -73,7 +73,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let putative = match_features(&features, &so, &progress);
     let verified = verify_matches(&cameras, &camera_of, &features, &putative, &so, &progress);
     let sparse = if init == "noisy" {
-        let input = mapper_input(&images, &cameras, &features, verified);
+        let input = mapper_input(&images, &cameras, &features, matches_of(&verified));
         let mut rng = Rng::new(7);
         let poses: BTreeMap<ViewId, Rigid3> = input
             .views

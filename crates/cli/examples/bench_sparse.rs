@@ -8,7 +8,8 @@
 //! `--init-only` stops after the initial pair, `--min-inlier-ratio R` sets the mapper's PnP inlier ratio,
 //! `--abs-pose-max-error PX` its PnP inlier threshold, `--initial-pair A-B` the mapper's initial pair,
 //! `--tilt T` a simulated horizontal tilt of every image's features from the start (0: none),
-//! `--no-tilt-fallback` no second round with the simulated tilt when views are left unregistered.
+//! `--no-tilt-fallback` no second round with the simulated tilt when views are left unregistered,
+//! `--progress-json` every stage's progress (with its elapsed time) as JSON lines on stderr.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -16,7 +17,7 @@ use std::time::Instant;
 use sfm::photos::{
     assign_cameras, list_photos, load_photos, CameraModel, CameraOptions, Intrinsics,
 };
-use sfm::progress::Progress;
+use sfm::progress::{Progress, ProgressMode};
 use sfm::sparse::{
     extract_features, map_views, match_features, verify_matches, working_images, GuidedMatching,
     SparseOptions,
@@ -35,7 +36,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let guided = args.iter().any(|a| a == "--guided");
     let truth = read_text_model(&dir.join("sparse"))?;
     let cam = truth.cameras.values().next().ok_or("no camera")?.pinhole();
-    let progress = Progress::none();
+    let progress = if args.iter().any(|a| a == "--progress-json") {
+        Progress::new(ProgressMode::Json)
+    } else {
+        Progress::none()
+    };
     let t0 = Instant::now();
     let paths = list_photos(&dir.join("images"), false)?;
     let (photos, _) = load_photos(&dir.join("images"), &paths, 4096, &progress);
@@ -162,8 +167,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for (p, v) in putative.iter().filter_map(|p| {
             verified
                 .iter()
-                .find(|v| v.view1 == p.view1 && v.view2 == p.view2)
-                .map(|v| (p, v))
+                .find(|v| v.matches.view1 == p.view1 && v.matches.view2 == p.view2)
+                .map(|v| (p, &v.matches))
         }) {
             let (i, j) = (p.view1 as usize - 1, p.view2 as usize - 1);
             // Per inlier: correct (the first keypoint, back-projected with the true depth, lands within 2 px
@@ -245,7 +250,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         // The mapper sees that pair's verified matches only (no tracks through other views).
         Some(pair) => verified
             .into_iter()
-            .filter(|v| format!("{}-{}", v.view1, v.view2) == *pair)
+            .filter(|v| format!("{}-{}", v.matches.view1, v.matches.view2) == *pair)
             .collect(),
         None => verified,
     };

@@ -1,5 +1,5 @@
 //! Progress reporting per stage: indicatif bars with counts and ETA on a terminal, JSON lines on stderr for
-//! tools (`{"stage":"features","done":12,"total":40,"eta_s":31.5}`), or nothing.
+//! tools (`{"stage":"features","done":12,"total":40,"elapsed_s":20.8,"eta_s":31.5}`), or nothing.
 
 use std::io::{IsTerminal, Write};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -145,6 +145,7 @@ impl StageProgress {
             "stage": self.name,
             "done": done,
             "total": self.total,
+            "elapsed_s": (elapsed * 10.0).round() / 10.0,
             "eta_s": eta.map(|e| (e * 10.0).round() / 10.0),
         });
         let _ = writeln!(std::io::stderr().lock(), "{line}");

@@ -9,9 +9,9 @@ use std::time::Instant;
 use serde::Serialize;
 use sfm_core::io::colmap::{read_text_model, write_text_model};
 use sfm_core::io::depth_png::write_depth_preview;
-use sfm_core::io::features::{read_features, read_matches, write_features, write_matches};
+use sfm_core::io::features::{read_features, read_verified, write_features, write_verified};
 use sfm_core::io::npy::{read_depth_npy, write_npy_f32};
-use sfm_core::{Camera, DepthMap, Features, ImageF32, PairMatches, Reconstruction, ViewId};
+use sfm_core::{Camera, DepthMap, Features, ImageF32, Reconstruction, VerifiedPair, ViewId};
 use sfm_deepsfm::nn::weights::DEFAULT_WEIGHTS;
 use sfm_deepsfm::nn::Networks;
 use sfm_deepsfm::{refine_with, Aggregator, Frame, IterationReport, RefineOptions};
@@ -25,8 +25,8 @@ use crate::error::{Error, Result};
 use crate::photos::{assign_cameras, list_photos, load_photos, view_stem, CameraOptions, Photo};
 use crate::progress::{Progress, ProgressMode};
 use crate::sparse::{
-    extract_features, map_views, mapper_input, match_features, verify_matches, working_images,
-    SparseOptions,
+    extract_features, map_views, mapper_input, match_features, matches_of, verify_matches,
+    working_images, SparseOptions,
 };
 use crate::workspace::{check_writable, stage_key, InputRecord, Workspace};
 
@@ -500,8 +500,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     if cached {
         report.putative_pairs = previous_count("putative_pairs");
     }
-    let verified: Vec<PairMatches> = match cached
-        .then(|| read_matches(&ws.dir.join("matches/verified.bin")).ok())
+    // A verified.bin of an older format does not read, so the pairs are verified again.
+    let verified: Vec<VerifiedPair> = match cached
+        .then(|| read_verified(&ws.dir.join("matches/verified.bin")).ok())
         .flatten()
     {
         Some(v) => v,
@@ -516,7 +517,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 &sparse_options,
                 &progress,
             );
-            write_matches(&ws.path("matches", "verified.bin")?, &v)?;
+            write_verified(&ws.path("matches", "verified.bin")?, &v)?;
             v
         }
     };
@@ -569,7 +570,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         None => {
             let sr = match &known {
                 Some(poses) => {
-                    let input = mapper_input(&images, &cameras, &features, verified);
+                    let input = mapper_input(&images, &cameras, &features, matches_of(&verified));
                     let task = progress.stage("init", images.len());
                     let sr = triangulate_known_poses(&input, poses, false, &sparse_options.mapper);
                     task.set(sr.reconstruction.num_registered());

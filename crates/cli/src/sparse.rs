@@ -7,9 +7,9 @@
 
 use std::collections::BTreeMap;
 
-use nalgebra::Point2;
+use nalgebra::{Matrix3, Point2};
 use rayon::prelude::*;
-use sfm_core::{Camera, CameraId, Features, ImageF32, PairMatches, ViewId};
+use sfm_core::{Camera, CameraId, Features, ImageF32, Match, PairMatches, VerifiedPair, ViewId};
 use sfm_features::{
     append, automatic_pairs, detect_and_describe, match_descriptors, match_guided, same_points,
     simulate_tilt, AutomaticPairsOptions, FeatureOptions, MatchOptions, SamePoints,
@@ -180,8 +180,9 @@ fn points(f: &Features) -> Vec<Point2<f64>> {
 }
 
 /// Geometric verification of every putative pair (with [`GuidedMatching::Always`], then one guided
-/// re-matching along the verified epipolar geometry); returns the inlier matches of the pairs that are not
-/// degenerate.
+/// re-matching along the verified epipolar geometry, [`guided_pair`]); returns the pairs that are not
+/// degenerate, each with its inlier matches and the fundamental matrix of a calibrated or uncalibrated
+/// pair.
 pub fn verify_matches(
     cameras: &BTreeMap<CameraId, Camera>,
     camera_of: &[CameraId],
@@ -189,57 +190,135 @@ pub fn verify_matches(
     putative: &[PairMatches],
     options: &SparseOptions,
     progress: &Progress,
-) -> Vec<PairMatches> {
+) -> Vec<VerifiedPair> {
     let kps: Vec<Vec<Point2<f64>>> = features.iter().map(points).collect();
+    let guided = options.guided_matching == GuidedMatching::Always;
     // Only guided matching matches descriptors here.
-    let same = if options.guided_matching == GuidedMatching::Always {
+    let same = if guided {
         same_points_of(features, options)
     } else {
         None
     };
     let task = progress.stage("verify", putative.len());
-    let verified: Vec<Option<PairMatches>> = putative
+    let verified: Vec<Option<VerifiedPair>> = putative
         .par_iter()
         .map(|p| {
             task.inc();
             let (i, j) = (p.view1 as usize - 1, p.view2 as usize - 1);
             let (c1, c2) = (cameras.get(&camera_of[i])?, cameras.get(&camera_of[j])?);
             let g = verify_pair(c1, &kps[i], c2, &kps[j], &p.matches, &options.verify);
-            if g.model == TwoViewModel::Degenerate {
-                return None;
-            }
-            let mut inliers = g.inliers;
-            if let (true, Some(f), TwoViewModel::Calibrated | TwoViewModel::Uncalibrated) = (
-                options.guided_matching == GuidedMatching::Always,
-                g.fundamental,
-                g.model,
-            ) {
-                let guided = match_guided(
-                    &features[i].keypoints,
-                    &features[i].descriptors,
-                    &features[j].keypoints,
-                    &features[j].descriptors,
-                    (&f, options.verify.ransac.max_error),
-                    pair_of(&same, i, j),
-                    &options.matching,
-                );
-                if guided.len() > inliers.len() {
-                    let again = verify_pair(c1, &kps[i], c2, &kps[j], &guided, &options.verify);
-                    if again.model != TwoViewModel::Degenerate
-                        && again.inliers.len() > inliers.len()
-                    {
-                        inliers = again.inliers;
-                    }
+            let fundamental = match g.model {
+                TwoViewModel::Degenerate => return None,
+                TwoViewModel::Calibrated | TwoViewModel::Uncalibrated => g.fundamental,
+                TwoViewModel::PlanarOrPanoramic => None,
+            };
+            let (matches, fundamental) = match (guided, fundamental) {
+                (true, Some(f)) => {
+                    let pair = GuidedPair {
+                        cameras: (c1, c2),
+                        keypoints: (&kps[i], &kps[j]),
+                        features: (&features[i], &features[j]),
+                        same: pair_of(&same, i, j),
+                    };
+                    guided_pair(&pair, g.inliers, f, options)
                 }
-            }
-            Some(PairMatches {
-                view1: p.view1,
-                view2: p.view2,
-                matches: inliers,
+                _ => (g.inliers, fundamental),
+            };
+            Some(VerifiedPair {
+                matches: PairMatches {
+                    view1: p.view1,
+                    view2: p.view2,
+                    matches,
+                },
+                fundamental,
             })
         })
         .collect();
     verified.into_iter().flatten().collect()
+}
+
+/// The two images of a pair, for [`guided_pair`].
+struct GuidedPair<'a> {
+    cameras: (&'a Camera, &'a Camera),
+    keypoints: (&'a [Point2<f64>], &'a [Point2<f64>]),
+    features: (&'a Features, &'a Features),
+    same: Option<SamePoints<'a>>,
+}
+
+/// Guided matching of a pair (COLMAP's `guided_matching`): every keypoint re-matched within the
+/// verification threshold of its epipolar line under `fundamental`, and the result verified again. Returns
+/// those inliers and their fundamental matrix if they are more than `inliers`, else `inliers` and
+/// `fundamental`.
+fn guided_pair(
+    pair: &GuidedPair,
+    inliers: Vec<Match>,
+    fundamental: Matrix3<f64>,
+    options: &SparseOptions,
+) -> (Vec<Match>, Option<Matrix3<f64>>) {
+    let ((c1, c2), (k1, k2), (f1, f2)) = (pair.cameras, pair.keypoints, pair.features);
+    let guided = match_guided(
+        &f1.keypoints,
+        &f1.descriptors,
+        &f2.keypoints,
+        &f2.descriptors,
+        (&fundamental, options.verify.ransac.max_error),
+        pair.same,
+        &options.matching,
+    );
+    if guided.len() > inliers.len() {
+        let again = verify_pair(c1, k1, c2, k2, &guided, &options.verify);
+        if let (TwoViewModel::Calibrated | TwoViewModel::Uncalibrated, Some(f)) =
+            (again.model, again.fundamental)
+        {
+            if again.inliers.len() > inliers.len() {
+                return (again.inliers, Some(f));
+            }
+        }
+    }
+    (inliers, Some(fundamental))
+}
+
+/// Guided re-matching of verified pairs (the guided round of [`map_views`]): [`guided_pair`] along each
+/// pair's fundamental matrix, which gives what [`verify_matches`] with [`GuidedMatching::Always`] gives
+/// without matching and verifying every putative pair again. Pairs without one keep their matches.
+pub fn guided_rematch(
+    cameras: &BTreeMap<CameraId, Camera>,
+    camera_of: &[CameraId],
+    features: &[Features],
+    verified: &[VerifiedPair],
+    options: &SparseOptions,
+    progress: &Progress,
+) -> Vec<VerifiedPair> {
+    let kps: Vec<Vec<Point2<f64>>> = features.iter().map(points).collect();
+    let same = same_points_of(features, options);
+    let task = progress.stage("verify (guided)", verified.len());
+    verified
+        .par_iter()
+        .map(|v| {
+            task.inc();
+            let p = &v.matches;
+            let (i, j) = (p.view1 as usize - 1, p.view2 as usize - 1);
+            let cams = cameras.get(&camera_of[i]).zip(cameras.get(&camera_of[j]));
+            let (Some((c1, c2)), Some(f)) = (cams, v.fundamental) else {
+                return v.clone();
+            };
+            let pair = GuidedPair {
+                cameras: (c1, c2),
+                keypoints: (&kps[i], &kps[j]),
+                features: (&features[i], &features[j]),
+                same: pair_of(&same, i, j),
+            };
+            let (matches, fundamental) = guided_pair(&pair, p.matches.clone(), f, options);
+            VerifiedPair {
+                matches: PairMatches {
+                    view1: p.view1,
+                    view2: p.view2,
+                    matches,
+                },
+                fundamental,
+            }
+        })
+        .collect()
 }
 
 /// Colour of each keypoint, sampled from the image.
@@ -260,6 +339,11 @@ fn keypoint_colors(image: &ImageF32, f: &Features) -> Vec<[u8; 3]> {
             [c(0), c(1), c(2)]
         })
         .collect()
+}
+
+/// The matches of verified pairs.
+pub fn matches_of(verified: &[VerifiedPair]) -> Vec<PairMatches> {
+    verified.iter().map(|v| v.matches.clone()).collect()
 }
 
 /// The mapper input for these images, features and verified matches (view ids are indices + 1).
@@ -404,22 +488,22 @@ pub fn map_views(
     images: &[WorkingImage],
     cameras: &BTreeMap<CameraId, Camera>,
     features: &[Features],
-    verified: Vec<PairMatches>,
+    verified: Vec<VerifiedPair>,
     options: &SparseOptions,
     progress: &Progress,
 ) -> (SparseReport, Rematch) {
     let map = |cameras: &BTreeMap<CameraId, Camera>,
                features: &[Features],
-               verified: Vec<PairMatches>,
+               pairs: Vec<PairMatches>,
                label: &'static str| {
         let task = progress.stage(label, images.len());
-        let input = mapper_input(images, cameras, features, verified);
+        let input = mapper_input(images, cameras, features, pairs);
         let report = reconstruct_sparse(&input, &options.mapper);
         task.set(report.reconstruction.num_registered());
         (report, input.pairs)
     };
     let camera_of: Vec<CameraId> = images.iter().map(|i| i.camera_id).collect();
-    let (mut report, mut pairs) = map(cameras, features, verified, "init");
+    let (mut report, mut pairs) = map(cameras, features, matches_of(&verified), "init");
     let mut rematch = Rematch::default();
     if options.guided_matching == GuidedMatching::WhenUnregistered
         && needs_another_round(&report, &pairs)
@@ -431,20 +515,9 @@ pub fn map_views(
             images.len(),
             100.0 * explained_fraction(&report, &pairs)
         );
-        let guided_options = SparseOptions {
-            guided_matching: GuidedMatching::Always,
-            ..*options
-        };
-        let putative = match_features(features, &guided_options, progress);
-        let rematched = verify_matches(
-            cameras,
-            &camera_of,
-            features,
-            &putative,
-            &guided_options,
-            progress,
-        );
-        let (second, second_pairs) = map(cameras, features, rematched, "init (guided)");
+        let rematched = guided_rematch(cameras, &camera_of, features, &verified, options, progress);
+        let (second, second_pairs) =
+            map(cameras, features, matches_of(&rematched), "init (guided)");
         if better((&second, &second_pairs), (&report, &pairs)) {
             (report, pairs) = (second, second_pairs);
             rematch.guided = true;
@@ -477,7 +550,8 @@ pub fn map_views(
                 let putative = match_features(&extended, &tilted, progress);
                 let rematched =
                     verify_matches(cameras, &camera_of, &extended, &putative, &tilted, progress);
-                let (third, third_pairs) = map(cameras, &extended, rematched, "init (tilted)");
+                let (third, third_pairs) =
+                    map(cameras, &extended, matches_of(&rematched), "init (tilted)");
                 if better((&third, &third_pairs), (&report, &pairs)) {
                     (report, pairs) = (third, third_pairs);
                     tilted_features = Some(extended);

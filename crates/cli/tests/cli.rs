@@ -80,6 +80,7 @@ fn progress_json_lines_cover_every_stage_and_finish() {
         let total = v["total"].as_u64().unwrap();
         assert!(done <= total, "{line}");
         assert!(v.get("eta_s").is_some(), "{line}");
+        assert!(v["elapsed_s"].as_f64().is_some_and(|s| s >= 0.0), "{line}");
         last.insert(stage, (done, total));
     }
     for stage in [

@@ -36,6 +36,6 @@ pub use error::{Error, Result};
 pub use ids::{CameraId, PointId, ViewId};
 pub use image::{ImageF32, RgbImage8};
 pub use keypoint::{Descriptors, Features, Keypoint};
-pub use matches::{Match, PairMatches};
+pub use matches::{Match, PairMatches, VerifiedPair};
 pub use reconstruction::{Observation, Point3D, Reconstruction, TrackElement, View};
 pub use rigid3::Rigid3;

@@ -1,5 +1,6 @@
 //! Matches between the keypoints of two views.
 
+use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
 
 use crate::ids::ViewId;
@@ -22,4 +23,16 @@ pub struct PairMatches {
     pub view2: ViewId,
     /// The correspondences.
     pub matches: Vec<Match>,
+}
+
+/// The verified matches of a pair and the fundamental matrix they were verified with (pixels,
+/// `x2ᵀ F x1 = 0`; `None` when no epipolar model explains the pair, e.g. a planar one), as COLMAP keeps
+/// both in its `two_view_geometries` table. Guided matching re-matches along that F later without
+/// verifying the pair again.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct VerifiedPair {
+    /// The inlier matches.
+    pub matches: PairMatches,
+    /// The fundamental matrix.
+    pub fundamental: Option<Matrix3<f64>>,
 }

@@ -3,60 +3,19 @@
 //! singular values forced to (1, 1, 0) (Hartley and Zisserman, *Multiple View Geometry*, 2nd ed., §11.1 and
 //! §9.6). Residuals are Sampson distances (H&Z eq. 11.9), in pixels for F and in normalised units for E.
 
-use nalgebra::{DMatrix, Matrix3, Point2, Vector3};
+use nalgebra::{Matrix3, Point2, Vector3};
 
+use crate::dlt::{normalization, null_vector_9};
 use crate::ransac::Estimator;
 
-/// Hartley normalisation: translate to the centroid, scale so the mean distance is sqrt(2).
-fn normalization(points: &[Point2<f64>]) -> Matrix3<f64> {
-    let n = points.len().max(1) as f64;
-    let c = points
-        .iter()
-        .fold(Vector3::zeros(), |a, p| a + Vector3::new(p.x, p.y, 0.0))
-        / n;
-    let mean_dist = points
-        .iter()
-        .map(|p| (p.x - c.x).hypot(p.y - c.y))
-        .sum::<f64>()
-        / n;
-    let s = if mean_dist > 1e-12 {
-        std::f64::consts::SQRT_2 / mean_dist
-    } else {
-        1.0
-    };
-    Matrix3::new(s, 0.0, -s * c.x, 0.0, s, -s * c.y, 0.0, 0.0, 1.0)
-}
-
-/// The null vector of the 8-point system A f = 0 (A padded to at least 9 rows so the SVD is full).
-fn null_vector_9(rows: &[[f64; 9]]) -> Option<[f64; 9]> {
-    let m = rows.len().max(9);
-    let mut a = DMatrix::<f64>::zeros(m, 9);
-    for (i, r) in rows.iter().enumerate() {
-        for (j, v) in r.iter().enumerate() {
-            a[(i, j)] = *v;
-        }
-    }
-    let svd = a.svd(false, true);
-    let vt = svd.v_t?;
-    let (k, _) = svd
-        .singular_values
-        .iter()
-        .enumerate()
-        .min_by(|a, b| a.1.total_cmp(b.1))?;
-    let mut out = [0.0; 9];
-    for (j, o) in out.iter_mut().enumerate() {
-        *o = vt[(k, j)];
-    }
-    Some(out)
-}
-
-/// Fits a matrix M with x2^T M x1 = 0 to >= 8 correspondences, after Hartley normalisation; `singular`
-/// gives the singular values to impose on the normalised estimate (rank 2), as a function of its own.
+/// Fits a matrix M with x2^T M x1 = 0 to >= 8 correspondences, after Hartley normalisation; with
+/// `rank2`, the normalised estimate's smallest singular value is set to zero (F; E gets its constraint
+/// after denormalisation).
 fn eight_point(
     x1: &[Point2<f64>],
     x2: &[Point2<f64>],
     weights: Option<&[f64]>,
-    singular: impl Fn(&Vector3<f64>) -> Vector3<f64>,
+    rank2: bool,
 ) -> Option<Matrix3<f64>> {
     if x1.len() < 8 || x1.len() != x2.len() {
         return None;
@@ -86,16 +45,16 @@ fn eight_point(
         .collect();
     let f = null_vector_9(&rows)?;
     let m = Matrix3::new(f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]);
-    let svd = m.svd(true, true);
-    let (u, vt) = (svd.u?, svd.v_t?);
-    let mut sv = svd.singular_values;
-    // Sort descending with the matching columns of U and rows of V^T.
-    let mut order = [0usize, 1, 2];
-    order.sort_by(|&a, &b| sv[b].total_cmp(&sv[a]));
-    let u = Matrix3::from_columns(&[u.column(order[0]), u.column(order[1]), u.column(order[2])]);
-    let vt = Matrix3::from_rows(&[vt.row(order[0]), vt.row(order[1]), vt.row(order[2])]);
-    sv = Vector3::new(sv[order[0]], sv[order[1]], sv[order[2]]);
-    let constrained = u * Matrix3::from_diagonal(&singular(&sv)) * vt;
+    let constrained = if rank2 {
+        let svd = m.svd(true, true);
+        let (u, vt) = (svd.u?, svd.v_t?);
+        let mut sv = svd.singular_values;
+        let smallest = (0..3).min_by(|&a, &b| sv[a].total_cmp(&sv[b]))?;
+        sv[smallest] = 0.0;
+        u * Matrix3::from_diagonal(&sv) * vt
+    } else {
+        m
+    };
     let out = t2.transpose() * constrained * t1;
     let norm = out.norm();
     (norm > 1e-15 && out.iter().all(|v| v.is_finite())).then(|| out / norm)
@@ -103,9 +62,8 @@ fn eight_point(
 
 /// Fundamental matrix from >= 8 pixel correspondences (`x2^T F x1 = 0`), rank 2 enforced.
 pub fn estimate_fundamental_matrix(x1: &[Point2<f64>], x2: &[Point2<f64>]) -> Option<Matrix3<f64>> {
-    let rank2 = |s: &Vector3<f64>| Vector3::new(s[0], s[1], 0.0);
-    let f = eight_point(x1, x2, None, rank2)?;
-    Some(reweight(x1, x2, f, |w| eight_point(x1, x2, Some(w), rank2)))
+    let f = eight_point(x1, x2, None, true)?;
+    Some(reweight(x1, x2, f, |w| eight_point(x1, x2, Some(w), true)))
 }
 
 /// Iteratively reweighted least squares: rows weighted by the inverse Sampson denominator of the current
@@ -147,7 +105,7 @@ fn reweight(
 /// values forced to (1, 1, 0) after denormalisation (the constraint holds in camera coordinates, not in
 /// Hartley's normalised ones).
 pub fn estimate_essential_matrix(x1: &[Point2<f64>], x2: &[Point2<f64>]) -> Option<Matrix3<f64>> {
-    essential_from(eight_point(x1, x2, None, |s| *s)?)
+    essential_from(eight_point(x1, x2, None, false)?)
 }
 
 /// The nearest essential matrix: singular values (1, 1, 0).

@@ -2,27 +2,10 @@
 //! Geometry*, Algorithm 4.2), with the symmetric transfer error as residual. Used by two-view verification to
 //! detect planar scenes and pure rotations, where the epipolar geometry is degenerate.
 
-use nalgebra::{DMatrix, Matrix3, Point2, Vector3};
+use nalgebra::{Matrix3, Point2, Vector3};
 
+use crate::dlt::{normalization, null_vector_9};
 use crate::ransac::Estimator;
-
-fn normalization(points: &[Point2<f64>]) -> Matrix3<f64> {
-    let n = points.len().max(1) as f64;
-    let (cx, cy) = points
-        .iter()
-        .fold((0.0, 0.0), |a, p| (a.0 + p.x / n, a.1 + p.y / n));
-    let d = points
-        .iter()
-        .map(|p| (p.x - cx).hypot(p.y - cy))
-        .sum::<f64>()
-        / n;
-    let s = if d > 1e-12 {
-        std::f64::consts::SQRT_2 / d
-    } else {
-        1.0
-    };
-    Matrix3::new(s, 0.0, -s * cx, 0.0, s, -s * cy, 0.0, 0.0, 1.0)
-}
 
 /// The homography H with `x2 ~ H x1`, or `None` for degenerate input (fewer than 4 points, collinear).
 pub fn estimate_homography(x1: &[Point2<f64>], x2: &[Point2<f64>]) -> Option<Matrix3<f64>> {
@@ -30,36 +13,15 @@ pub fn estimate_homography(x1: &[Point2<f64>], x2: &[Point2<f64>]) -> Option<Mat
         return None;
     }
     let (t1, t2) = (normalization(x1), normalization(x2));
-    let rows = (2 * x1.len()).max(9);
-    let mut a = DMatrix::<f64>::zeros(rows, 9);
-    for (i, (p, q)) in x1.iter().zip(x2).enumerate() {
+    let mut rows = Vec::with_capacity(2 * x1.len());
+    for (p, q) in x1.iter().zip(x2) {
         let p = t1 * Vector3::new(p.x, p.y, 1.0);
         let q = t2 * Vector3::new(q.x, q.y, 1.0);
-        let r0 = [0.0, 0.0, 0.0, -p.x, -p.y, -1.0, q.y * p.x, q.y * p.y, q.y];
-        let r1 = [p.x, p.y, 1.0, 0.0, 0.0, 0.0, -q.x * p.x, -q.x * p.y, -q.x];
-        for j in 0..9 {
-            a[(2 * i, j)] = r0[j];
-            a[(2 * i + 1, j)] = r1[j];
-        }
+        rows.push([0.0, 0.0, 0.0, -p.x, -p.y, -1.0, q.y * p.x, q.y * p.y, q.y]);
+        rows.push([p.x, p.y, 1.0, 0.0, 0.0, 0.0, -q.x * p.x, -q.x * p.y, -q.x]);
     }
-    let svd = a.svd(false, true);
-    let vt = svd.v_t?;
-    let (k, _) = svd
-        .singular_values
-        .iter()
-        .enumerate()
-        .min_by(|a, b| a.1.total_cmp(b.1))?;
-    let h = Matrix3::new(
-        vt[(k, 0)],
-        vt[(k, 1)],
-        vt[(k, 2)],
-        vt[(k, 3)],
-        vt[(k, 4)],
-        vt[(k, 5)],
-        vt[(k, 6)],
-        vt[(k, 7)],
-        vt[(k, 8)],
-    );
+    let v = null_vector_9(&rows)?;
+    let h = Matrix3::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8]);
     let h = t2.try_inverse()? * h * t1;
     let scale = h[(2, 2)];
     if scale.abs() < 1e-12 || !h.iter().all(|v| v.is_finite()) {

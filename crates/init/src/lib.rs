@@ -4,6 +4,7 @@
 #![deny(missing_docs)]
 
 pub mod bundle_adjustment;
+mod dlt;
 pub mod error;
 pub mod essential;
 pub mod homography;

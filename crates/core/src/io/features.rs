@@ -3,7 +3,9 @@
 //! Features: magic `SFMFEAT1`, u32 version (1), u32 count, u32 descriptor length, then `count` keypoints as
 //! four little-endian f32 (x, y, scale, orientation) and `count * dim` descriptor bytes.
 //! Matches: magic `SFMMTCH1`, u32 version (1), u32 pair count, then per pair u32 view1, u32 view2, u32 n and
-//! n pairs of u32 (idx1, idx2). Readers check every length against the file size, so a truncated or corrupt
+//! n pairs of u32 (idx1, idx2). Verified matches: magic `SFMVRFY1`, u32 version (1), u32 pair count, then per
+//! pair the same as a matches file followed by u32 1 and the fundamental matrix as nine little-endian f64
+//! (row-major), or u32 0 without one. Readers check every length against the file size, so a truncated or corrupt
 //! file is an error naming the file, never a panic or a huge allocation.
 
 use std::io::Write;
@@ -11,10 +13,11 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::keypoint::{Descriptors, Features, Keypoint};
-use crate::matches::{Match, PairMatches};
+use crate::matches::{Match, PairMatches, VerifiedPair};
 
 const FEATURES_MAGIC: &[u8; 8] = b"SFMFEAT1";
 const MATCHES_MAGIC: &[u8; 8] = b"SFMMTCH1";
+const VERIFIED_MAGIC: &[u8; 8] = b"SFMVRFY1";
 const VERSION: u32 = 1;
 
 /// Writes features atomically.
@@ -100,16 +103,7 @@ pub fn write_matches(path: &Path, pairs: &[PairMatches]) -> Result<()> {
         w.write_all(MATCHES_MAGIC)?;
         w.write_all(&VERSION.to_le_bytes())?;
         w.write_all(&(pairs.len() as u32).to_le_bytes())?;
-        for p in pairs {
-            for v in [p.view1, p.view2, p.matches.len() as u32] {
-                w.write_all(&v.to_le_bytes())?;
-            }
-            for m in &p.matches {
-                w.write_all(&m.idx1.to_le_bytes())?;
-                w.write_all(&m.idx2.to_le_bytes())?;
-            }
-        }
-        Ok(())
+        pairs.iter().try_for_each(|p| write_pair(w, p))
     })
 }
 
@@ -124,32 +118,90 @@ pub fn read_matches(path: &Path) -> Result<Vec<PairMatches>> {
     let count = r.u32()? as usize;
     let mut pairs = Vec::with_capacity(count.min(r.remaining() / 12));
     for _ in 0..count {
-        let view1 = r.u32()?;
-        let view2 = r.u32()?;
-        let n = r.u32()? as usize;
-        if n.saturating_mul(8) > r.remaining() {
-            return Err(Error::format(
-                path,
-                format!("pair ({view1}, {view2}) claims {n} matches; file is truncated"),
-            ));
+        pairs.push(r.pair()?);
+    }
+    r.end()?;
+    Ok(pairs)
+}
+
+/// Writes verified pairs (matches and fundamental matrices) atomically.
+///
+/// # Errors
+/// [`Error::Io`] on write failure.
+pub fn write_verified(path: &Path, pairs: &[VerifiedPair]) -> Result<()> {
+    super::write_atomic_with(path, |w| {
+        w.write_all(VERIFIED_MAGIC)?;
+        w.write_all(&VERSION.to_le_bytes())?;
+        w.write_all(&(pairs.len() as u32).to_le_bytes())?;
+        for p in pairs {
+            write_pair(w, &p.matches)?;
+            match &p.fundamental {
+                Some(f) => {
+                    w.write_all(&1u32.to_le_bytes())?;
+                    for r in 0..3 {
+                        for c in 0..3 {
+                            w.write_all(&f[(r, c)].to_le_bytes())?;
+                        }
+                    }
+                }
+                None => w.write_all(&0u32.to_le_bytes())?,
+            }
         }
-        let mut matches = Vec::with_capacity(n);
-        for _ in 0..n {
-            matches.push(Match {
-                idx1: r.u32()?,
-                idx2: r.u32()?,
-            });
-        }
-        pairs.push(PairMatches {
-            view1,
-            view2,
+        Ok(())
+    })
+}
+
+/// Reads verified pairs written by [`write_verified`].
+///
+/// # Errors
+/// [`Error::Io`] or [`Error::Format`] naming the file.
+pub fn read_verified(path: &Path) -> Result<Vec<VerifiedPair>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let mut r = Reader::new(&bytes, path);
+    r.magic(VERIFIED_MAGIC, "verified matches")?;
+    let count = r.u32()? as usize;
+    let mut pairs = Vec::with_capacity(count.min(r.remaining() / 16));
+    for _ in 0..count {
+        let matches = r.pair()?;
+        let fundamental = match r.u32()? {
+            0 => None,
+            1 => {
+                let mut f = nalgebra::Matrix3::zeros();
+                for row in 0..3 {
+                    for col in 0..3 {
+                        f[(row, col)] = r.f64()?;
+                    }
+                }
+                Some(f)
+            }
+            k => {
+                return Err(Error::format(
+                    path,
+                    format!(
+                        "pair ({}, {}): fundamental-matrix flag {k}, expected 0 or 1",
+                        matches.view1, matches.view2
+                    ),
+                ))
+            }
+        };
+        pairs.push(VerifiedPair {
             matches,
+            fundamental,
         });
     }
-    if r.remaining() != 0 {
-        return Err(Error::format(path, "trailing bytes after the last pair"));
-    }
+    r.end()?;
     Ok(pairs)
+}
+
+fn write_pair(w: &mut dyn Write, p: &PairMatches) -> std::io::Result<()> {
+    for v in [p.view1, p.view2, p.matches.len() as u32] {
+        w.write_all(&v.to_le_bytes())?;
+    }
+    for m in &p.matches {
+        w.write_all(&m.idx1.to_le_bytes())?;
+        w.write_all(&m.idx2.to_le_bytes())?;
+    }
+    Ok(())
 }
 
 struct Reader<'a> {
@@ -187,6 +239,48 @@ impl<'a> Reader<'a> {
 
     fn f32(&mut self) -> Result<f32> {
         Ok(f32::from_bits(self.u32()?))
+    }
+
+    fn f64(&mut self) -> Result<f64> {
+        let b = self.take(8)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(b);
+        Ok(f64::from_le_bytes(a))
+    }
+
+    /// One pair's matches: u32 view1, view2, n, then n (idx1, idx2).
+    fn pair(&mut self) -> Result<PairMatches> {
+        let view1 = self.u32()?;
+        let view2 = self.u32()?;
+        let n = self.u32()? as usize;
+        if n.saturating_mul(8) > self.remaining() {
+            return Err(Error::format(
+                self.path,
+                format!("pair ({view1}, {view2}) claims {n} matches; file is truncated"),
+            ));
+        }
+        let mut matches = Vec::with_capacity(n);
+        for _ in 0..n {
+            matches.push(Match {
+                idx1: self.u32()?,
+                idx2: self.u32()?,
+            });
+        }
+        Ok(PairMatches {
+            view1,
+            view2,
+            matches,
+        })
+    }
+
+    fn end(&self) -> Result<()> {
+        if self.remaining() != 0 {
+            return Err(Error::format(
+                self.path,
+                "trailing bytes after the last pair",
+            ));
+        }
+        Ok(())
     }
 
     fn magic(&mut self, magic: &[u8; 8], what: &str) -> Result<()> {
@@ -289,5 +383,71 @@ mod tests {
             std::fs::write(&q, &mb[..cut]).unwrap();
             assert!(read_matches(&q).is_err());
         }
+    }
+
+    #[test]
+    fn verified_pairs_round_trip_exactly_and_corrupt_ones_are_clear_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let q = dir.path().join("verified.bin");
+        let f = nalgebra::Matrix3::new(
+            1e-7,
+            -2.5e-5,
+            0.013,
+            3.1e-5,
+            1.0 / 3.0,
+            -0.7,
+            -0.011,
+            0.69,
+            1.0,
+        );
+        let pairs = vec![
+            VerifiedPair {
+                matches: PairMatches {
+                    view1: 1,
+                    view2: 2,
+                    matches: vec![Match { idx1: 3, idx2: 4 }, Match { idx1: 5, idx2: 0 }],
+                },
+                fundamental: Some(f),
+            },
+            VerifiedPair {
+                matches: PairMatches {
+                    view1: 2,
+                    view2: 3,
+                    matches: vec![],
+                },
+                fundamental: None,
+            },
+        ];
+        write_verified(&q, &pairs).unwrap();
+        assert_eq!(read_verified(&q).unwrap(), pairs, "bit-exact");
+        // A matches file is not a verified-matches file.
+        let m = dir.path().join("m.bin");
+        write_matches(&m, &[pairs[0].matches.clone()]).unwrap();
+        assert!(read_verified(&m)
+            .unwrap_err()
+            .to_string()
+            .contains("not an sfm verified matches file"));
+        let bytes = std::fs::read(&q).unwrap();
+        for cut in 0..bytes.len() {
+            std::fs::write(&q, &bytes[..cut]).unwrap();
+            let err = read_verified(&q).unwrap_err().to_string();
+            assert!(err.contains("verified.bin"), "{err}");
+        }
+        // The flag after the first pair's two matches: header 16, pair header 12, matches 16.
+        let mut flag = bytes.clone();
+        flag[44..48].copy_from_slice(&7u32.to_le_bytes());
+        std::fs::write(&q, &flag).unwrap();
+        let err = read_verified(&q).unwrap_err().to_string();
+        assert!(
+            err.contains("pair (1, 2)") && err.contains("flag 7"),
+            "{err}"
+        );
+        let mut trailing = bytes;
+        trailing.push(0);
+        std::fs::write(&q, &trailing).unwrap();
+        assert!(read_verified(&q)
+            .unwrap_err()
+            .to_string()
+            .contains("trailing"));
     }
 }
