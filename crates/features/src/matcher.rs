@@ -77,36 +77,116 @@ struct EpipolarBand {
 }
 
 impl EpipolarBand {
-    /// Sets the similarities of the candidates of query `i` outside the band to -inf (a plain loop over
-    /// arrays, which vectorises).
-    fn mask(&self, i: usize, similarities: &mut [f32]) {
+    /// Appends to `out` the candidates of query `i`: the keypoints of image 2 within the band.
+    fn candidates(&self, i: usize, out: &mut Vec<u32>) {
         let [a, b, c] = self.lines[i];
-        for ((s, &x), &y) in similarities.iter_mut().zip(&self.x2).zip(&self.y2) {
-            if (a * x + b * y + c).abs() > self.max_px {
-                *s = f32::NEG_INFINITY;
-            }
-        }
+        out.extend(
+            self.x2
+                .iter()
+                .zip(&self.y2)
+                .enumerate()
+                .filter(|(_, (&x, &y))| (a * x + b * y + c).abs() <= self.max_px)
+                .map(|(j, _)| j as u32),
+        );
     }
 }
 
-/// For every row of `a`, the best and second-best similarities in `b` among allowed candidates, and for
-/// every row of `b` its best row of `a`.
-fn best_neighbours(
-    a: &[f32],
-    b: &[f32],
-    dim: usize,
-    allowed: Option<&EpipolarBand>,
-    same_in_b: Option<&[u32]>,
-) -> Best {
-    let (na, nb) = (a.len() / dim, b.len() / dim);
-    let bt = DMatrix::from_row_slice(nb, dim, b);
-    // The keypoints of each point of `b`, to leave out of the second-best search together.
+/// The keypoints of each point of image 2 (`same_in_b`), to leave out of the second-best search together;
+/// empty without points.
+fn point_members(same_in_b: Option<&[u32]>, nb: usize) -> Vec<Vec<u32>> {
     let mut members: Vec<Vec<u32>> = vec![Vec::new(); if same_in_b.is_some() { nb } else { 0 }];
     if let Some(same) = same_in_b {
         for (j, &p) in same.iter().enumerate() {
             members[p as usize].push(j as u32);
         }
     }
+    members
+}
+
+/// Per-query rows and per-train column bests of blocks, merged in query order.
+fn merge_blocks(blocks: Vec<Best>, na: usize, nb: usize) -> Best {
+    let mut rows = Vec::with_capacity(na);
+    let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
+    for b in blocks {
+        rows.extend(b.rows);
+        for (c, x) in cols.iter_mut().zip(b.cols) {
+            if x.1 > c.1 {
+                *c = x;
+            }
+        }
+    }
+    Best { rows, cols }
+}
+
+/// Like [`best_neighbours`], but among the candidates in the epipolar band only, whose similarities are
+/// the only ones computed (a few per cent of all in a guided pair, so a plain dot product per candidate
+/// beats the full matrix product).
+fn banded_neighbours(
+    a: &[f32],
+    b: &[f32],
+    dim: usize,
+    band: &EpipolarBand,
+    same_in_b: Option<&[u32]>,
+) -> Best {
+    let (na, nb) = (a.len() / dim, b.len() / dim);
+    let members = point_members(same_in_b, nb);
+    let blocks: Vec<Best> = (0..na.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|blk| {
+            let start = blk * BLOCK;
+            let m = BLOCK.min(na - start);
+            let mut rows = Vec::with_capacity(m);
+            let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
+            let mut cand = Vec::new();
+            let mut sims: Vec<f32> = Vec::new();
+            for i in start..start + m {
+                cand.clear();
+                band.candidates(i, &mut cand);
+                let q = &a[i * dim..(i + 1) * dim];
+                sims.clear();
+                sims.extend(cand.iter().map(|&j| {
+                    let t = &b[j as usize * dim..(j as usize + 1) * dim];
+                    q.iter().zip(t).map(|(x, y)| x * y).sum::<f32>()
+                }));
+                // Best (first of equals, as the dense search), then the best of another point.
+                let mut best = (u32::MAX, f32::NEG_INFINITY);
+                for (&j, &s) in cand.iter().zip(&sims) {
+                    if s > best.1 {
+                        best = (j, s);
+                    }
+                }
+                let mut second = f32::NEG_INFINITY;
+                if best.0 != u32::MAX {
+                    let point: &[u32] = match same_in_b {
+                        Some(same) => &members[same[best.0 as usize] as usize],
+                        None => &[],
+                    };
+                    for (&j, &s) in cand.iter().zip(&sims) {
+                        if j != best.0 && !point.contains(&j) && s > second {
+                            second = s;
+                        }
+                    }
+                }
+                for (&j, &s) in cand.iter().zip(&sims) {
+                    let c = &mut cols[j as usize];
+                    if s > c.1 {
+                        *c = (i as u32, s);
+                    }
+                }
+                rows.push((best.0, best.1, second));
+            }
+            Best { rows, cols }
+        })
+        .collect();
+    merge_blocks(blocks, na, nb)
+}
+
+/// For every row of `a`, the best and second-best similarities in `b` (the second-best of another point
+/// with `same_in_b`), and for every row of `b` its best row of `a`.
+fn best_neighbours(a: &[f32], b: &[f32], dim: usize, same_in_b: Option<&[u32]>) -> Best {
+    let (na, nb) = (a.len() / dim, b.len() / dim);
+    let bt = DMatrix::from_row_slice(nb, dim, b);
+    let members = point_members(same_in_b, nb);
     let blocks: Vec<Best> = (0..na.div_ceil(BLOCK))
         .into_par_iter()
         .map(|blk| {
@@ -120,9 +200,6 @@ fn best_neighbours(
             for i in 0..m {
                 let mut col = sim.column_mut(i);
                 let col = col.as_mut_slice();
-                if let Some(band) = allowed {
-                    band.mask(start + i, col);
-                }
                 let best = max_of(col);
                 let bi = col.iter().position(|&s| s == best);
                 let second = match bi {
@@ -164,17 +241,7 @@ fn best_neighbours(
             Best { rows, cols }
         })
         .collect();
-    let mut rows = Vec::with_capacity(na);
-    let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
-    for b in blocks {
-        rows.extend(b.rows);
-        for (c, x) in cols.iter_mut().zip(b.cols) {
-            if x.1 > c.1 {
-                *c = x;
-            }
-        }
-    }
-    Best { rows, cols }
+    merge_blocks(blocks, na, nb)
 }
 
 /// Maximum of a slice, in 16 independent lanes so the loop vectorises.
@@ -254,7 +321,7 @@ pub fn match_descriptors(
         return Vec::new();
     }
     let (na, nb) = (normalized(a), normalized(b));
-    let best = best_neighbours(&na, &nb, a.dim, None, same.map(|s| s.second));
+    let best = best_neighbours(&na, &nb, a.dim, same.map(|s| s.second));
     select(&best, options, same)
 }
 
@@ -295,7 +362,7 @@ pub fn match_guided(
         max_px: max_epipolar_error_px as f32,
     };
     let (na, nb) = (normalized(a), normalized(b));
-    let best = best_neighbours(&na, &nb, a.dim, Some(&band), same.map(|s| s.second));
+    let best = banded_neighbours(&na, &nb, a.dim, &band, same.map(|s| s.second));
     select(&best, options, same)
 }
 
