@@ -16,7 +16,7 @@ use sfm_features::{
 };
 use sfm_init::{
     reconstruct_sparse, verify_pair, MapperInput, MapperOptions, MapperView, SparseReport,
-    TwoViewModel, VerifyOptions,
+    TwoViewGeometry, TwoViewModel, VerifyOptions,
 };
 
 use crate::progress::Progress;
@@ -207,11 +207,10 @@ pub fn verify_matches(
             let (i, j) = (p.view1 as usize - 1, p.view2 as usize - 1);
             let (c1, c2) = (cameras.get(&camera_of[i])?, cameras.get(&camera_of[j])?);
             let g = verify_pair(c1, &kps[i], c2, &kps[j], &p.matches, &options.verify);
-            let fundamental = match g.model {
-                TwoViewModel::Degenerate => return None,
-                TwoViewModel::Calibrated | TwoViewModel::Uncalibrated => g.fundamental,
-                TwoViewModel::PlanarOrPanoramic => None,
-            };
+            if g.model == TwoViewModel::Degenerate {
+                return None;
+            }
+            let fundamental = epipolar_fundamental(&g);
             let (matches, fundamental) = match (guided, fundamental) {
                 (true, Some(f)) => {
                     let pair = GuidedPair {
@@ -237,6 +236,15 @@ pub fn verify_matches(
     verified.into_iter().flatten().collect()
 }
 
+/// The fundamental matrix of a pair verified as calibrated or uncalibrated (planar and degenerate pairs
+/// have no reliable epipolar geometry to guide matching).
+fn epipolar_fundamental(g: &TwoViewGeometry) -> Option<Matrix3<f64>> {
+    match g.model {
+        TwoViewModel::Calibrated | TwoViewModel::Uncalibrated => g.fundamental,
+        TwoViewModel::PlanarOrPanoramic | TwoViewModel::Degenerate => None,
+    }
+}
+
 /// The two images of a pair, for [`guided_pair`].
 struct GuidedPair<'a> {
     cameras: (&'a Camera, &'a Camera),
@@ -247,8 +255,8 @@ struct GuidedPair<'a> {
 
 /// Guided matching of a pair (COLMAP's `guided_matching`): every keypoint re-matched within the
 /// verification threshold of its epipolar line under `fundamental`, and the result verified again. Returns
-/// those inliers and their fundamental matrix if they are more than `inliers`, else `inliers` and
-/// `fundamental`.
+/// those inliers and their fundamental matrix ([`epipolar_fundamental`]) if they are not degenerate and
+/// more than `inliers`, else `inliers` and `fundamental`.
 fn guided_pair(
     pair: &GuidedPair,
     inliers: Vec<Match>,
@@ -267,12 +275,9 @@ fn guided_pair(
     );
     if guided.len() > inliers.len() {
         let again = verify_pair(c1, k1, c2, k2, &guided, &options.verify);
-        if let (TwoViewModel::Calibrated | TwoViewModel::Uncalibrated, Some(f)) =
-            (again.model, again.fundamental)
-        {
-            if again.inliers.len() > inliers.len() {
-                return (again.inliers, Some(f));
-            }
+        if again.model != TwoViewModel::Degenerate && again.inliers.len() > inliers.len() {
+            let f = epipolar_fundamental(&again);
+            return (again.inliers, f);
         }
     }
     (inliers, Some(fundamental))
