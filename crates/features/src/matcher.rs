@@ -1,7 +1,8 @@
 //! Putative descriptor matching: nearest neighbour by descriptor angle with Lowe's ratio test (IJCV 2004,
 //! §7.1) and a mutual (cross) check, as in COLMAP's `SiftMatchingOptions`. Similarities are computed as
 //! blocked matrix products (nalgebra, which calls matrixmultiply's vectorised sgemm), in parallel over blocks.
-//! Guided matching restricts candidates to an epipolar band given a fundamental matrix.
+//! Guided matching restricts candidates to an epipolar band given a fundamental matrix and computes only
+//! their similarities.
 
 use std::collections::HashSet;
 
