@@ -180,7 +180,7 @@ fn points(f: &Features) -> Vec<Point2<f64>> {
 }
 
 /// Geometric verification of every putative pair (with [`GuidedMatching::Always`], then one guided
-/// re-matching along the verified epipolar geometry, [`guided_pair`]); returns the pairs that are not
+/// re-matching along the verified epipolar geometry, [`Guide::rematch`]); returns the pairs that are not
 /// degenerate, each with its inlier matches and the fundamental matrix of a calibrated or uncalibrated
 /// pair.
 pub fn verify_matches(
@@ -192,13 +192,9 @@ pub fn verify_matches(
     progress: &Progress,
 ) -> Vec<VerifiedPair> {
     let kps: Vec<Vec<Point2<f64>>> = features.iter().map(points).collect();
-    let guided = options.guided_matching == GuidedMatching::Always;
     // Only guided matching matches descriptors here.
-    let same = if guided {
-        same_points_of(features, options)
-    } else {
-        None
-    };
+    let guide = (options.guided_matching == GuidedMatching::Always)
+        .then(|| Guide::new(features, &kps, options));
     let task = progress.stage("verify", putative.len());
     let verified: Vec<Option<VerifiedPair>> = putative
         .par_iter()
@@ -211,16 +207,8 @@ pub fn verify_matches(
                 return None;
             }
             let fundamental = epipolar_fundamental(&g);
-            let (matches, fundamental) = match (guided, fundamental) {
-                (true, Some(f)) => {
-                    let pair = GuidedPair {
-                        cameras: (c1, c2),
-                        keypoints: (&kps[i], &kps[j]),
-                        features: (&features[i], &features[j]),
-                        same: pair_of(&same, i, j),
-                    };
-                    guided_pair(&pair, g.inliers, f, options)
-                }
+            let (matches, fundamental) = match (&guide, fundamental) {
+                (Some(guide), Some(f)) => guide.rematch((c1, c2), (i, j), g.inliers, f),
                 _ => (g.inliers, fundamental),
             };
             Some(VerifiedPair {
@@ -245,45 +233,63 @@ fn epipolar_fundamental(g: &TwoViewGeometry) -> Option<Matrix3<f64>> {
     }
 }
 
-/// The two images of a pair, for [`guided_pair`].
-struct GuidedPair<'a> {
-    cameras: (&'a Camera, &'a Camera),
-    keypoints: (&'a [Point2<f64>], &'a [Point2<f64>]),
-    features: (&'a Features, &'a Features),
-    same: Option<SamePoints<'a>>,
+/// What guided matching needs of every image: its features, its keypoints as points, and with simulated
+/// tilts which of its keypoints are one point.
+struct Guide<'a> {
+    features: &'a [Features],
+    points: &'a [Vec<Point2<f64>>],
+    same: Option<Vec<Vec<u32>>>,
+    options: &'a SparseOptions,
 }
 
-/// Guided matching of a pair (COLMAP's `guided_matching`): every keypoint re-matched within the
-/// verification threshold of its epipolar line under `fundamental`, and the result verified again. Returns
-/// those inliers and their fundamental matrix ([`epipolar_fundamental`]) if they are not degenerate and
-/// more than `inliers`, else `inliers` and `fundamental`.
-fn guided_pair(
-    pair: &GuidedPair,
-    inliers: Vec<Match>,
-    fundamental: Matrix3<f64>,
-    options: &SparseOptions,
-) -> (Vec<Match>, Option<Matrix3<f64>>) {
-    let ((c1, c2), (k1, k2), (f1, f2)) = (pair.cameras, pair.keypoints, pair.features);
-    let guided = match_guided(
-        &f1.keypoints,
-        &f1.descriptors,
-        &f2.keypoints,
-        &f2.descriptors,
-        (&fundamental, options.verify.ransac.max_error),
-        pair.same,
-        &options.matching,
-    );
-    if guided.len() > inliers.len() {
-        let again = verify_pair(c1, k1, c2, k2, &guided, &options.verify);
-        if again.model != TwoViewModel::Degenerate && again.inliers.len() > inliers.len() {
-            let f = epipolar_fundamental(&again);
-            return (again.inliers, f);
+impl<'a> Guide<'a> {
+    fn new(
+        features: &'a [Features],
+        points: &'a [Vec<Point2<f64>>],
+        options: &'a SparseOptions,
+    ) -> Self {
+        Self {
+            features,
+            points,
+            same: same_points_of(features, options),
+            options,
         }
     }
-    (inliers, Some(fundamental))
+
+    /// Guided matching of images `i` and `j` (COLMAP's `guided_matching`): every keypoint re-matched
+    /// within the verification threshold of its epipolar line under `fundamental`, and the result verified
+    /// again. Returns those inliers and their fundamental matrix ([`epipolar_fundamental`]) if they are not
+    /// degenerate and more than `inliers`, else `inliers` and `fundamental`.
+    fn rematch(
+        &self,
+        (c1, c2): (&Camera, &Camera),
+        (i, j): (usize, usize),
+        inliers: Vec<Match>,
+        fundamental: Matrix3<f64>,
+    ) -> (Vec<Match>, Option<Matrix3<f64>>) {
+        let (f1, f2) = (&self.features[i], &self.features[j]);
+        let guided = match_guided(
+            &f1.keypoints,
+            &f1.descriptors,
+            &f2.keypoints,
+            &f2.descriptors,
+            (&fundamental, self.options.verify.ransac.max_error),
+            pair_of(&self.same, i, j),
+            &self.options.matching,
+        );
+        if guided.len() > inliers.len() {
+            let (k1, k2) = (&self.points[i], &self.points[j]);
+            let again = verify_pair(c1, k1, c2, k2, &guided, &self.options.verify);
+            if again.model != TwoViewModel::Degenerate && again.inliers.len() > inliers.len() {
+                let f = epipolar_fundamental(&again);
+                return (again.inliers, f);
+            }
+        }
+        (inliers, Some(fundamental))
+    }
 }
 
-/// Guided re-matching of verified pairs (the guided round of [`map_views`]): [`guided_pair`] along each
+/// Guided re-matching of verified pairs (the guided round of [`map_views`]): [`Guide::rematch`] along each
 /// pair's fundamental matrix, which gives what [`verify_matches`] with [`GuidedMatching::Always`] gives
 /// without matching and verifying every putative pair again. Pairs without one keep their matches.
 pub fn guided_rematch(
@@ -295,7 +301,7 @@ pub fn guided_rematch(
     progress: &Progress,
 ) -> Vec<VerifiedPair> {
     let kps: Vec<Vec<Point2<f64>>> = features.iter().map(points).collect();
-    let same = same_points_of(features, options);
+    let guide = Guide::new(features, &kps, options);
     let task = progress.stage("verify (guided)", verified.len());
     verified
         .par_iter()
@@ -304,16 +310,10 @@ pub fn guided_rematch(
             let p = &v.matches;
             let (i, j) = (p.view1 as usize - 1, p.view2 as usize - 1);
             let cams = cameras.get(&camera_of[i]).zip(cameras.get(&camera_of[j]));
-            let (Some((c1, c2)), Some(f)) = (cams, v.fundamental) else {
+            let (Some(cams), Some(f)) = (cams, v.fundamental) else {
                 return v.clone();
             };
-            let pair = GuidedPair {
-                cameras: (c1, c2),
-                keypoints: (&kps[i], &kps[j]),
-                features: (&features[i], &features[j]),
-                same: pair_of(&same, i, j),
-            };
-            let (matches, fundamental) = guided_pair(&pair, p.matches.clone(), f, options);
+            let (matches, fundamental) = guide.rematch(cams, (i, j), p.matches.clone(), f);
             VerifiedPair {
                 matches: PairMatches {
                     view1: p.view1,

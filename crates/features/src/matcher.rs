@@ -104,8 +104,16 @@ fn point_members(same_in_b: Option<&[u32]>, nb: usize) -> Vec<Vec<u32>> {
     members
 }
 
-/// Per-query rows and per-train column bests of blocks, merged in query order.
-fn merge_blocks(blocks: Vec<Best>, na: usize, nb: usize) -> Best {
+/// [`Best`] over `na` queries and `nb` train rows, from `block(start, m)` (the `m` queries from `start`)
+/// run in parallel over blocks of [`BLOCK`] queries; rows in query order, column bests merged.
+fn in_blocks(na: usize, nb: usize, block: impl Fn(usize, usize) -> Best + Sync) -> Best {
+    let blocks: Vec<Best> = (0..na.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|blk| {
+            let start = blk * BLOCK;
+            block(start, BLOCK.min(na - start))
+        })
+        .collect();
     let mut rows = Vec::with_capacity(na);
     let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
     for b in blocks {
@@ -131,55 +139,49 @@ fn banded_neighbours(
 ) -> Best {
     let (na, nb) = (a.len() / dim, b.len() / dim);
     let members = point_members(same_in_b, nb);
-    let blocks: Vec<Best> = (0..na.div_ceil(BLOCK))
-        .into_par_iter()
-        .map(|blk| {
-            let start = blk * BLOCK;
-            let m = BLOCK.min(na - start);
-            let mut rows = Vec::with_capacity(m);
-            let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
-            let mut cand = Vec::new();
-            let mut sims: Vec<f32> = Vec::new();
-            for i in start..start + m {
-                cand.clear();
-                band.candidates(i, &mut cand);
-                let q = &a[i * dim..(i + 1) * dim];
-                sims.clear();
-                sims.extend(cand.iter().map(|&j| {
-                    let t = &b[j as usize * dim..(j as usize + 1) * dim];
-                    q.iter().zip(t).map(|(x, y)| x * y).sum::<f32>()
-                }));
-                // Best (first of equals, as the dense search), then the best of another point.
-                let mut best = (u32::MAX, f32::NEG_INFINITY);
-                for (&j, &s) in cand.iter().zip(&sims) {
-                    if s > best.1 {
-                        best = (j, s);
-                    }
+    in_blocks(na, nb, |start, m| {
+        let mut rows = Vec::with_capacity(m);
+        let mut cols = vec![(u32::MAX, f32::NEG_INFINITY); nb];
+        let mut cand = Vec::new();
+        let mut sims: Vec<f32> = Vec::new();
+        for i in start..start + m {
+            cand.clear();
+            band.candidates(i, &mut cand);
+            let q = &a[i * dim..(i + 1) * dim];
+            sims.clear();
+            sims.extend(cand.iter().map(|&j| {
+                let t = &b[j as usize * dim..(j as usize + 1) * dim];
+                q.iter().zip(t).map(|(x, y)| x * y).sum::<f32>()
+            }));
+            // Best (first of equals, as the dense search), then the best of another point.
+            let mut best = (u32::MAX, f32::NEG_INFINITY);
+            for (&j, &s) in cand.iter().zip(&sims) {
+                if s > best.1 {
+                    best = (j, s);
                 }
-                let mut second = f32::NEG_INFINITY;
-                if best.0 != u32::MAX {
-                    let point: &[u32] = match same_in_b {
-                        Some(same) => &members[same[best.0 as usize] as usize],
-                        None => &[],
-                    };
-                    for (&j, &s) in cand.iter().zip(&sims) {
-                        if j != best.0 && !point.contains(&j) && s > second {
-                            second = s;
-                        }
-                    }
-                }
-                for (&j, &s) in cand.iter().zip(&sims) {
-                    let c = &mut cols[j as usize];
-                    if s > c.1 {
-                        *c = (i as u32, s);
-                    }
-                }
-                rows.push((best.0, best.1, second));
             }
-            Best { rows, cols }
-        })
-        .collect();
-    merge_blocks(blocks, na, nb)
+            let mut second = f32::NEG_INFINITY;
+            if best.0 != u32::MAX {
+                let point: &[u32] = match same_in_b {
+                    Some(same) => &members[same[best.0 as usize] as usize],
+                    None => &[],
+                };
+                for (&j, &s) in cand.iter().zip(&sims) {
+                    if j != best.0 && !point.contains(&j) && s > second {
+                        second = s;
+                    }
+                }
+            }
+            for (&j, &s) in cand.iter().zip(&sims) {
+                let c = &mut cols[j as usize];
+                if s > c.1 {
+                    *c = (i as u32, s);
+                }
+            }
+            rows.push((best.0, best.1, second));
+        }
+        Best { rows, cols }
+    })
 }
 
 /// For every row of `a`, the best and second-best similarities in `b` (the second-best of another point
@@ -188,61 +190,55 @@ fn best_neighbours(a: &[f32], b: &[f32], dim: usize, same_in_b: Option<&[u32]>) 
     let (na, nb) = (a.len() / dim, b.len() / dim);
     let bt = DMatrix::from_row_slice(nb, dim, b);
     let members = point_members(same_in_b, nb);
-    let blocks: Vec<Best> = (0..na.div_ceil(BLOCK))
-        .into_par_iter()
-        .map(|blk| {
-            let start = blk * BLOCK;
-            let m = BLOCK.min(na - start);
-            let ablk = DMatrix::from_column_slice(dim, m, &a[start * dim..(start + m) * dim]);
-            let mut sim = &bt * &ablk; // nb x m, column i = similarities of query start + i
-            let mut rows = Vec::with_capacity(m);
-            let mut col_best = vec![f32::NEG_INFINITY; nb];
-            let mut col_arg = vec![u32::MAX; nb];
-            for i in 0..m {
-                let mut col = sim.column_mut(i);
-                let col = col.as_mut_slice();
-                let best = max_of(col);
-                let bi = col.iter().position(|&s| s == best);
-                let second = match bi {
-                    Some(k) if best > f32::NEG_INFINITY => {
-                        // The best point's keypoints (just the best without `same_in_b`) set aside.
-                        let point: &[u32] = match same_in_b {
-                            Some(same) => &members[same[k] as usize],
-                            None => &[],
-                        };
-                        let kept: Vec<f32> = point.iter().map(|&j| col[j as usize]).collect();
-                        let best_kept = col[k];
-                        col[k] = f32::NEG_INFINITY;
-                        for &j in point {
-                            col[j as usize] = f32::NEG_INFINITY;
-                        }
-                        let second = max_of(col);
-                        for (&j, &v) in point.iter().zip(&kept) {
-                            col[j as usize] = v;
-                        }
-                        col[k] = best_kept;
-                        second
+    in_blocks(na, nb, |start, m| {
+        let ablk = DMatrix::from_column_slice(dim, m, &a[start * dim..(start + m) * dim]);
+        let mut sim = &bt * &ablk; // nb x m, column i = similarities of query start + i
+        let mut rows = Vec::with_capacity(m);
+        let mut col_best = vec![f32::NEG_INFINITY; nb];
+        let mut col_arg = vec![u32::MAX; nb];
+        for i in 0..m {
+            let mut col = sim.column_mut(i);
+            let col = col.as_mut_slice();
+            let best = max_of(col);
+            let bi = col.iter().position(|&s| s == best);
+            let second = match bi {
+                Some(k) if best > f32::NEG_INFINITY => {
+                    // The best point's keypoints (just the best without `same_in_b`) set aside.
+                    let point: &[u32] = match same_in_b {
+                        Some(same) => &members[same[k] as usize],
+                        None => &[],
+                    };
+                    let kept: Vec<f32> = point.iter().map(|&j| col[j as usize]).collect();
+                    let best_kept = col[k];
+                    col[k] = f32::NEG_INFINITY;
+                    for &j in point {
+                        col[j as usize] = f32::NEG_INFINITY;
                     }
-                    _ => f32::NEG_INFINITY,
-                };
-                let q = (start + i) as u32;
-                for ((cb, ca), &s) in col_best.iter_mut().zip(col_arg.iter_mut()).zip(col.iter()) {
-                    let better = s > *cb;
-                    *cb = if better { s } else { *cb };
-                    *ca = if better { q } else { *ca };
+                    let second = max_of(col);
+                    for (&j, &v) in point.iter().zip(&kept) {
+                        col[j as usize] = v;
+                    }
+                    col[k] = best_kept;
+                    second
                 }
-                let bi = if best > f32::NEG_INFINITY {
-                    bi.map_or(u32::MAX, |k| k as u32)
-                } else {
-                    u32::MAX
-                };
-                rows.push((bi, best, second));
+                _ => f32::NEG_INFINITY,
+            };
+            let q = (start + i) as u32;
+            for ((cb, ca), &s) in col_best.iter_mut().zip(col_arg.iter_mut()).zip(col.iter()) {
+                let better = s > *cb;
+                *cb = if better { s } else { *cb };
+                *ca = if better { q } else { *ca };
             }
-            let cols = col_arg.into_iter().zip(col_best).collect();
-            Best { rows, cols }
-        })
-        .collect();
-    merge_blocks(blocks, na, nb)
+            let bi = if best > f32::NEG_INFINITY {
+                bi.map_or(u32::MAX, |k| k as u32)
+            } else {
+                u32::MAX
+            };
+            rows.push((bi, best, second));
+        }
+        let cols = col_arg.into_iter().zip(col_best).collect();
+        Best { rows, cols }
+    })
 }
 
 /// Maximum of a slice, in 16 independent lanes so the loop vectorises.
