@@ -180,6 +180,14 @@ fn main() {
     if let Some(s) = get("--huber-beta") {
         options.huber_beta = s.parse().expect("--huber-beta X (network units)");
     }
+    if let Some(s) = get("--focal") {
+        // Focal length range in multiples of the width, e.g. 1.2,2.2 (the default is 0.7,1.1).
+        let (a, b) = s.split_once(',').expect("--focal LO,HI");
+        options.data.focal_widths = (a.parse().expect("LO"), b.parse().expect("HI"));
+    }
+    if let Some(s) = get("--unroll") {
+        options.unroll_fraction = s.parse().expect("--unroll FRACTION");
+    }
     if let Some(s) = get("--source-rotation") {
         options.data.noise.source_rotation = s.parse().expect("--source-rotation RAD");
     }

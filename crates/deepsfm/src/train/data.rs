@@ -78,6 +78,14 @@ pub struct DataOptions {
     pub noise: InitNoise,
     /// Network units of the reference's near depth (the configuration's `near_depth`).
     pub near_depth: f64,
+    /// Range of the focal length in multiples of the width (default 0.7–1.1). Twice the range at half
+    /// the width renders what a centred crop of the larger image shows, at its pixel scale.
+    #[serde(default = "default_focal_widths")]
+    pub focal_widths: (f64, f64),
+}
+
+fn default_focal_widths() -> (f64, f64) {
+    (0.7, 1.1)
 }
 
 impl Default for DataOptions {
@@ -87,6 +95,7 @@ impl Default for DataOptions {
             height: 128,
             noise: InitNoise::default(),
             near_depth: 1.1,
+            focal_widths: default_focal_widths(),
         }
     }
 }
@@ -313,7 +322,9 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
         views,
         width: options.width,
         height: options.height,
-        focal_px: Some(f64::from(options.width) * rng.range(0.7, 1.1)),
+        focal_px: Some(
+            f64::from(options.width) * rng.range(options.focal_widths.0, options.focal_widths.1),
+        ),
         seed,
         orbit_arc_deg: rng.range(60.0, 180.0),
         render: RenderOptions {
@@ -440,6 +451,26 @@ mod tests {
         v.sort_by(f32::total_cmp);
         let near = f64::from(v[v.len() / 50]) * 0.8;
         assert!((near - 1.1).abs() < 1e-3, "{near}");
+    }
+
+    #[test]
+    fn the_focal_length_is_drawn_from_the_given_range_of_widths() {
+        for (lo, hi) in [(0.7, 1.1), (1.2, 2.2)] {
+            let options = DataOptions {
+                focal_widths: (lo, hi),
+                ..DataOptions::default()
+            };
+            for i in 0..4 {
+                let s = make_sample(training_seed(3, i), &options, &Device::Cpu)
+                    .unwrap_or_else(|e| panic!("{e}"));
+                let f = s.k[(0, 0)] / f64::from(options.width);
+                assert!((lo..=hi).contains(&f), "{f} not in {lo}..{hi}");
+            }
+        }
+        // Files written before the option read with the old range.
+        let old = r#"{"width":160,"height":128,"noise":{"depth_sigma":0.05,"hole_fraction":0.2,"source_rotation":0.0005,"reference_rotation":0.02,"reference_translation":0.1,"depth_source":"PlaneSweep"},"near_depth":1.1}"#;
+        let parsed: DataOptions = serde_json::from_str(old).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(parsed.focal_widths, (0.7, 1.1));
     }
 
     #[test]

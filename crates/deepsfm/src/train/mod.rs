@@ -14,6 +14,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
 use nalgebra::Vector3;
 use serde::Serialize;
+use sfm_core::rng::Rng;
 
 use crate::error::{Error, Result};
 use crate::nn::fill::fill_holes;
@@ -61,6 +62,9 @@ pub struct TrainOptions {
     pub validation_samples: usize,
     /// Train on the first sample over and over (tests: the loss must fall).
     pub repeat_sample: bool,
+    /// Fraction of depth steps whose reference depth is the net's own output on the sample's initial
+    /// depth, detached (default 0): what the second and later loop iterations are given.
+    pub unroll_fraction: f64,
 }
 
 impl Default for TrainOptions {
@@ -82,6 +86,7 @@ impl Default for TrainOptions {
             seed: 1,
             validation_samples: 12,
             repeat_sample: false,
+            unroll_fraction: 0.0,
         }
     }
 }
@@ -138,6 +143,9 @@ impl AdamW {
         Ok(())
     }
 }
+
+/// Seed stream of the unroll coin, apart from the samples' and the weights'.
+const UNROLL_STREAM: u64 = 0x756e_726f_6c6c;
 
 fn cerr(e: candle_core::Error) -> Error {
     Error::Invalid(e.to_string())
@@ -251,7 +259,7 @@ fn seeded_init(varmap: &VarMap, seed: u64) -> Result<()> {
         if !name.ends_with(".weight") || dims.len() < 2 {
             continue;
         }
-        let mut rng = sfm_core::rng::Rng::derive(seed, i as u64);
+        let mut rng = Rng::derive(seed, i as u64);
         let n: usize = dims.iter().product();
         let values: Vec<f32> = if dims.len() == 2 {
             let a = (6.0 / (dims[0] + dims[1]) as f64).sqrt();
@@ -317,7 +325,8 @@ impl Trainer {
         o.learning_rate * (o.final_lr_fraction + (1.0 - o.final_lr_fraction) * cos)
     }
 
-    fn depth_loss(&self, s: &Sample) -> candle_core::Result<Tensor> {
+    /// The depth loss on `s`; with `unroll`, on the net's second pass from its own (detached) output.
+    fn depth_loss(&self, s: &Sample, unroll: bool) -> candle_core::Result<Tensor> {
         let net = &self.nets.depth;
         let feats: Vec<Tensor> = s
             .images
@@ -326,16 +335,23 @@ impl Trainer {
             .collect::<candle_core::Result<_>>()?;
         let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
         let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
-        let out = net.forward_features(
-            &feats[0],
-            Some(&s.init_depths[0]),
-            &feats[1..],
-            &s.init_depths[1..],
-            &s.k,
-            &poses,
-            (h, w),
-            Some((&s.images[0], &s.images[1..])),
-        )?;
+        let pass = |ref_depth: &Tensor| {
+            net.forward_features(
+                &feats[0],
+                Some(ref_depth),
+                &feats[1..],
+                &s.init_depths[1..],
+                &s.k,
+                &poses,
+                (h, w),
+                Some((&s.images[0], &s.images[1..])),
+            )
+        };
+        let out = if unroll {
+            pass(&pass(&s.init_depths[0])?.depth.detach())?
+        } else {
+            pass(&s.init_depths[0])?
+        };
         let mask = depth_mask(&s.gt_depths[0], &self.options.config)?;
         let beta = self.options.huber_beta;
         (huber_masked(&out.depth0, &s.gt_depths[0], &mask, beta)? * 0.7)?
@@ -389,7 +405,12 @@ impl Trainer {
         let sample =
             sample.ok_or_else(|| Error::Invalid(format!("step {t}: no renderable sample")))?;
         let (loss, depth_step) = match which {
-            TrainNet::Depth => (self.depth_loss(&sample), true),
+            TrainNet::Depth => {
+                let unroll = self.options.unroll_fraction > 0.0
+                    && Rng::derive(self.options.seed ^ UNROLL_STREAM, t as u64).uniform()
+                        < self.options.unroll_fraction;
+                (self.depth_loss(&sample, unroll), true)
+            }
             _ => (self.pose_loss(&sample), false),
         };
         let loss = loss.map_err(cerr)?;
@@ -689,6 +710,42 @@ mod tests {
         let losses: Vec<f64> = (0..8)
             .map(|_| t.train_step().unwrap_or_else(|e| panic!("{e}")).depth_loss)
             .collect();
+        let first = losses[..2].iter().sum::<f64>() / 2.0;
+        let last = losses[6..].iter().sum::<f64>() / 2.0;
+        assert!(last < 0.8 * first, "losses {losses:?}");
+    }
+
+    #[test]
+    fn unrolled_steps_train_on_the_nets_own_output_and_the_loss_falls() {
+        let options = TrainOptions {
+            net: TrainNet::Depth,
+            repeat_sample: true,
+            ..small()
+        };
+        let mut plain = Trainer::new(options.clone()).unwrap_or_else(|e| panic!("{e}"));
+        let mut unrolled = Trainer::new(TrainOptions {
+            unroll_fraction: 1.0,
+            ..options
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
+        let first_plain = plain
+            .train_step()
+            .unwrap_or_else(|e| panic!("{e}"))
+            .depth_loss;
+        let losses: Vec<f64> = (0..8)
+            .map(|_| {
+                unrolled
+                    .train_step()
+                    .unwrap_or_else(|e| panic!("{e}"))
+                    .depth_loss
+            })
+            .collect();
+        // Same weights and sample: only the reference depth the second pass starts from differs.
+        assert!(
+            (losses[0] - first_plain).abs() > 1e-4 * first_plain,
+            "{} vs {first_plain}",
+            losses[0]
+        );
         let first = losses[..2].iter().sum::<f64>() / 2.0;
         let last = losses[6..].iter().sum::<f64>() / 2.0;
         assert!(last < 0.8 * first, "losses {losses:?}");
