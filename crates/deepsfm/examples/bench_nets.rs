@@ -2,7 +2,7 @@
 //! not depend on their values).
 //!
 //!     cargo run --release -p sfm-deepsfm --example bench_nets -- [--config lite|official] [--size 320x240]
-//!         [--skip-pose] [--repeat N] [--feature-stride 2|4] [--zncc-radius R]
+//!         [--skip-pose] [--repeat N] [--feature-stride 2|4] [--zncc-radius R] [--pose-zncc-radius R]
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::time::Instant;
@@ -40,6 +40,10 @@ fn main() {
     if let Some(r) = get("--zncc-radius") {
         // The depth net's full-resolution photometric channel (0 = none).
         config.depth.zncc_radius = r.parse().expect("--zncc-radius R");
+    }
+    if let Some(r) = get("--pose-zncc-radius") {
+        // The pose net's photometric channel (0 = none).
+        config.pose.zncc_radius = r.parse().expect("--pose-zncc-radius R");
     }
     let size = get("--size").unwrap_or_else(|| "320x240".into());
     let (w, h) = size
@@ -130,6 +134,7 @@ fn main() {
                     &[depth.clone(), depth.clone()],
                     &k,
                     &poses,
+                    Some((&images[0], &images[1..])),
                 )
                 .unwrap();
             t_pose = t.elapsed().as_secs_f64();

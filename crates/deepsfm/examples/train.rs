@@ -4,15 +4,17 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--size WxH] [--from WEIGHTS]
+//!         [--zncc-radius R] [--pose-zncc-radius R] [--size WxH] [--focal LO,HI] [--unroll P] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
 //! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid). `--init sweep` takes the
 //! initial depths from the refinement's plane sweep instead of the perturbed truth; `--huber-beta` sets the
 //! depth loss's transition (network units, default 0.1). `--zncc-radius R` gives the depth net the
-//! full-resolution photometric channel with (2R+1)² windows (`DepthNetConfig::zncc_radius`). `--size` sets
-//! the sample size (default 160x128); `--from` starts from a weights file's values with a fresh optimiser
+//! full-resolution photometric channel with (2R+1)² windows (`DepthNetConfig::zncc_radius`), `--pose-zncc-radius R` the pose net
+//! (`PoseNetConfig::zncc_radius`). `--size` sets the sample size (default 160x128), `--focal` the focal
+//! length's range in widths (default 0.7,1.1); `--unroll P` trains that fraction of depth steps on the
+//! net's second pass from its own output; `--from` starts from a weights file's values with a fresh optimiser
 //! (fine-tuning).
 //!
 //! Writes OUT (weights only, with the validation figures and sample options in its metadata), OUT.ckpt (weights + optimiser
@@ -160,6 +162,9 @@ fn main() {
     }
     if let Some(s) = get("--zncc-radius") {
         options.config.depth.zncc_radius = s.parse().expect("--zncc-radius R");
+    }
+    if let Some(s) = get("--pose-zncc-radius") {
+        options.config.pose.zncc_radius = s.parse().expect("--pose-zncc-radius R");
     }
     if let Some(s) = get("--size") {
         let (w, h) = s.split_once('x').expect("--size WxH");

@@ -48,7 +48,7 @@ pub fn frame_features(frames: &[Frame], nets: &Networks, pose: bool) -> Result<F
     let mut depth = Vec::with_capacity(frames.len());
     let with_pose = pose;
     let mut pose_feats = Vec::with_capacity(frames.len());
-    let keep_images = nets.config.depth.zncc_radius > 0;
+    let keep_images = nets.config.depth.zncc_radius > 0 || nets.config.pose.zncc_radius > 0;
     let mut images = Vec::new();
     for f in frames {
         if f.rgb.width < 128 || f.rgb.height < 128 {
@@ -213,6 +213,13 @@ pub fn learned_pose(
     if poses[0].t.norm() < 1e-9 {
         return Ok(f.cam_from_world);
     }
+    let images = features.images.get(i).map(|r| {
+        let s: Vec<Tensor> = sources
+            .iter()
+            .filter_map(|&j| features.images.get(j).cloned())
+            .collect();
+        (r, s)
+    });
     let out = nets
         .pose
         .forward_features(
@@ -222,6 +229,7 @@ pub fn learned_pose(
             &src_depths,
             &net_intrinsics(f),
             &poses,
+            images.as_ref().map(|(r, s)| (*r, s.as_slice())),
         )
         .map_err(cerr)?;
     let c = out.correction;

@@ -177,6 +177,7 @@ fn official_posenet_matches_pytorch() {
             &[fx["input.depth_src0"].clone()],
             &k,
             &poses[..1],
+            None,
         )
         .unwrap();
     assert_close(

@@ -104,6 +104,7 @@ impl NetConfig {
                 bins: 1,
                 groups: 4,
                 depth_sample: SampleMode::Bilinear,
+                zncc_radius: 0,
             },
             near_depth: 1.1,
         }

@@ -4,7 +4,8 @@
 //! the score of plane-sweep stereo (Collins, CVPR 1996; COLMAP's patch-match photometric term) that
 //! [`crate::cost_volume`] uses for the classical aggregator. The learned D-CV sees its features at 1/4
 //! resolution, where errors of a per cent of depth are a fraction of a feature pixel (MODEL.md); this
-//! channel carries the full-resolution evidence.
+//! channel carries the full-resolution evidence. [`zncc_pose_volume`] scores pose hypotheses the same way
+//! for the pose subnet's P-CV.
 
 use candle_core::{Result, Tensor};
 use nalgebra::{Matrix3, Vector3};
@@ -34,6 +35,86 @@ fn sample(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> Option<f32> {
     Some(top * (1.0 - fy) + bottom * fy)
 }
 
+/// The reference's rays and window statistics, shared by every hypothesis.
+struct Reference<'a> {
+    gray: &'a [f32],
+    rays: Vec<Vector3<f64>>,
+    mean: Vec<f32>,
+    var: Vec<f32>,
+    size: (usize, usize),
+    radius: usize,
+}
+
+impl<'a> Reference<'a> {
+    fn new(gray: &'a [f32], (h, w): (usize, usize), k: &Matrix3<f64>, radius: usize) -> Self {
+        let n = h * w;
+        let kinv = k.try_inverse().unwrap_or_else(Matrix3::identity);
+        let rays = (0..n)
+            .map(|i| kinv * Vector3::new((i % w) as f64, (i / w) as f64, 1.0))
+            .collect();
+        let mut scratch = vec![0.0f32; n];
+        let mut mean = gray.to_vec();
+        box_mean(&mut mean, w, h, radius, &mut scratch);
+        let mut var: Vec<f32> = gray.iter().map(|v| v * v).collect();
+        box_mean(&mut var, w, h, radius, &mut scratch);
+        for (v, m) in var.iter_mut().zip(&mean) {
+            *v = (*v - m * m).max(0.0);
+        }
+        Self {
+            gray,
+            rays,
+            mean,
+            var,
+            size: (h, w),
+            radius,
+        }
+    }
+
+    /// One hypothesis: every pixel i warped at depth `depth(i)` with `pose`, its window's pixels at
+    /// their own depths; the ZNCC into `slice` (0 where the window leaves the source or is flat).
+    fn score(
+        &self,
+        source: &[f32],
+        k: &Matrix3<f64>,
+        pose: &RelPose,
+        depth: impl Fn(usize) -> f64,
+        slice: &mut [f32],
+    ) {
+        let (h, w) = self.size;
+        let n = h * w;
+        let (kr, kt) = (k * pose.r, k * pose.t);
+        let mut warped = vec![0.0f32; n];
+        let mut valid = vec![0.0f32; n];
+        for i in 0..n {
+            let z = depth(i);
+            let p = kr * (self.rays[i] * z) + kt;
+            let s = if z > 0.0 && p.z > 1e-9 {
+                sample(source, w, h, p.x / p.z, p.y / p.z)
+            } else {
+                None
+            };
+            if let Some(v) = s {
+                warped[i] = v;
+                valid[i] = 1.0;
+            }
+        }
+        let mut ww: Vec<f32> = warped.iter().map(|v| v * v).collect();
+        let mut rw: Vec<f32> = warped.iter().zip(self.gray).map(|(a, b)| a * b).collect();
+        let mut scratch = vec![0.0f32; n];
+        for plane in [&mut warped, &mut valid, &mut ww, &mut rw] {
+            box_mean(plane, w, h, self.radius, &mut scratch);
+        }
+        for i in 0..n {
+            let var_w = (ww[i] - warped[i] * warped[i]).max(0.0);
+            let denom = self.var[i] * var_w;
+            if valid[i] < 0.999 || denom < 1e-10 {
+                continue;
+            }
+            slice[i] = ((rw[i] - self.mean[i] * warped[i]) / denom.sqrt()).clamp(-1.0, 1.0);
+        }
+    }
+}
+
 /// ZNCC in [−1, 1] per hypothesis and pixel (`factors.len() x h x w`, row-major) of `reference` against
 /// `source` (grey, both `h x w`), each reference pixel warped at depth `centre[i]·factors[l]` (network
 /// units; `k` with pixel centres at integers, `pose` = source_from_reference) and its window's pixels at
@@ -50,52 +131,35 @@ pub fn zncc_volume(
     radius: usize,
 ) -> Vec<f32> {
     let n = h * w;
-    let kinv = k.try_inverse().unwrap_or_else(Matrix3::identity);
-    let rays: Vec<Vector3<f64>> = (0..n)
-        .map(|i| kinv * Vector3::new((i % w) as f64, (i / w) as f64, 1.0))
-        .collect();
-    let (kr, kt) = (k * pose.r, k * pose.t);
-    let mut scratch = vec![0.0f32; n];
-    let mut mean_r = reference.to_vec();
-    box_mean(&mut mean_r, w, h, radius, &mut scratch);
-    let mut var_r: Vec<f32> = reference.iter().map(|v| v * v).collect();
-    box_mean(&mut var_r, w, h, radius, &mut scratch);
-    for (v, m) in var_r.iter_mut().zip(&mean_r) {
-        *v = (*v - m * m).max(0.0);
-    }
+    let r = Reference::new(reference, (h, w), k, radius);
     let mut out = vec![0.0f32; factors.len() * n];
     out.par_chunks_mut(n)
         .zip(factors.par_iter())
         .for_each(|(slice, &factor)| {
-            let mut warped = vec![0.0f32; n];
-            let mut valid = vec![0.0f32; n];
-            for i in 0..n {
-                let z = f64::from(centre[i]) * factor;
-                let p = kr * (rays[i] * z) + kt;
-                let s = if z > 0.0 && p.z > 1e-9 {
-                    sample(source, w, h, p.x / p.z, p.y / p.z)
-                } else {
-                    None
-                };
-                if let Some(v) = s {
-                    warped[i] = v;
-                    valid[i] = 1.0;
-                }
-            }
-            let mut ww: Vec<f32> = warped.iter().map(|v| v * v).collect();
-            let mut rw: Vec<f32> = warped.iter().zip(reference).map(|(a, b)| a * b).collect();
-            let mut scratch = vec![0.0f32; n];
-            for plane in [&mut warped, &mut valid, &mut ww, &mut rw] {
-                box_mean(plane, w, h, radius, &mut scratch);
-            }
-            for i in 0..n {
-                let var_w = (ww[i] - warped[i] * warped[i]).max(0.0);
-                let denom = var_r[i] * var_w;
-                if valid[i] < 0.999 || denom < 1e-10 {
-                    continue;
-                }
-                slice[i] = ((rw[i] - mean_r[i] * warped[i]) / denom.sqrt()).clamp(-1.0, 1.0);
-            }
+            r.score(source, k, pose, |i| f64::from(centre[i]) * factor, slice);
+        });
+    out
+}
+
+/// ZNCC per pose hypothesis and pixel (`poses.len() x h x w`) of `reference` against `source`, each
+/// reference pixel warped at its depth `depth[i]` (network units; 0 = none, no evidence) with each
+/// hypothesis `source_from_reference` — the photometric score of a pose cost volume.
+pub fn zncc_pose_volume(
+    reference: &[f32],
+    source: &[f32],
+    (h, w): (usize, usize),
+    depth: &[f32],
+    poses: &[RelPose],
+    k: &Matrix3<f64>,
+    radius: usize,
+) -> Vec<f32> {
+    let n = h * w;
+    let r = Reference::new(reference, (h, w), k, radius);
+    let mut out = vec![0.0f32; poses.len() * n];
+    out.par_chunks_mut(n)
+        .zip(poses.par_iter())
+        .for_each(|(slice, pose)| {
+            r.score(source, k, pose, |i| f64::from(depth[i]), slice);
         });
     out
 }
@@ -183,6 +247,48 @@ pub(crate) mod tests {
                 assert!(*s < scores[2] - 0.03, "{scores:?}");
             }
         }
+    }
+
+    #[test]
+    fn the_true_pose_scores_best() {
+        let size = (48, 64);
+        let (r, s, k, pose) = textured_plane(size);
+        let n = size.0 * size.1;
+        let depth = vec![2.0f32; n];
+        // The truth, then rotations of ±1° about y and x, then a translation 25 % too long.
+        let turn = |axis: Vector3<f64>| RelPose {
+            r: *nalgebra::Rotation3::new(axis * 1f64.to_radians()).matrix() * pose.r,
+            t: pose.t,
+        };
+        let hypotheses = [
+            pose,
+            turn(Vector3::y()),
+            turn(-Vector3::y()),
+            turn(Vector3::x()),
+            RelPose {
+                r: pose.r,
+                t: pose.t * 1.25,
+            },
+        ];
+        let v = zncc_pose_volume(&r, &s, size, &depth, &hypotheses, &k, 3);
+        let inner = |l: usize| {
+            let slice = &v[l * n..(l + 1) * n];
+            let vals: Vec<f32> = (0..n)
+                .filter(|i| {
+                    i % size.1 >= 16 && i % size.1 < 60 && i / size.1 >= 4 && i / size.1 < 44
+                })
+                .map(|i| slice[i])
+                .collect();
+            vals.iter().sum::<f32>() / vals.len() as f32
+        };
+        let scores: Vec<f32> = (0..hypotheses.len()).map(inner).collect();
+        assert!(scores[0] > 0.99, "{scores:?}");
+        for s in &scores[1..] {
+            assert!(*s < scores[0] - 0.03, "{scores:?}");
+        }
+        // A pixel without depth has no evidence.
+        let none = zncc_pose_volume(&r, &s, size, &vec![0.0; n], &hypotheses[..1], &k, 3);
+        assert!(none.iter().all(|x| *x == 0.0));
     }
 
     #[test]

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::feature::{FeatureConfig, FeatureExtractor};
 use super::layers::{Conv3d, Conv3dNorm, NormKind};
 use super::ops::{adaptive_avg_pool3d_depth, avg_pool3d, leaky_relu, softmax, SampleMode};
+use super::photometric::{gray_of, pool_volume, zncc_pose_volume};
 use super::volume::{pose_volume, RelPose};
 
 /// Configuration of the pose subnet.
@@ -36,6 +37,13 @@ pub struct PoseNetConfig {
     pub groups: usize,
     /// Sampling of the warped source depth (§2.6; features are always bilinear).
     pub depth_sample: SampleMode,
+    /// Window radius of the full-resolution photometric channel (ours, as the depth subnet's; 0 = none,
+    /// the official net and files from before this option): per source and hypothesis the ZNCC of the
+    /// reference against the source warped with the reference's depth ([`zncc_pose_volume`]), pooled to
+    /// the feature resolution as one more P-CV channel; its mean over pixels and sources, times the
+    /// learned `zncc_gain` (initialised to 30), is added to the hypotheses' logits.
+    #[serde(default)]
+    pub zncc_radius: usize,
 }
 
 impl PoseNetConfig {
@@ -51,6 +59,7 @@ impl PoseNetConfig {
             bins: 16,
             groups: 8,
             depth_sample: SampleMode::Bilinear,
+            zncc_radius: 0,
         }
     }
 
@@ -155,7 +164,18 @@ pub struct PoseNet {
     translation: Branch,
     fc: Linear,
     fc_trans: Linear,
+    zncc_gain: Option<Tensor>,
     config: PoseNetConfig,
+}
+
+/// A source's photometric P-CV channels and their means per hypothesis.
+struct PosePhotometric {
+    /// `1 x 1 x N x h x w` rotation and translation channels.
+    rotation: Tensor,
+    translation: Tensor,
+    /// Mean ZNCC per hypothesis over the pixels.
+    rotation_mean: Vec<f32>,
+    translation_mean: Vec<f32>,
 }
 
 const K7: (usize, usize) = (7, 3);
@@ -168,7 +188,8 @@ impl PoseNet {
     pub fn new(vb: VarBuilder, config: &PoseNetConfig) -> Result<Self> {
         let [w0, w1, w2, w3] = config.widths;
         let g = NormKind::Group(config.groups);
-        let cin = 2 * config.features.out + 2;
+        let photometric = config.zncc_radius > 0;
+        let cin = 2 * config.features.out + 2 + usize::from(photometric);
         // Rotation branch.
         let d0 = vb.pp("n_dres0");
         let mut blocks: Vec<(Box<dyn Module + Send + Sync>, Conv3dNorm)> = Vec::new();
@@ -235,6 +256,11 @@ impl PoseNet {
             translation,
             fc: candle_nn::linear(w3 * config.bins, hyp, vb.pp("fc"))?,
             fc_trans: candle_nn::linear(w3 * config.bins, hyp, vb.pp("fc_trans"))?,
+            zncc_gain: if photometric {
+                Some(vb.get_with_hints(1, "zncc_gain", candle_nn::Init::Const(30.0))?)
+            } else {
+                None
+            },
             config: config.clone(),
         })
     }
@@ -268,8 +294,58 @@ impl PoseNet {
         adaptive_avg_pool3d_depth(&x, self.config.bins)
     }
 
+    /// The photometric channels of one source (`reference`, `source`: grey at the depth's size).
+    fn photometric(
+        &self,
+        (reference, source): (&[f32], &[f32]),
+        depth: &[f32],
+        (hf, wf): (usize, usize),
+        (h, w): (usize, usize),
+        k: &Matrix3<f64>,
+        (rot_hyp, tr_hyp): (&[RelPose], &[RelPose]),
+        dev: &candle_core::Device,
+    ) -> Result<PosePhotometric> {
+        if source.len() != reference.len() || depth.len() != reference.len() {
+            candle_core::bail!(
+                "pose net: the photometric channel needs the images at the depth's size"
+            );
+        }
+        let stride = self.features.stride();
+        let channel = |hyp: &[RelPose]| -> Result<(Tensor, Vec<f32>)> {
+            let v = zncc_pose_volume(
+                reference,
+                source,
+                (hf, wf),
+                depth,
+                hyp,
+                k,
+                self.config.zncc_radius,
+            );
+            let n = hf * wf;
+            let means = v
+                .chunks(n)
+                .map(|c| c.iter().sum::<f32>() / n as f32)
+                .collect();
+            let small = pool_volume(&v, hyp.len(), (hf, wf), (h, w), stride);
+            Ok((
+                Tensor::from_vec(small, (1, 1, hyp.len(), h, w), dev)?,
+                means,
+            ))
+        };
+        let (rotation, rotation_mean) = channel(rot_hyp)?;
+        let (translation, translation_mean) = channel(tr_hyp)?;
+        Ok(PosePhotometric {
+            rotation,
+            translation,
+            rotation_mean,
+            translation_mean,
+        })
+    }
+
     /// Runs the net from precomputed 1/8 features. `ref_depth` and `source_depths` are `1 x 1 x H x W` in
-    /// network units; `poses` the sources' initial `source_from_reference`; `k` full-resolution intrinsics.
+    /// network units; `poses` the sources' initial `source_from_reference`; `k` full-resolution intrinsics;
+    /// `images` (reference, sources; `1 x 3 x H x W`) for the photometric channel.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward_features(
         &self,
         ref_feat: &Tensor,
@@ -278,6 +354,7 @@ impl PoseNet {
         source_depths: &[Tensor],
         k: &Matrix3<f64>,
         poses: &[RelPose],
+        images: Option<(&Tensor, &[Tensor])>,
     ) -> Result<PoseNetOutput> {
         let cfg = &self.config;
         if source_feats.is_empty()
@@ -298,7 +375,36 @@ impl PoseNet {
         let mut rot_sum: Option<Tensor> = None;
         let mut tr_sum: Option<Tensor> = None;
         let stride = self.features.stride() as f64;
-        for ((feat, depth), pose) in source_feats.iter().zip(source_depths).zip(poses) {
+        let dev = ref_feat.device();
+        // The photometric channel's inputs: grey images and the reference depth at full resolution.
+        let photo_in = match (&self.zncc_gain, images) {
+            (None, _) => None,
+            (Some(_), None) => {
+                candle_core::bail!("pose net: the photometric channel needs the images")
+            }
+            (Some(_), Some((reference, sources))) => {
+                if sources.len() != poses.len() {
+                    candle_core::bail!("pose net: one image per source needed");
+                }
+                let (_, _, hf, wf) = ref_depth.dims4()?;
+                let grey_sources = sources.iter().map(gray_of).collect::<Result<Vec<_>>>()?;
+                Some((
+                    gray_of(reference)?,
+                    grey_sources,
+                    ref_depth.flatten_all()?.to_vec1::<f32>()?,
+                    (hf, wf),
+                ))
+            }
+        };
+        let (_, _, hs, ws) = ref_feat.dims4()?;
+        let mut rot_means = vec![0.0f32; angles.len()];
+        let mut tr_means = vec![0.0f32; trans.len()];
+        for (si, ((feat, depth), pose)) in source_feats
+            .iter()
+            .zip(source_depths)
+            .zip(poses)
+            .enumerate()
+        {
             let rot_hyp: Vec<RelPose> = angles
                 .iter()
                 .map(|a| {
@@ -319,6 +425,22 @@ impl PoseNet {
                     .apply(pose)
                 })
                 .collect();
+            let photo = match &photo_in {
+                None => None,
+                Some((reference, sources, d, size)) => Some(self.photometric(
+                    (reference, &sources[si]),
+                    d,
+                    *size,
+                    (hs, ws),
+                    k,
+                    (&rot_hyp, &tr_hyp),
+                    dev,
+                )?),
+            };
+            let with_photo = |v: Tensor, channel: Option<&Tensor>| match channel {
+                Some(c) => Tensor::cat(&[&v, c], 1),
+                None => Ok(v),
+            };
             let vr = pose_volume(
                 ref_feat,
                 ref_depth,
@@ -329,6 +451,7 @@ impl PoseNet {
                 &rot_hyp,
                 cfg.depth_sample,
             )?;
+            let vr = with_photo(vr, photo.as_ref().map(|p| &p.rotation))?;
             let r = self.branch(&self.rotation, &vr)?;
             drop(vr);
             let vt = pose_volume(
@@ -341,7 +464,17 @@ impl PoseNet {
                 &tr_hyp,
                 cfg.depth_sample,
             )?;
+            let vt = with_photo(vt, photo.as_ref().map(|p| &p.translation))?;
             let t = self.branch(&self.translation, &vt)?;
+            if let Some(p) = &photo {
+                let ns = poses.len() as f32;
+                for (m, x) in rot_means.iter_mut().zip(&p.rotation_mean) {
+                    *m += x / ns;
+                }
+                for (m, x) in tr_means.iter_mut().zip(&p.translation_mean) {
+                    *m += x / ns;
+                }
+            }
             rot_sum = Some(match rot_sum {
                 None => r,
                 Some(s) => (s + r)?,
@@ -355,11 +488,18 @@ impl PoseNet {
         let missing = || candle_core::Error::Msg("no sources".into());
         let r = (rot_sum.ok_or_else(missing)? / n)?.flatten_from(1)?;
         let t = (tr_sum.ok_or_else(missing)? / n)?.flatten_from(1)?;
-        let rotation_logits = self.fc.forward(&r)?;
+        let mut rotation_logits = self.fc.forward(&r)?;
         let rotation_features = r;
         let translation_features = t.clone();
-        let translation_logits = self.fc_trans.forward(&t)?;
-        let dev = ref_feat.device();
+        let mut translation_logits = self.fc_trans.forward(&t)?;
+        if let Some(gain) = &self.zncc_gain {
+            let shortcut = |means: Vec<f32>| -> Result<Tensor> {
+                let n = means.len();
+                Tensor::from_vec(means, (1, n), dev)?.broadcast_mul(gain)
+            };
+            rotation_logits = (rotation_logits + shortcut(rot_means)?)?;
+            translation_logits = (translation_logits + shortcut(tr_means)?)?;
+        }
         let table = |v: &[Vector3<f64>]| {
             let flat: Vec<f32> = v
                 .iter()
@@ -389,5 +529,100 @@ impl PoseNet {
     /// Features of a `1 x 3 x H x W` normalised image (1/8 resolution).
     pub fn features(&self, image: &Tensor) -> Result<Tensor> {
         self.features.forward(image)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::NetConfig;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn with_zeroed_weights_the_photometric_channel_alone_finds_the_rotation() {
+        let dev = Device::Cpu;
+        let size = (128usize, 128usize);
+        let (r, s, k, gt) = crate::nn::photometric::tests::textured_plane(size);
+        let image = |g: &[f32]| {
+            Tensor::from_vec(g.to_vec(), (1, 1, size.0, size.1), &dev)
+                .and_then(|t| t.repeat((1, 3, 1, 1)))
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let (ref_image, src_image) = (image(&r), image(&s));
+        let mut config = NetConfig::lite().pose;
+        config.zncc_radius = 3;
+        // The reference is off by one grid step about y: T_init = T_gt·ΔT.
+        let step = config.grid_values(config.std_rot)[2];
+        let angles = Vector3::new(0.0, step, 0.0);
+        let init = RelPose {
+            r: gt.r * euler_sxyz(&angles),
+            t: gt.t,
+        };
+        let depth =
+            Tensor::full(2.0f32, (1, 1, size.0, size.1), &dev).unwrap_or_else(|e| panic!("{e}"));
+        let run = |gain: f32| {
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+            let net = PoseNet::new(vb, &config).unwrap_or_else(|e| panic!("{e}"));
+            // Every learned weight zero: only gain·ZNCC decides.
+            for (name, var) in varmap
+                .data()
+                .lock()
+                .unwrap_or_else(|e| panic!("{e}"))
+                .iter()
+            {
+                let t = var.as_tensor();
+                let v = if name == "zncc_gain" {
+                    Tensor::full(gain, t.shape(), &dev)
+                } else {
+                    t.zeros_like()
+                };
+                var.set(&v.unwrap_or_else(|e| panic!("{e}")))
+                    .unwrap_or_else(|e| panic!("{e}"));
+            }
+            let feats: Vec<Tensor> = [&ref_image, &src_image]
+                .iter()
+                .map(|i| net.features(i).unwrap_or_else(|e| panic!("{e}")))
+                .collect();
+            let images = std::slice::from_ref(&src_image);
+            net.forward_features(
+                &feats[0],
+                &depth,
+                &feats[1..],
+                std::slice::from_ref(&depth),
+                &k,
+                &[init],
+                Some((&ref_image, images)),
+            )
+            .unwrap_or_else(|e| panic!("{e}"))
+            .correction
+        };
+        // Flat logits: the grid's mean, no correction; with the photometric term: the true one.
+        assert!(run(0.0).angles.norm() < 1e-6);
+        let found = run(500.0).angles;
+        assert!(
+            (found - angles).norm() < 0.1 * step,
+            "{found:?} vs {angles:?}"
+        );
+        // Without the images the channel is an error, not a silent zero.
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let net = PoseNet::new(vb, &config).unwrap_or_else(|e| panic!("{e}"));
+        let feat = net.features(&ref_image).unwrap_or_else(|e| panic!("{e}"));
+        let err = net
+            .forward_features(
+                &feat,
+                &depth,
+                std::slice::from_ref(&feat),
+                std::slice::from_ref(&depth),
+                &k,
+                &[init],
+                None,
+            )
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("needs the images"), "{err}");
     }
 }

@@ -568,6 +568,7 @@ fn pose_forward(nets: &Networks, s: &Sample) -> candle_core::Result<crate::nn::P
         &s.init_depths[1..],
         &s.k,
         &s.init_poses,
+        Some((&s.images[0], &s.images[1..])),
     )
 }
 
