@@ -461,6 +461,7 @@ impl DepthNet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::photometric::tests::{grey_image, textured_plane, zero_all_but_gain};
     use crate::nn::NetConfig;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
@@ -548,13 +549,8 @@ mod tests {
     fn with_zeroed_weights_the_photometric_channel_alone_finds_the_true_depth() {
         let dev = Device::Cpu;
         let size = (128usize, 128usize);
-        let (r, s, k, pose) = crate::nn::photometric::tests::textured_plane(size);
-        let image = |g: &[f32]| {
-            Tensor::from_vec(g.to_vec(), (1, 1, size.0, size.1), &dev)
-                .and_then(|t| t.repeat((1, 3, 1, 1)))
-                .unwrap_or_else(|e| panic!("{e}"))
-        };
-        let (ref_image, src_image) = (image(&r), image(&s));
+        let (r, s, k, pose) = textured_plane(size);
+        let (ref_image, src_image) = (grey_image(&r, size), grey_image(&s, size));
         let mut config = NetConfig::lite().depth;
         config.hypotheses = DepthHypotheses::AroundCurrent { log_range: 0.1 };
         config.zncc_radius = 3;
@@ -563,21 +559,7 @@ mod tests {
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
             let net = DepthNet::new(vb, &config).unwrap_or_else(|e| panic!("{e}"));
             // Every learned weight zero: flat learned costs, only gain·ZNCC decides.
-            for (name, var) in varmap
-                .data()
-                .lock()
-                .unwrap_or_else(|e| panic!("{e}"))
-                .iter()
-            {
-                let t = var.as_tensor();
-                let v = if name == "zncc_gain" {
-                    Tensor::full(gain, t.shape(), &dev)
-                } else {
-                    t.zeros_like()
-                };
-                var.set(&v.unwrap_or_else(|e| panic!("{e}")))
-                    .unwrap_or_else(|e| panic!("{e}"));
-            }
+            zero_all_but_gain(&varmap, gain);
             // The current depth 5 % too far everywhere.
             let current = Tensor::full(2.1f32, (1, 1, size.0, size.1), &dev)
                 .unwrap_or_else(|e| panic!("{e}"));

@@ -220,6 +220,33 @@ pub(crate) mod tests {
         (render(0.0), render(0.2), k, pose)
     }
 
+    /// A grey image as a `1 x 3 x H x W` tensor.
+    pub(crate) fn grey_image(g: &[f32], (h, w): (usize, usize)) -> Tensor {
+        Tensor::from_vec(g.to_vec(), (1, 1, h, w), &candle_core::Device::Cpu)
+            .and_then(|t| t.repeat((1, 3, 1, 1)))
+            .unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// Sets every variable to zero but `zncc_gain`, which becomes `gain`: a net whose learned costs are
+    /// flat, so that only the photometric channel decides.
+    pub(crate) fn zero_all_but_gain(varmap: &candle_nn::VarMap, gain: f32) {
+        for (name, var) in varmap
+            .data()
+            .lock()
+            .unwrap_or_else(|e| panic!("{e}"))
+            .iter()
+        {
+            let t = var.as_tensor();
+            let v = if name == "zncc_gain" {
+                Tensor::full(gain, t.shape(), t.device())
+            } else {
+                t.zeros_like()
+            };
+            var.set(&v.unwrap_or_else(|e| panic!("{e}")))
+                .unwrap_or_else(|e| panic!("{e}"));
+        }
+    }
+
     #[test]
     fn the_true_depth_scores_best() {
         let size = (48, 64);

@@ -535,6 +535,7 @@ impl PoseNet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::photometric::tests::{grey_image, textured_plane, zero_all_but_gain};
     use crate::nn::NetConfig;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
@@ -543,13 +544,8 @@ mod tests {
     fn with_zeroed_weights_the_photometric_channel_alone_finds_the_rotation() {
         let dev = Device::Cpu;
         let size = (128usize, 128usize);
-        let (r, s, k, gt) = crate::nn::photometric::tests::textured_plane(size);
-        let image = |g: &[f32]| {
-            Tensor::from_vec(g.to_vec(), (1, 1, size.0, size.1), &dev)
-                .and_then(|t| t.repeat((1, 3, 1, 1)))
-                .unwrap_or_else(|e| panic!("{e}"))
-        };
-        let (ref_image, src_image) = (image(&r), image(&s));
+        let (r, s, k, gt) = textured_plane(size);
+        let (ref_image, src_image) = (grey_image(&r, size), grey_image(&s, size));
         let mut config = NetConfig::lite().pose;
         config.zncc_radius = 3;
         // The reference is off by one grid step about y: T_init = T_gt·ΔT.
@@ -566,21 +562,7 @@ mod tests {
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
             let net = PoseNet::new(vb, &config).unwrap_or_else(|e| panic!("{e}"));
             // Every learned weight zero: only gain·ZNCC decides.
-            for (name, var) in varmap
-                .data()
-                .lock()
-                .unwrap_or_else(|e| panic!("{e}"))
-                .iter()
-            {
-                let t = var.as_tensor();
-                let v = if name == "zncc_gain" {
-                    Tensor::full(gain, t.shape(), &dev)
-                } else {
-                    t.zeros_like()
-                };
-                var.set(&v.unwrap_or_else(|e| panic!("{e}")))
-                    .unwrap_or_else(|e| panic!("{e}"));
-            }
+            zero_all_but_gain(&varmap, gain);
             let feats: Vec<Tensor> = [&ref_image, &src_image]
                 .iter()
                 .map(|i| net.features(i).unwrap_or_else(|e| panic!("{e}")))
