@@ -4,7 +4,7 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--pose-zncc-radius R] [--size WxH] [--focal LO,HI] [--unroll P] [--from WEIGHTS]
+//!         [--zncc-radius R] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -162,6 +162,10 @@ fn main() {
     }
     if let Some(s) = get("--zncc-radius") {
         options.config.depth.zncc_radius = s.parse().expect("--zncc-radius R");
+    }
+    if args.iter().any(|a| a == "--sweep-at-init-pose") {
+        // The initial sweep with the reference at its perturbed pose, as the loop's depths are.
+        options.data.noise.sweep_at_init_pose = true;
     }
     if let Some(s) = get("--pose-zncc-radius") {
         options.config.pose.zncc_radius = s.parse().expect("--pose-zncc-radius R");

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use sfm_core::rng::Rng;
 use sfm_core::synthetic::{RenderOptions, RenderedView, SceneKind, SceneOptions, SyntheticScene};
@@ -40,6 +40,11 @@ pub struct InitNoise {
     /// Where the initial depths come from (default: the truth perturbed by `depth_sigma` and
     /// `hole_fraction`).
     pub depth_source: InitDepth,
+    /// With [`InitDepth::PlaneSweep`], sweep with the reference at its perturbed pose (default false: at
+    /// the true poses). The loop's depths are swept at the poses it is correcting, so they fit those poses;
+    /// this trains the pose net on that.
+    #[serde(default)]
+    pub sweep_at_init_pose: bool,
 }
 
 /// The origin of a sample's initial depths.
@@ -63,6 +68,7 @@ impl Default for InitNoise {
             reference_rotation: 0.02,
             reference_translation: 0.1,
             depth_source: InitDepth::Perturbed,
+            sweep_at_init_pose: false,
         }
     }
 }
@@ -238,16 +244,18 @@ fn perturb_depth(depth: &DepthMap, noise: &InitNoise, rng: &mut Rng) -> DepthMap
     }
 }
 
-/// [`InitDepth::PlaneSweep`] for the rendered views.
+/// [`InitDepth::PlaneSweep`] for the rendered views at `poses` (cam_from_world, one per view).
 fn swept_depths(
     rendered: &[RenderedView],
+    poses: &[Rigid3],
     camera: &PinholeCamera,
     seed: u64,
 ) -> Result<Vec<DepthMap>> {
     let frames = rendered
         .iter()
+        .zip(poses)
         .zip(0..)
-        .map(|(v, id)| {
+        .map(|((v, pose), id)| {
             let depths = v
                 .depth
                 .depth
@@ -262,7 +270,7 @@ fn swept_depths(
                 view_id: id,
                 name: String::new(),
                 camera: *camera,
-                cam_from_world: v.cam_from_world,
+                cam_from_world: *pose,
                 gray: v.image.to_gray(),
                 rgb: v.image.clone(),
                 depth_range,
@@ -293,6 +301,16 @@ fn swept_depths(
             )
         })
         .collect())
+}
+
+/// The reference's cam_from_world at which every source_from_reference is T_gt·ΔT (the initial poses
+/// without the sources' own noise): ΔT⁻¹·T_ref, ΔT's translation in network units of `scale`.
+fn reference_at_init_pose(reference: &Rigid3, correction: &PoseCorrection, scale: f64) -> Rigid3 {
+    let delta = Rigid3::new(
+        UnitQuaternion::from_matrix(&euler_sxyz(&correction.angles)),
+        correction.translation * scale,
+    );
+    delta.inverse() * *reference
 }
 
 /// The 2nd percentile of the valid depths ×0.8 (the frames' near depth, as `frame::depth_range`).
@@ -394,7 +412,13 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
             .iter()
             .map(|v| perturb_depth(&v.depth, noise, &mut rng))
             .collect(),
-        InitDepth::PlaneSweep => swept_depths(&rendered, &cam, seed)?,
+        InitDepth::PlaneSweep => {
+            let mut poses: Vec<Rigid3> = rendered.iter().map(|v| v.cam_from_world).collect();
+            if noise.sweep_at_init_pose {
+                poses[0] = reference_at_init_pose(&poses[0], &correction, scale);
+            }
+            swept_depths(&rendered, &poses, &cam, seed)?
+        }
     };
     let mut images = Vec::new();
     let mut gt_depths = Vec::new();
@@ -442,6 +466,19 @@ mod tests {
             let fixed = a.correction.apply(init);
             assert!((fixed.r - gt.r).norm() < 1e-9 && (fixed.t - gt.t).norm() < 1e-9);
         }
+        // The reference moved to ΔT⁻¹·T_ref sees its sources at the initial poses.
+        let (reference, source) = (
+            Rigid3::identity(),
+            Rigid3::exp(&nalgebra::Vector6::new(0.1, -0.2, 0.05, 0.3, 0.1, -0.4)),
+        );
+        let gt = relative_pose(&source, &reference, a.scale);
+        let moved = reference_at_init_pose(&reference, &a.correction, a.scale);
+        let init = relative_pose(&source, &moved, a.scale);
+        let want = RelPose {
+            r: gt.r * euler_sxyz(&a.correction.angles),
+            t: gt.r * a.correction.translation + gt.t,
+        };
+        assert!((init.r - want.r).norm() < 1e-9 && (init.t - want.t).norm() < 1e-9);
         // Normalised: the reference's near depth is at 1.1 network units.
         let d = a.gt_depths[0]
             .flatten_all()
