@@ -168,6 +168,14 @@ pub struct PoseNet {
     config: PoseNetConfig,
 }
 
+/// The photometric channel's inputs at full resolution: grey images and the reference depth.
+struct PhotoInputs {
+    reference: Vec<f32>,
+    sources: Vec<Vec<f32>>,
+    depth: Vec<f32>,
+    size: (usize, usize),
+}
+
 /// A source's photometric P-CV channels and their means per hypothesis.
 struct PosePhotometric {
     /// `1 x 1 x N x h x w` rotation and translation channels.
@@ -294,17 +302,18 @@ impl PoseNet {
         adaptive_avg_pool3d_depth(&x, self.config.bins)
     }
 
-    /// The photometric channels of one source (`reference`, `source`: grey at the depth's size).
+    /// The photometric channels of source `si`, pooled to the feature size `(h, w)`.
     fn photometric(
         &self,
-        (reference, source): (&[f32], &[f32]),
-        depth: &[f32],
-        (hf, wf): (usize, usize),
+        inputs: &PhotoInputs,
+        si: usize,
         (h, w): (usize, usize),
         k: &Matrix3<f64>,
         (rot_hyp, tr_hyp): (&[RelPose], &[RelPose]),
         dev: &candle_core::Device,
     ) -> Result<PosePhotometric> {
+        let (reference, depth, (hf, wf)) = (&inputs.reference, &inputs.depth, inputs.size);
+        let source = &inputs.sources[si];
         if source.len() != reference.len() || depth.len() != reference.len() {
             candle_core::bail!(
                 "pose net: the photometric channel needs the images at the depth's size"
@@ -387,13 +396,12 @@ impl PoseNet {
                     candle_core::bail!("pose net: one image per source needed");
                 }
                 let (_, _, hf, wf) = ref_depth.dims4()?;
-                let grey_sources = sources.iter().map(gray_of).collect::<Result<Vec<_>>>()?;
-                Some((
-                    gray_of(reference)?,
-                    grey_sources,
-                    ref_depth.flatten_all()?.to_vec1::<f32>()?,
-                    (hf, wf),
-                ))
+                Some(PhotoInputs {
+                    reference: gray_of(reference)?,
+                    sources: sources.iter().map(gray_of).collect::<Result<Vec<_>>>()?,
+                    depth: ref_depth.flatten_all()?.to_vec1::<f32>()?,
+                    size: (hf, wf),
+                })
             }
         };
         let (_, _, hs, ws) = ref_feat.dims4()?;
@@ -427,15 +435,9 @@ impl PoseNet {
                 .collect();
             let photo = match &photo_in {
                 None => None,
-                Some((reference, sources, d, size)) => Some(self.photometric(
-                    (reference, &sources[si]),
-                    d,
-                    *size,
-                    (hs, ws),
-                    k,
-                    (&rot_hyp, &tr_hyp),
-                    dev,
-                )?),
+                Some(inputs) => {
+                    Some(self.photometric(inputs, si, (hs, ws), k, (&rot_hyp, &tr_hyp), dev)?)
+                }
             };
             let with_photo = |v: Tensor, channel: Option<&Tensor>| match channel {
                 Some(c) => Tensor::cat(&[&v, c], 1),
