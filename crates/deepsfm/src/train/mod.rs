@@ -20,7 +20,7 @@ use crate::error::{Error, Result};
 use crate::nn::fill::fill_holes;
 use crate::nn::pose_net::euler_sxyz;
 use crate::nn::weights::{read_state_dict, save_weights, varmap_tensors};
-use crate::nn::{NetConfig, Networks};
+use crate::nn::{DepthNet, DepthNetOutput, NetConfig, Networks};
 use data::{make_sample, training_seed, validation_seed, DataOptions, Sample};
 
 /// Which subnet(s) a run trains (the official code trains them separately).
@@ -333,20 +333,7 @@ impl Trainer {
             .iter()
             .map(|i| net.features(i))
             .collect::<candle_core::Result<_>>()?;
-        let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
-        let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
-        let pass = |ref_depth: &Tensor| {
-            net.forward_features(
-                &feats[0],
-                Some(ref_depth),
-                &feats[1..],
-                &s.init_depths[1..],
-                &s.k,
-                &poses,
-                (h, w),
-                Some((&s.images[0], &s.images[1..])),
-            )
-        };
+        let pass = |ref_depth: &Tensor| depth_forward(net, s, &feats, ref_depth);
         let out = if unroll {
             pass(&pass(&s.init_depths[0])?.depth.detach())?
         } else {
@@ -553,6 +540,28 @@ impl Trainer {
     }
 }
 
+/// The depth subnet on sample `s` from its features `feats` (reference first) and the reference depth
+/// `ref_depth`, with the sources' initial depths and the true poses.
+fn depth_forward(
+    net: &DepthNet,
+    s: &Sample,
+    feats: &[Tensor],
+    ref_depth: &Tensor,
+) -> candle_core::Result<DepthNetOutput> {
+    let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
+    let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
+    net.forward_features(
+        &feats[0],
+        Some(ref_depth),
+        &feats[1..],
+        &s.init_depths[1..],
+        &s.k,
+        &poses,
+        (h, w),
+        Some((&s.images[0], &s.images[1..])),
+    )
+}
+
 /// The pose subnet on a sample's initial state.
 fn pose_forward(nets: &Networks, s: &Sample) -> candle_core::Result<crate::nn::PoseNetOutput> {
     let net = &nets.pose;
@@ -630,18 +639,8 @@ pub fn validate_sample(nets: &Networks, s: &Sample) -> candle_core::Result<Valid
         .iter()
         .map(|i| Ok(net.features(i)?.detach()))
         .collect::<candle_core::Result<_>>()?;
-    let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
+    let out = depth_forward(net, s, &feats, &s.init_depths[0])?;
     let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
-    let out = net.forward_features(
-        &feats[0],
-        Some(&s.init_depths[0]),
-        &feats[1..],
-        &s.init_depths[1..],
-        &s.k,
-        &poses,
-        (h, w),
-        Some((&s.images[0], &s.images[1..])),
-    )?;
     let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
     let (pred, gt, init) = (
         flat(&out.depth)?,
