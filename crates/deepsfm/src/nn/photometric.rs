@@ -247,6 +247,20 @@ pub(crate) mod tests {
         }
     }
 
+    /// Each slice's mean over the pixels every hypothesis sees on the 48x64 plane (the left part of the reference
+    /// leaves the source).
+    fn inner_means(v: &[f32], (h, w): (usize, usize)) -> Vec<f32> {
+        v.chunks(h * w)
+            .map(|slice| {
+                let inner: Vec<f32> = (0..h * w)
+                    .filter(|i| i % w >= 16 && i % w < 60 && i / w >= 4 && i / w < 44)
+                    .map(|i| slice[i])
+                    .collect();
+                inner.iter().sum::<f32>() / inner.len() as f32
+            })
+            .collect()
+    }
+
     #[test]
     fn the_true_depth_scores_best() {
         let size = (48, 64);
@@ -256,18 +270,7 @@ pub(crate) mod tests {
         let centre = vec![2.1f32; n];
         let factors = [0.8, 0.9, 1.0 / 1.05, 1.0, 1.1, 1.2];
         let v = zncc_volume(&r, &s, size, &centre, &factors, &k, &pose, 3);
-        let mean = |l: usize| {
-            let slice = &v[l * n..(l + 1) * n];
-            // The pixels every hypothesis sees (the left part of the reference leaves the source).
-            let inner: Vec<f32> = (0..n)
-                .filter(|i| {
-                    i % size.1 >= 16 && i % size.1 < 60 && i / size.1 >= 4 && i / size.1 < 44
-                })
-                .map(|i| slice[i])
-                .collect();
-            inner.iter().sum::<f32>() / inner.len() as f32
-        };
-        let scores: Vec<f32> = (0..factors.len()).map(mean).collect();
+        let scores = inner_means(&v, size);
         assert!(scores[2] > 0.99, "{scores:?}");
         for (l, s) in scores.iter().enumerate() {
             if l != 2 {
@@ -298,17 +301,7 @@ pub(crate) mod tests {
             },
         ];
         let v = zncc_pose_volume(&r, &s, size, &depth, &hypotheses, &k, 3);
-        let inner = |l: usize| {
-            let slice = &v[l * n..(l + 1) * n];
-            let vals: Vec<f32> = (0..n)
-                .filter(|i| {
-                    i % size.1 >= 16 && i % size.1 < 60 && i / size.1 >= 4 && i / size.1 < 44
-                })
-                .map(|i| slice[i])
-                .collect();
-            vals.iter().sum::<f32>() / vals.len() as f32
-        };
-        let scores: Vec<f32> = (0..hypotheses.len()).map(inner).collect();
+        let scores = inner_means(&v, size);
         assert!(scores[0] > 0.99, "{scores:?}");
         for s in &scores[1..] {
             assert!(*s < scores[0] - 0.03, "{scores:?}");
