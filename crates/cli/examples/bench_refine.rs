@@ -201,8 +201,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             })
             .collect()
     };
-    println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage | abs_rel on the pixels it shares with the sweep: it / sweep (coverage) |");
-    println!("|---|---|---|---|---|---|");
+    // At equal coverage: the initial sweep with its holes push-pull filled (what the learned net is centred
+    // on), scored on iteration k's pixels.
+    let filled: Vec<DepthMap> = out.history[0]
+        .iter()
+        .map(|d| DepthMap {
+            depth: sfm_deepsfm::nn::fill::fill_holes(&d.depth, d.width as usize, d.height as usize)
+                .unwrap_or_else(|| d.depth.clone()),
+            ..d.clone()
+        })
+        .collect();
+    println!("| iteration | abs_rel | log-RMSE | delta < 1.25 | coverage | abs_rel on the pixels it shares with the sweep: it / sweep (coverage) | the sweep with its holes filled, on its pixels |");
+    println!("|---|---|---|---|---|---|---|");
     for k in [0usize, 1, 2, 4, 6]
         .into_iter()
         .filter(|k| *k <= iterations)
@@ -221,8 +231,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             ),
             _ => "-".to_string(),
         };
+        let filled_here = sfm::eval::depth_scores(&on_common_pixels(&filled, hk), &truths, 1.0)
+            .map_or("-".to_string(), |f| format!("{:.4}", f.median_scaled.abs_rel));
         println!(
-            "| {} | {:.4} | {:.4} | {:.4} | {:.3} | {same} |",
+            "| {} | {:.4} | {:.4} | {:.4} | {:.3} | {same} | {filled_here} |",
             if k == 0 {
                 "initial sweep".to_string()
             } else {

@@ -4,7 +4,7 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--from WEIGHTS]
+//!         [--zncc-radius R] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -14,7 +14,8 @@
 //! full-resolution photometric channel with (2R+1)² windows (`DepthNetConfig::zncc_radius`), `--pose-zncc-radius R` the pose net
 //! (`PoseNetConfig::zncc_radius`). `--size` sets the sample size (default 160x128), `--focal` the focal
 //! length's range in widths (default 0.7,1.1); `--unroll P` trains that fraction of depth steps on the
-//! net's second pass from its own output; `--from` starts from a weights file's values with a fresh optimiser
+//! net's second pass from its own output, `--unroll-passes N` on a pass after 1..=N detached passes of its
+//! own (default 1); `--from` starts from a weights file's values with a fresh optimiser
 //! (fine-tuning).
 //!
 //! Writes OUT (weights only, with the validation figures and sample options in its metadata), OUT.ckpt (weights + optimiser
@@ -196,6 +197,9 @@ fn main() {
     }
     if let Some(s) = get("--unroll") {
         options.unroll_fraction = s.parse().expect("--unroll FRACTION");
+    }
+    if let Some(s) = get("--unroll-passes") {
+        options.unroll_passes = s.parse().expect("--unroll-passes N");
     }
     if let Some(s) = get("--source-rotation") {
         options.data.noise.source_rotation = s.parse().expect("--source-rotation RAD");

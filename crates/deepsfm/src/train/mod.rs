@@ -65,6 +65,9 @@ pub struct TrainOptions {
     /// Fraction of depth steps whose reference depth is the net's own output on the sample's initial
     /// depth, detached (default 0): what the second and later loop iterations are given.
     pub unroll_fraction: f64,
+    /// Most detached passes before the trained pass on an unrolled step, drawn uniformly from
+    /// 1..=`unroll_passes` (default 1): pass k + 1 is what loop iteration k + 1 is given.
+    pub unroll_passes: usize,
 }
 
 impl Default for TrainOptions {
@@ -87,6 +90,7 @@ impl Default for TrainOptions {
             validation_samples: 12,
             repeat_sample: false,
             unroll_fraction: 0.0,
+            unroll_passes: 1,
         }
     }
 }
@@ -325,8 +329,22 @@ impl Trainer {
         o.learning_rate * (o.final_lr_fraction + (1.0 - o.final_lr_fraction) * cos)
     }
 
-    /// The depth loss on `s`; with `unroll`, on the net's second pass from its own (detached) output.
-    fn depth_loss(&self, s: &Sample, unroll: bool) -> candle_core::Result<Tensor> {
+    /// Detached passes before the trained pass of depth step `t`: 0, or with probability
+    /// `unroll_fraction` uniform in 1..=`unroll_passes`.
+    fn unrolled_passes(&self, t: usize) -> usize {
+        let o = &self.options;
+        let mut coin = Rng::derive(o.seed ^ UNROLL_STREAM, t as u64);
+        if o.unroll_fraction > 0.0 && coin.uniform() < o.unroll_fraction {
+            let most = o.unroll_passes.max(1);
+            1 + ((coin.uniform() * most as f64) as usize).min(most - 1)
+        } else {
+            0
+        }
+    }
+
+    /// The depth loss on `s`, on the pass after `unroll` detached passes (each from the previous pass's
+    /// output; the first from the sample's initial depth).
+    fn depth_loss(&self, s: &Sample, unroll: usize) -> candle_core::Result<Tensor> {
         let net = &self.nets.depth;
         let feats: Vec<Tensor> = s
             .images
@@ -334,11 +352,11 @@ impl Trainer {
             .map(|i| net.features(i))
             .collect::<candle_core::Result<_>>()?;
         let pass = |ref_depth: &Tensor| depth_forward(net, s, &feats, ref_depth);
-        let out = if unroll {
-            pass(&pass(&s.init_depths[0])?.depth.detach())?
-        } else {
-            pass(&s.init_depths[0])?
-        };
+        let mut ref_depth = s.init_depths[0].clone();
+        for _ in 0..unroll {
+            ref_depth = pass(&ref_depth)?.depth.detach();
+        }
+        let out = pass(&ref_depth)?;
         let mask = depth_mask(&s.gt_depths[0], &self.options.config)?;
         let beta = self.options.huber_beta;
         (huber_masked(&out.depth0, &s.gt_depths[0], &mask, beta)? * 0.7)?
@@ -392,12 +410,7 @@ impl Trainer {
         let sample =
             sample.ok_or_else(|| Error::Invalid(format!("step {t}: no renderable sample")))?;
         let (loss, depth_step) = match which {
-            TrainNet::Depth => {
-                let unroll = self.options.unroll_fraction > 0.0
-                    && Rng::derive(self.options.seed ^ UNROLL_STREAM, t as u64).uniform()
-                        < self.options.unroll_fraction;
-                (self.depth_loss(&sample, unroll), true)
-            }
+            TrainNet::Depth => (self.depth_loss(&sample, self.unrolled_passes(t)), true),
             _ => (self.pose_loss(&sample), false),
         };
         let loss = loss.map_err(cerr)?;
@@ -749,6 +762,38 @@ mod tests {
         let first = losses[..2].iter().sum::<f64>() / 2.0;
         let last = losses[6..].iter().sum::<f64>() / 2.0;
         assert!(last < 0.8 * first, "losses {losses:?}");
+    }
+
+    #[test]
+    fn unrolled_steps_draw_one_to_the_most_passes_each_further_pass_from_the_last() {
+        let t = Trainer::new(TrainOptions {
+            net: TrainNet::Depth,
+            unroll_fraction: 0.5,
+            unroll_passes: 3,
+            ..small()
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
+        let mut counts = [0usize; 4];
+        for step in 1..=400 {
+            counts[t.unrolled_passes(step)] += 1;
+        }
+        // Half the steps plain, the rest spread over 1, 2 and 3 passes (binomial 3-sigma bounds).
+        assert!((170..=230).contains(&counts[0]), "{counts:?}");
+        for &c in &counts[1..] {
+            assert!((40..=95).contains(&c), "{counts:?}");
+        }
+        // A further pass starts from the previous pass's output, so the loss changes with each.
+        let s = make_sample(training_seed(1, 8), &t.options.data, &t.device)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let loss = |n: usize| -> f64 {
+            f64::from(
+                t.depth_loss(&s, n)
+                    .and_then(|l| l.to_scalar::<f32>())
+                    .unwrap_or_else(|e| panic!("{e}")),
+            )
+        };
+        let (l1, l2) = (loss(1), loss(2));
+        assert!((l1 - l2).abs() > 1e-5 * l1, "{l1} vs {l2}");
     }
 
     #[test]
