@@ -232,7 +232,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             _ => "-".to_string(),
         };
         let filled_here = sfm::eval::depth_scores(&on_common_pixels(&filled, hk), &truths, 1.0)
-            .map_or("-".to_string(), |f| format!("{:.4}", f.median_scaled.abs_rel));
+            .map_or("-".to_string(), |f| {
+                format!("{:.4}", f.median_scaled.abs_rel)
+            });
         println!(
             "| {} | {:.4} | {:.4} | {:.4} | {:.3} | {same} | {filled_here} |",
             if k == 0 {

@@ -4,7 +4,7 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--from WEIGHTS]
+//!         [--zncc-radius R] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -15,7 +15,8 @@
 //! (`PoseNetConfig::zncc_radius`). `--size` sets the sample size (default 160x128), `--focal` the focal
 //! length's range in widths (default 0.7,1.1); `--unroll P` trains that fraction of depth steps on the
 //! net's second pass from its own output, `--unroll-passes N` on a pass after 1..=N detached passes of its
-//! own (default 1); `--from` starts from a weights file's values with a fresh optimiser
+//! own (default 1); `--precise F,S` sets the swept pixels of that fraction of samples to the truth with an
+//! error of up to S (default 0.01; `InitNoise::precise_fraction`); `--from` starts from a weights file's values with a fresh optimiser
 //! (fine-tuning).
 //!
 //! Writes OUT (weights only, with the validation figures and sample options in its metadata), OUT.ckpt (weights + optimiser
@@ -197,6 +198,18 @@ fn main() {
     }
     if let Some(s) = get("--unroll") {
         options.unroll_fraction = s.parse().expect("--unroll FRACTION");
+    }
+    if let Some(s) = get("--precise") {
+        // FRACTION[,SIGMA]: that fraction of sweep samples gets the truth at the swept pixels.
+        let mut it = s.split(',');
+        let noise = &mut options.data.noise;
+        noise.precise_fraction = it
+            .next()
+            .and_then(|x| x.parse().ok())
+            .expect("--precise F[,S]");
+        if let Some(x) = it.next() {
+            noise.precise_sigma = x.parse().expect("--precise F,SIGMA");
+        }
     }
     if let Some(s) = get("--unroll-passes") {
         options.unroll_passes = s.parse().expect("--unroll-passes N");

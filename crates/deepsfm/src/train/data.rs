@@ -45,6 +45,19 @@ pub struct InitNoise {
     /// this trains the pose net on that.
     #[serde(default)]
     pub sweep_at_init_pose: bool,
+    /// With [`InitDepth::PlaneSweep`], the fraction of samples (default 0) whose swept pixels are set to
+    /// the truth with a smooth multiplicative error of standard deviation uniform in 0–`precise_sigma`,
+    /// the sweep's holes kept: inputs as precise as the loop gives on finely textured scenes (the facade's
+    /// sweep is at 0.6 %), where a pass must keep what it is given.
+    #[serde(default)]
+    pub precise_fraction: f64,
+    /// See `precise_fraction` (default 0.01).
+    #[serde(default = "default_precise_sigma")]
+    pub precise_sigma: f64,
+}
+
+fn default_precise_sigma() -> f64 {
+    0.01
 }
 
 /// The origin of a sample's initial depths.
@@ -69,6 +82,8 @@ impl Default for InitNoise {
             reference_translation: 0.1,
             depth_source: InitDepth::Perturbed,
             sweep_at_init_pose: false,
+            precise_fraction: 0.0,
+            precise_sigma: default_precise_sigma(),
         }
     }
 }
@@ -241,6 +256,33 @@ fn perturb_depth(depth: &DepthMap, noise: &InitNoise, rng: &mut Rng) -> DepthMap
         width: depth.width,
         height: depth.height,
         depth: out,
+    }
+}
+
+/// Seed stream of [`InitNoise::precise_fraction`], apart from the sample's.
+const PRECISE_STREAM: u64 = 0x7072_6563_6973_65;
+
+/// `swept`'s valid pixels set to `truth` times a smooth error of standard deviation `sigma`; its holes,
+/// and pixels without a true depth, are holes.
+fn precise_depth(swept: &DepthMap, truth: &DepthMap, sigma: f64, rng: &mut Rng) -> DepthMap {
+    let (w, h) = (truth.width as usize, truth.height as usize);
+    let err = smooth_noise(w, h, 6, rng);
+    let depth = swept
+        .depth
+        .iter()
+        .zip(&truth.depth)
+        .zip(&err)
+        .map(|((&s, &t), &e)| {
+            if DepthMap::is_valid_value(s) && DepthMap::is_valid_value(t) {
+                (f64::from(t) * (1.0 + sigma * e).max(0.5)) as f32
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    DepthMap {
+        depth,
+        ..truth.clone()
     }
 }
 
@@ -417,7 +459,19 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
             if noise.sweep_at_init_pose {
                 poses[0] = reference_at_init_pose(&poses[0], &correction, scale);
             }
-            swept_depths(&rendered, &poses, &cam, seed)?
+            let swept = swept_depths(&rendered, &poses, &cam, seed)?;
+            // Its own stream, so that samples without it are unchanged.
+            let mut coin = Rng::derive(seed, PRECISE_STREAM);
+            if noise.precise_fraction > 0.0 && coin.uniform() < noise.precise_fraction {
+                let sigma = coin.range(0.0, noise.precise_sigma);
+                swept
+                    .iter()
+                    .zip(&rendered)
+                    .map(|(d, v)| precise_depth(d, &v.depth, sigma, &mut coin))
+                    .collect()
+            } else {
+                swept
+            }
         }
     };
     let mut images = Vec::new();
@@ -542,5 +596,35 @@ mod tests {
         // Measured: coverage 0.764, abs_rel 0.0236 on this sample.
         assert!(coverage > 0.65 && coverage < 0.9, "coverage {coverage}");
         assert!(abs_rel < 0.035, "abs_rel {abs_rel}");
+
+        // A precise sample keeps the sweep's holes and is within the given error where it has a depth.
+        let precise = DataOptions {
+            noise: InitNoise {
+                precise_fraction: 1.0,
+                precise_sigma: 0.01,
+                ..options.noise
+            },
+            ..options
+        };
+        let p = make_sample(validation_seed(0), &precise, &Device::Cpu)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let p_init = values(&p.init_depths[0]);
+        assert_eq!(values(&p.gt_depths[0]), gt);
+        let mut n = 0usize;
+        let mut err = 0.0;
+        for ((d, s), g) in p_init.iter().zip(&init).zip(&gt) {
+            assert_eq!(*d > 0.0, *s > 0.0 && *g > 0.0);
+            if *d > 0.0 {
+                n += 1;
+                err += f64::from((d - g).abs() / g);
+            }
+        }
+        let precise_abs_rel = err / n as f64;
+        // Measured: 0.00414.
+        assert!(precise_abs_rel < 0.006, "precise abs_rel {precise_abs_rel}");
+        assert!(
+            precise_abs_rel < 0.5 * abs_rel,
+            "{precise_abs_rel} vs {abs_rel}"
+        );
     }
 }
