@@ -9,6 +9,10 @@ rm -rf "$out" && mkdir -p "$out"
 if [ ! -d target/gltf-validator/node_modules/gltf-validator ]; then
     npm install --silent --no-audit --no-fund --prefix target/gltf-validator gltf-validator@2.0.0-dev.3.10 > /dev/null
 fi
-# The test profile: CI has built it already (.ci/run).
-cargo run -q --profile test -p sfm-fusion --example write_gltf_samples -- "$out"
+# WRITE_GLTF_SAMPLES: an already built write_gltf_samples (CI passes the test build's).
+if [ -n "${WRITE_GLTF_SAMPLES:-}" ]; then
+    "$WRITE_GLTF_SAMPLES" "$out"
+else
+    cargo run -q -p sfm-fusion --example write_gltf_samples -- "$out"
+fi
 NODE_PATH=target/gltf-validator/node_modules node scripts/validate_gltf.js "$out"/*.glb "$out"/*.gltf
