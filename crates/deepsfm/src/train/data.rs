@@ -260,7 +260,7 @@ fn perturb_depth(depth: &DepthMap, noise: &InitNoise, rng: &mut Rng) -> DepthMap
 }
 
 /// Seed stream of [`InitNoise::precise_fraction`], apart from the sample's.
-const PRECISE_STREAM: u64 = 0x7072_6563_6973_65;
+const PRECISE_STREAM: u64 = 0x0070_7265_6369_7365;
 
 /// `swept`'s valid pixels set to `truth` times a smooth error of standard deviation `sigma`; its holes,
 /// and pixels without a true depth, are holes.
