@@ -240,41 +240,27 @@ fn perturb_depth(depth: &DepthMap, noise: &InitNoise, rng: &mut Rng) -> DepthMap
     let mut sorted = holes.clone();
     sorted.sort_by(f64::total_cmp);
     let cut = sorted[((noise.hole_fraction.clamp(0.0, 1.0)) * (sorted.len() - 1) as f64) as usize];
-    let out = depth
-        .depth
-        .iter()
-        .enumerate()
-        .map(|(i, &d)| {
-            if d <= 0.0 || (noise.hole_fraction > 0.0 && holes[i] < cut) {
-                0.0
-            } else {
-                (f64::from(d) * (1.0 + noise.depth_sigma * err[i]).max(0.2)) as f32
-            }
-        })
-        .collect();
-    DepthMap {
-        width: depth.width,
-        height: depth.height,
-        depth: out,
-    }
+    scaled_by_error(depth, &err, noise.depth_sigma, |i| {
+        noise.hole_fraction <= 0.0 || holes[i] >= cut
+    })
 }
 
-/// Seed stream of [`InitNoise::precise_fraction`], apart from the sample's.
-const PRECISE_STREAM: u64 = 0x0070_7265_6369_7365;
-
-/// `swept`'s valid pixels set to `truth` times a smooth error of standard deviation `sigma`; its holes,
-/// and pixels without a true depth, are holes.
-fn precise_depth(swept: &DepthMap, truth: &DepthMap, sigma: f64, rng: &mut Rng) -> DepthMap {
-    let (w, h) = (truth.width as usize, truth.height as usize);
-    let err = smooth_noise(w, h, 6, rng);
-    let depth = swept
+/// `truth` times (1 + `sigma`·`err`) (floored at 0.2) where it has a depth and `keep(pixel)`; elsewhere
+/// holes.
+fn scaled_by_error(
+    truth: &DepthMap,
+    err: &[f64],
+    sigma: f64,
+    keep: impl Fn(usize) -> bool,
+) -> DepthMap {
+    let depth = truth
         .depth
         .iter()
-        .zip(&truth.depth)
-        .zip(&err)
-        .map(|((&s, &t), &e)| {
-            if DepthMap::is_valid_value(s) && DepthMap::is_valid_value(t) {
-                (f64::from(t) * (1.0 + sigma * e).max(0.5)) as f32
+        .zip(err)
+        .enumerate()
+        .map(|(i, (&d, &e))| {
+            if DepthMap::is_valid_value(d) && keep(i) {
+                (f64::from(d) * (1.0 + sigma * e).max(0.2)) as f32
             } else {
                 0.0
             }
@@ -284,6 +270,21 @@ fn precise_depth(swept: &DepthMap, truth: &DepthMap, sigma: f64, rng: &mut Rng) 
         depth,
         ..truth.clone()
     }
+}
+
+/// Seed stream of [`InitNoise::precise_fraction`], apart from the sample's.
+const PRECISE_STREAM: u64 = 0x0070_7265_6369_7365;
+
+/// `swept`'s valid pixels set to `truth` times a smooth error of standard deviation `sigma`; its holes,
+/// and pixels without a true depth, are holes.
+fn precise_depth(swept: &DepthMap, truth: &DepthMap, sigma: f64, rng: &mut Rng) -> DepthMap {
+    let err = smooth_noise(truth.width as usize, truth.height as usize, 6, rng);
+    scaled_by_error(truth, &err, sigma, |i| {
+        swept
+            .depth
+            .get(i)
+            .is_some_and(|&d| DepthMap::is_valid_value(d))
+    })
 }
 
 /// [`InitDepth::PlaneSweep`] for the rendered views at `poses` (cam_from_world, one per view).
