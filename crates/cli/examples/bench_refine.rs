@@ -9,7 +9,7 @@
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
 //! `--local-hypotheses N`.
-//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses [--pose-temperature T]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
+//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses [--pose-depth-profile STEPS,LOG_RANGE]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -116,6 +116,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
+    // `--pose-depth-profile STEPS,LOG_RANGE`: score each pose hypothesis at its best depth scale.
+    if let (Some(pose), Some(spec)) = (
+        options.pose.as_mut(),
+        arg(&args, "--pose-depth-profile", String::new())
+            .split_once(',')
+            .and_then(|(n, r)| Some((n.parse::<usize>().ok()?, r.parse::<f64>().ok()?))),
+    ) {
+        pose.depth_profile = sfm_deepsfm::DepthProfile {
+            steps: spec.0,
+            log_range: spec.1,
+        };
+    }
     // Ablations of the classical iteration: its geometric weight, and its readout.
     options.sweep.geometric_weight = arg(&args, "--geo-weight", options.sweep.geometric_weight);
     if arg(&args, "--readout", "wta".to_string()) == "soft" {

@@ -23,7 +23,7 @@ pub use cost_volume::{
 };
 pub use error::{Error, Result};
 pub use frame::{depth_range, frames_from_reconstruction, select_sources, undistort_resize, Frame};
-pub use pose_volume::{refine_pose, PoseSearchOptions, PoseUpdate};
+pub use pose_volume::{refine_pose, DepthProfile, PoseSearchOptions, PoseUpdate};
 pub use refine::{
     refine, refine_with, refine_with_progress, Aggregator, IterationReport, RefineOptions,
     RefineOutput,

@@ -6,7 +6,8 @@
 //! geometric term `|z_source(X) - D_source(x)| / z` as in the D-CV. Instead of the paper's full 6-D grid
 //! (P hypotheses scored by a network), the classical search scores one axis at a time (a 1-D slice of the
 //! volume), takes the soft-argmin over the slice, and repeats with shrinking ranges; the result is kept only if
-//! it lowers the total cost.
+//! it lowers the total cost. With a [`DepthProfile`] each patch is scored at the best of a few scales of its
+//! depth (a profile likelihood over depth), so a depth swept at the wrong pose does not pin the pose there.
 
 use nalgebra::{Vector3, Vector6};
 use sfm_core::{DepthMap, Rigid3};
@@ -34,6 +35,38 @@ pub struct PoseSearchOptions {
     pub geometric_weight: f64,
     /// Relative depth difference at which the geometric term saturates (default 0.05).
     pub geometric_tau: f64,
+    /// Depths each hypothesis is scored at (default: the current depth and +-2 %, 3 scales).
+    pub depth_profile: DepthProfile,
+}
+
+/// Scales of a patch's depths at which a pose hypothesis is scored; the lowest cost counts (a profile over
+/// depth). At the current depth only, the depth that was swept at the current pose favours that pose; scored
+/// at its best depth, a hypothesis is judged by what depth cannot explain, the offset across the epipolar
+/// lines.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DepthProfile {
+    /// Scales per patch (odd; 1 = the current depth only).
+    pub steps: usize,
+    /// Largest log-scale: the scales are e^o for o evenly spaced in +-`log_range`.
+    pub log_range: f64,
+}
+
+impl DepthProfile {
+    /// The current depth only.
+    pub const CURRENT: Self = Self {
+        steps: 1,
+        log_range: 0.0,
+    };
+
+    fn scales(&self) -> Vec<f64> {
+        let m = self.steps.max(1) | 1;
+        if m == 1 {
+            return vec![1.0];
+        }
+        (0..m)
+            .map(|k| (self.log_range * (2.0 * k as f64 / (m - 1) as f64 - 1.0)).exp())
+            .collect()
+    }
 }
 
 impl Default for PoseSearchOptions {
@@ -48,6 +81,10 @@ impl Default for PoseSearchOptions {
             temperature: 0.005,
             geometric_weight: 0.5,
             geometric_tau: 0.05,
+            depth_profile: DepthProfile {
+                steps: 3,
+                log_range: 0.02,
+            },
         }
     }
 }
@@ -106,7 +143,80 @@ fn sample(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> Option<f32> {
     )
 }
 
-/// Mean cost of the reference posed at `cam_from_world` against the sources.
+/// Photometric cost `1 - ZNCC` (2 when too few pixels project) and saturated geometric term (`None` when the
+/// centre has no source depth) of the patch at `(x, y)`, its depths scaled by `scale`, in one source.
+#[allow(clippy::too_many_arguments)]
+fn patch_cost(
+    reference: &Frame,
+    depth: &DepthMap,
+    source_from_ref: &Rigid3,
+    src: &Frame,
+    src_depth: &DepthMap,
+    (x, y): (usize, usize),
+    scale: f64,
+    options: &PoseSearchOptions,
+) -> (f64, Option<f64>) {
+    let c = reference.camera;
+    let w = depth.width as usize;
+    let r = options.patch_radius as i64;
+    let rm = source_from_ref.rotation_matrix();
+    let t = source_from_ref.translation;
+    let cs = src.camera;
+    let (sw, sh) = (src.gray.width as usize, src.gray.height as usize);
+    let mut a = Vec::with_capacity(25);
+    let mut b = Vec::with_capacity(25);
+    let mut geo = None;
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let (xx, yy) = ((x as i64 + dx) as usize, (y as i64 + dy) as usize);
+            let d = f64::from(depth.depth[yy * w + xx]) * scale;
+            if d <= 0.0 {
+                continue;
+            }
+            let p = Vector3::new(
+                (xx as f64 + 0.5 - c.cx) / c.fx * d,
+                (yy as f64 + 0.5 - c.cy) / c.fy * d,
+                d,
+            );
+            let q = rm * p + t;
+            if q.z <= 1e-9 {
+                continue;
+            }
+            let (u, v) = (cs.fx * q.x / q.z + cs.cx, cs.fy * q.y / q.z + cs.cy);
+            let Some(val) = sample(&src.gray.data, sw, sh, u, v) else {
+                continue;
+            };
+            a.push(reference.gray.data[yy * w + xx]);
+            b.push(val);
+            if dx == 0 && dy == 0 {
+                let (ui, vi) = (u as u32, v as u32);
+                if ui < src_depth.width && vi < src_depth.height {
+                    if let Some(zs) = src_depth.get(ui, vi) {
+                        let rel_err = (q.z - f64::from(zs)).abs() / q.z / options.geometric_tau;
+                        geo = Some(rel_err.min(1.0));
+                    }
+                }
+            }
+        }
+    }
+    let photometric = if a.len() >= 9 {
+        let n = a.len() as f32;
+        let (ma, mb) = (a.iter().sum::<f32>() / n, b.iter().sum::<f32>() / n);
+        let (mut sab, mut saa, mut sbb) = (0.0f32, 0.0f32, 0.0f32);
+        for (p, q) in a.iter().zip(&b) {
+            sab += (p - ma) * (q - mb);
+            saa += (p - ma) * (p - ma);
+            sbb += (q - mb) * (q - mb);
+        }
+        1.0 - f64::from(sab / (saa * sbb + 1e-12).sqrt())
+    } else {
+        2.0
+    };
+    (photometric, geo)
+}
+
+/// Mean cost of the reference posed at `cam_from_world` against the sources: per patch, the lowest over the
+/// depth profile's scales of its cost summed over the sources.
 fn cost(
     reference: &Frame,
     depth: &DepthMap,
@@ -115,78 +225,31 @@ fn cost(
     samples: &Samples,
     options: &PoseSearchOptions,
 ) -> f64 {
-    let c = reference.camera;
-    let w = depth.width as usize;
-    let r = options.patch_radius as i64;
+    if sources.is_empty() || samples.centers.is_empty() {
+        return f64::INFINITY;
+    }
     let world_from_ref = cam_from_world.inverse();
+    let rels: Vec<Rigid3> = sources
+        .iter()
+        .map(|(src, _)| src.cam_from_world * world_from_ref)
+        .collect();
+    let scales = options.depth_profile.scales();
     let mut total = 0.0;
-    let mut count = 0.0;
-    for (src, src_depth) in sources {
-        let rel = src.cam_from_world * world_from_ref;
-        let rm = rel.rotation_matrix();
-        let t = rel.translation;
-        let cs = src.camera;
-        let (sw, sh) = (src.gray.width as usize, src.gray.height as usize);
-        for &(x, y) in &samples.centers {
-            let mut a = Vec::with_capacity(25);
-            let mut b = Vec::with_capacity(25);
-            let mut geo = None;
-            for dy in -r..=r {
-                for dx in -r..=r {
-                    let (xx, yy) = ((x as i64 + dx) as usize, (y as i64 + dy) as usize);
-                    let d = f64::from(depth.depth[yy * w + xx]);
-                    if d <= 0.0 {
-                        continue;
-                    }
-                    let p = Vector3::new(
-                        (xx as f64 + 0.5 - c.cx) / c.fx * d,
-                        (yy as f64 + 0.5 - c.cy) / c.fy * d,
-                        d,
-                    );
-                    let q = rm * p + t;
-                    if q.z <= 1e-9 {
-                        continue;
-                    }
-                    let (u, v) = (cs.fx * q.x / q.z + cs.cx, cs.fy * q.y / q.z + cs.cy);
-                    let Some(val) = sample(&src.gray.data, sw, sh, u, v) else {
-                        continue;
-                    };
-                    a.push(reference.gray.data[yy * w + xx]);
-                    b.push(val);
-                    if dx == 0 && dy == 0 {
-                        let (ui, vi) = (u as u32, v as u32);
-                        if ui < src_depth.width && vi < src_depth.height {
-                            if let Some(zs) = src_depth.get(ui, vi) {
-                                let rel_err =
-                                    (q.z - f64::from(zs)).abs() / q.z / options.geometric_tau;
-                                geo = Some(rel_err.min(1.0));
-                            }
-                        }
-                    }
-                }
+    for &center in &samples.centers {
+        let mut best = f64::INFINITY;
+        for &scale in &scales {
+            let mut sum = 0.0;
+            for ((src, src_depth), rel) in sources.iter().zip(&rels) {
+                let (photometric, geo) = patch_cost(
+                    reference, depth, rel, src, src_depth, center, scale, options,
+                );
+                sum += photometric + options.geometric_weight * geo.unwrap_or(1.0);
             }
-            let photometric = if a.len() >= 9 {
-                let n = a.len() as f32;
-                let (ma, mb) = (a.iter().sum::<f32>() / n, b.iter().sum::<f32>() / n);
-                let (mut sab, mut saa, mut sbb) = (0.0f32, 0.0f32, 0.0f32);
-                for (p, q) in a.iter().zip(&b) {
-                    sab += (p - ma) * (q - mb);
-                    saa += (p - ma) * (p - ma);
-                    sbb += (q - mb) * (q - mb);
-                }
-                1.0 - f64::from(sab / (saa * sbb + 1e-12).sqrt())
-            } else {
-                2.0
-            };
-            total += photometric + options.geometric_weight * geo.unwrap_or(1.0);
-            count += 1.0;
+            best = best.min(sum);
         }
+        total += best;
     }
-    if count == 0.0 {
-        f64::INFINITY
-    } else {
-        total / count
-    }
+    total / (samples.centers.len() * sources.len()) as f64
 }
 
 /// What the pose search did for one frame.
@@ -306,8 +369,9 @@ mod tests {
                 at(&off)
             );
         }
-        // A 0.54 degree, 3 cm perturbation is partly undone in one call (measured 0.54 -> 0.34 degrees: the
-        // axis-wise search crawls along the rotation/translation valley, so the loop calls it every iteration).
+        // A 0.54 degree, 3 cm perturbation is partly undone in one call (measured 0.54 -> 0.33 degrees, 0.34
+        // without the depth profile: the axis-wise search crawls along the rotation/translation valley, so
+        // the loop calls it every iteration).
         let mut perturbed = frames[1].clone();
         perturbed.cam_from_world = Rigid3::new(
             nalgebra::UnitQuaternion::from_euler_angles(0.004, -0.008, 0.003),
@@ -321,5 +385,54 @@ mod tests {
             after < 0.7 * before,
             "rotation error {before} -> {after} deg"
         );
+    }
+
+    #[test]
+    fn a_depth_profile_scores_the_true_pose_at_a_scaled_depth_as_at_the_true_one() {
+        let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
+        let images = images_by_view(&rendered);
+        let frames = frames_from_reconstruction(&rec, &images, 320).unwrap();
+        let depths: Vec<DepthMap> = rendered.iter().map(|r| r.depth.clone()).collect();
+        let mut scaled = depths[1].clone();
+        for d in &mut scaled.depth {
+            *d *= 0.98;
+        }
+        let sources = [(&frames[0], &depths[0]), (&frames[2], &depths[2])];
+        let truth = frames[1].cam_from_world;
+        let current = PoseSearchOptions {
+            depth_profile: DepthProfile::CURRENT,
+            ..PoseSearchOptions::default()
+        };
+        let profiled = PoseSearchOptions {
+            depth_profile: DepthProfile {
+                steps: 5,
+                log_range: 0.04,
+            },
+            ..current
+        };
+        let samples = pick_samples(&frames[1], &depths[1], &current);
+        let at = |depth: &DepthMap, pose: &Rigid3, o: &PoseSearchOptions| {
+            cost(&frames[1], depth, pose, &sources, &samples, o)
+        };
+        let exact = at(&depths[1], &truth, &current);
+        let off = at(&scaled, &truth, &current);
+        let profile = at(&scaled, &truth, &profiled);
+        // A 2 % depth error costs the true pose much at its depth, and nothing at the profile's best scale
+        // (e^0.02, 1/0.98 to 1e-4).
+        // Measured: 0.660 at the true depth, 1.167 at the scaled one, 0.643 with the profile.
+        assert!(off > exact + 0.3, "{off} vs {exact}");
+        assert!((profile - exact).abs() < 0.04, "{profile} vs {exact}");
+        // The profile keeps the rotation signal: 0.4 degrees off about any axis costs more than the truth.
+        for axis in 0..3 {
+            let mut w = Vector3::zeros();
+            w[axis] = 0.4f64.to_radians();
+            let rotated = Rigid3::new(
+                nalgebra::UnitQuaternion::from_scaled_axis(w),
+                Vector3::zeros(),
+            ) * truth;
+            let c = at(&scaled, &rotated, &profiled);
+            // Measured 1.140 / 0.871 / 0.776 against 0.643.
+            assert!(c > profile + 0.08, "axis {axis}: {c} vs {profile}");
+        }
     }
 }
