@@ -76,3 +76,44 @@ fn a_rendered_room_is_reconstructed_accurately_and_resumes_without_work() {
         }
     }
 }
+
+#[test]
+fn known_poses_a_degree_off_are_refined_towards_the_truth() {
+    let data = sfm_tests::small_room(&root()).unwrap();
+    let truth = sfm_core::io::colmap::read_text_model(&data.join("sparse")).unwrap();
+    // Every view turned by 0.8 degrees about its own axis.
+    let mut noisy = truth.clone();
+    for (k, view) in noisy.views.values_mut().enumerate() {
+        let x = k as f64;
+        let axis = nalgebra::Vector3::new((1.7 * x).sin(), (2.3 * x).cos(), (0.9 * x + 1.0).sin());
+        let turn =
+            nalgebra::UnitQuaternion::from_scaled_axis(axis.normalize() * 0.8f64.to_radians());
+        view.cam_from_world = view
+            .cam_from_world
+            .map(|p| sfm_core::Rigid3::new(turn * p.rotation, p.translation));
+    }
+    let out = tempfile::tempdir().unwrap();
+    let poses = out.path().join("poses");
+    sfm_core::io::colmap::write_text_model(&noisy, &poses).unwrap();
+    let before = sfm::eval::evaluate(&poses, &data).unwrap().poses;
+    let opts = ReconstructOptions {
+        poses: Some(poses),
+        iterations: Some(4),
+        ..options(out.path())
+    };
+    let run = reconstruct(&data.join("images"), &opts).unwrap();
+    let after = sfm::eval::evaluate(&run.workspace, &data).unwrap().poses;
+    eprintln!("{before:?}\n{after:?}");
+    assert_eq!(after.registration_rate, 1.0);
+    // Measured (draft quality, 4 iterations): rotation 0.757 -> 0.688 deg, pair rotation 1.144 -> 1.064,
+    // pair translation direction 1.479 -> 1.150; the poses as given score 1.0 on each ratio.
+    let ratios = [
+        after.rotation_median_deg / before.rotation_median_deg,
+        after.pair_rotation_median_deg / before.pair_rotation_median_deg,
+        after.pair_translation_median_deg / before.pair_translation_median_deg,
+    ];
+    assert!(
+        ratios[0] < 0.95 && ratios[1] < 0.96 && ratios[2] < 0.85,
+        "{ratios:?}"
+    );
+}

@@ -5,11 +5,14 @@
 //! (`--init noisy`, like the paper's noisy ground-truth initialisation), with sparse points triangulated from
 //! our matches in both cases.
 //! With `--refiner learned` the iterations run the learned networks (`--weights FILE`, default the embedded
-//! lite weights; the pose subnet only if the file says it was trained, or with `--poses`).
+//! lite weights; the pose subnet only if the file says it was trained, or with `--poses`;
+//! `--classical-poses` runs the classical pose search on the net's depths instead). `--poses` with the
+//! classical refiner runs its pose search; `--pose-depth-profile STEPS,LOG_RANGE` sets the search's depth
+//! scales (`1,0`: the current depth only).
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
 //! `--local-hypotheses N`.
-//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses [--pose-depth-profile STEPS,LOG_RANGE]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
+//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -112,7 +115,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         keep_history: true,
         pose: args
             .iter()
-            .any(|a| a == "--poses")
+            .any(|a| a == "--poses" || a == "--classical-poses")
             .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };

@@ -142,7 +142,8 @@ pub struct PipelineArgs {
     /// One camera (shared intrinsics) for all images of the same size.
     #[arg(long)]
     pub single_camera: bool,
-    /// Known poses: a COLMAP text model folder (cameras.txt, images.txt); SfM is skipped.
+    /// Known poses: a COLMAP text model folder (cameras.txt, images.txt); SfM is skipped, and the refine
+    /// stage refines the poses with its depth maps (written to WORKSPACE/refined/).
     #[arg(long)]
     pub poses: Option<PathBuf>,
     /// Largest image side for features and SfM, pixels (default: per quality).

@@ -150,7 +150,8 @@ pub struct ReconstructOptions {
     pub recursive: bool,
     /// Cameras and intrinsics.
     pub cameras: CameraOptions,
-    /// Known poses: a COLMAP text model folder; SfM is skipped and the poses only refined.
+    /// Known poses: a COLMAP text model folder; SfM is skipped (the points are triangulated at these poses)
+    /// and the refine stage refines the poses after each depth update.
     pub poses: Option<PathBuf>,
     /// Largest image side for features and SfM (default: the quality preset's).
     pub max_image_size: Option<u32>,
@@ -635,6 +636,11 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
             num_planes: options.quality.planes(),
             ..Default::default()
         },
+        // Known poses are refined (the classical P-CV search after each depth update; with the learned
+        // refiner, its pose subnet instead when trained); our SfM's are already at 0.01-0.09 degrees.
+        pose: known
+            .is_some()
+            .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
     let refine_key = stage_key(

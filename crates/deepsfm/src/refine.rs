@@ -46,7 +46,8 @@ pub struct RefineOptions {
     pub consistency: Option<ConsistencyOptions>,
     /// Keep every iteration's depth maps in [`RefineOutput::history`] (default false; for benchmarks).
     pub keep_history: bool,
-    /// Pose update of every frame after its depth update in each iteration (the P-CV step); `None` keeps
+    /// Classical pose update of every frame after its depth update in each iteration (the P-CV step with
+    /// fixed features; with [`Aggregator::Learned`] only when its pose subnet is not used); `None` keeps
     /// the input poses (default).
     pub pose: Option<PoseSearchOptions>,
 }
@@ -140,7 +141,8 @@ pub enum Aggregator<'a> {
     /// classical P-CV search when [`RefineOptions::pose`] is set.
     Classical,
     /// The learned networks: the depth subnet for every frame's depth, and with `pose` the pose subnet
-    /// for every frame's pose.
+    /// for every frame's pose (without it, the classical pose search when [`RefineOptions::pose`] is
+    /// set).
     Learned {
         /// The networks.
         nets: &'a Networks,
@@ -223,8 +225,11 @@ pub fn refine_with(
                     tick();
                 }
                 let next = filter_all(&frames, &next, &sources, options);
-                let mut rot = 0.0;
-                if *pose {
+                let (mut rot, mut dec) = (0.0, 0.0);
+                if let (false, Some(p)) = (*pose, &options.pose) {
+                    // The pose subnet is not used: the classical pose search on the net's depths.
+                    (rot, dec) = update_poses(&mut frames, &next, &sources, p);
+                } else if *pose {
                     let updated = (0..frames.len())
                         .map(|i| {
                             learned::learned_pose(&frames, &features, &next, i, &sources[i], nets)
@@ -240,7 +245,7 @@ pub fn refine_with(
                         f.cam_from_world = u;
                     }
                 }
-                (next, scores, rot, 0.0)
+                (next, scores, rot, dec)
             }
         };
         let mut r = report(k, &next, Some(&depths), &scores, t.elapsed().as_secs_f64());
