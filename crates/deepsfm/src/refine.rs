@@ -637,6 +637,43 @@ pub(crate) mod tests {
         assert!(coverage > 0.5, "coverage {coverage}");
     }
 
+    /// The learned refiner without its pose subnet runs the classical pose search on the net's depths when
+    /// `RefineOptions::pose` is set, and leaves the poses alone when it is not.
+    #[test]
+    fn the_learned_refiner_corrects_a_turned_pose_with_the_classical_search() {
+        let (mut rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
+        let images = images_by_view(&rendered);
+        let id = *rec.views.keys().nth(1).unwrap();
+        let truth = rec.views[&id].cam_from_world.unwrap();
+        let turn = nalgebra::UnitQuaternion::from_euler_angles(0.004, -0.006, 0.003);
+        let turned = sfm_core::Rigid3::new(turn * truth.rotation, truth.translation);
+        rec.views.get_mut(&id).unwrap().cam_from_world = Some(turned);
+        let (nets, _) = Networks::embedded(&candle_core::Device::Cpu).unwrap();
+        let aggregator = Aggregator::Learned {
+            nets: &nets,
+            pose: false,
+        };
+        let error = |options: &RefineOptions| {
+            let out = refine_with(&rec, &images, options, &aggregator, &|| {}).unwrap();
+            out.reconstruction.views[&id]
+                .cam_from_world
+                .unwrap()
+                .rotation_angle_deg_to(&truth)
+        };
+        let fixed = RefineOptions {
+            iterations: 2,
+            ..RefineOptions::default()
+        };
+        let before = turned.rotation_angle_deg_to(&truth);
+        assert!((error(&fixed) - before).abs() < 1e-9);
+        let refined = error(&RefineOptions {
+            pose: Some(PoseSearchOptions::default()),
+            ..fixed
+        });
+        // Measured 0.448 -> 0.276 degrees.
+        assert!(refined < 0.7 * before, "{before} -> {refined} deg");
+    }
+
     /// Scaling the whole scene by 10 scales the refined depths and camera centres by 10 and leaves the
     /// rotations unchanged, for the classical and the learned aggregator (random lite weights: the
     /// normalisation, not the weights, is under test).
