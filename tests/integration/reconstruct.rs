@@ -78,7 +78,7 @@ fn a_rendered_room_is_reconstructed_accurately_and_resumes_without_work() {
 }
 
 #[test]
-fn known_poses_a_degree_off_are_refined_towards_the_truth() {
+fn known_poses_a_degree_off_are_refined_unless_held() {
     let data = sfm_tests::small_room(&root()).unwrap();
     let truth = sfm_core::io::colmap::read_text_model(&data.join("sparse")).unwrap();
     // Every view turned by 0.8 degrees about its own axis.
@@ -97,23 +97,39 @@ fn known_poses_a_degree_off_are_refined_towards_the_truth() {
     sfm_core::io::colmap::write_text_model(&noisy, &poses).unwrap();
     let before = sfm::eval::evaluate(&poses, &data).unwrap().poses;
     let opts = ReconstructOptions {
-        poses: Some(poses),
+        poses: Some(poses.clone()),
         iterations: Some(4),
         ..options(out.path())
     };
     let run = reconstruct(&data.join("images"), &opts).unwrap();
     let after = sfm::eval::evaluate(&run.workspace, &data).unwrap().poses;
-    eprintln!("{before:?}\n{after:?}");
+    let sparse = sfm::eval::evaluate(&run.workspace.join("sparse"), &data)
+        .unwrap()
+        .poses;
+    eprintln!("{before:?}\n{sparse:?}\n{after:?}");
     assert_eq!(after.registration_rate, 1.0);
-    // Measured (draft quality, 4 iterations): rotation 0.757 -> 0.688 deg, pair rotation 1.144 -> 1.064,
-    // pair translation direction 1.479 -> 1.150; the poses as given score 1.0 on each ratio.
-    let ratios = [
-        after.rotation_median_deg / before.rotation_median_deg,
-        after.pair_rotation_median_deg / before.pair_rotation_median_deg,
-        after.pair_translation_median_deg / before.pair_translation_median_deg,
-    ];
+    // Bundle adjustment on the tracks (sparse/), then the refine stage's pose search (refined/). Measured:
+    // rotation 0.757 -> 0.076 -> 0.071 deg, pair translation direction 1.479 -> 0.496 -> 0.494 deg.
     assert!(
-        ratios[0] < 0.95 && ratios[1] < 0.96 && ratios[2] < 0.85,
-        "{ratios:?}"
+        after.rotation_median_deg < 0.15 * before.rotation_median_deg
+            && after.pair_translation_median_deg < 0.45 * before.pair_translation_median_deg,
+        "{before:?}\n{after:?}"
+    );
+    assert!(
+        after.rotation_median_deg < sparse.rotation_median_deg,
+        "{sparse:?}\n{after:?}"
+    );
+    // Held as given: the refined model has the input poses.
+    let held = ReconstructOptions {
+        fixed_poses: true,
+        workspace: Some(out.path().join("held.sfm")),
+        ..opts
+    };
+    let run = reconstruct(&data.join("images"), &held).unwrap();
+    let same = sfm::eval::evaluate(&run.workspace, &data).unwrap().poses;
+    assert!(
+        (same.rotation_median_deg - before.rotation_median_deg).abs() < 1e-6
+            && (same.pair_translation_median_deg - before.pair_translation_median_deg).abs() < 1e-6,
+        "{before:?}\n{same:?}"
     );
 }

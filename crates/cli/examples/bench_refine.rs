@@ -3,7 +3,8 @@
 //! after iterations 1, 2, 4 and 6, plus seconds per frame per iteration. The initial poses come from our
 //! SfM (`--init sfm`, default) or from the truth perturbed by 1 degree and 5 % of the baseline per view
 //! (`--init noisy`, like the paper's noisy ground-truth initialisation), with sparse points triangulated from
-//! our matches in both cases.
+//! our matches in both cases (`--noisy-ba`: then bundle-adjusted with the poses free, as `sfm reconstruct
+//! --poses` does).
 //! With `--refiner learned` the iterations run the learned networks (`--weights FILE`, default the embedded
 //! lite weights; the pose subnet only if the file says it was trained, or with `--poses`;
 //! `--classical-poses` runs the classical pose search on the net's depths instead). `--poses` with the
@@ -92,7 +93,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 Some((id, Rigid3::new(r * gt.rotation, gt.translation + t)))
             })
             .collect();
-        triangulate_known_poses(&input, &poses, false, &so.mapper).reconstruction
+        let ba = args.iter().any(|a| a == "--noisy-ba");
+        triangulate_known_poses(&input, &poses, ba, &so.mapper).reconstruction
     } else {
         map_views(&images, &cameras, &features, verified, &so, &progress)
             .0

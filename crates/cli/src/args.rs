@@ -142,10 +142,14 @@ pub struct PipelineArgs {
     /// One camera (shared intrinsics) for all images of the same size.
     #[arg(long)]
     pub single_camera: bool,
-    /// Known poses: a COLMAP text model folder (cameras.txt, images.txt); SfM is skipped, and the refine
-    /// stage refines the poses with its depth maps (written to WORKSPACE/refined/).
+    /// Known poses: a COLMAP text model folder (cameras.txt, images.txt); SfM is skipped. The poses are
+    /// refined: bundle adjustment after triangulating at them (the first view and the scale held), then
+    /// the refine stage's pose search (written to WORKSPACE/sparse/ and refined/).
     #[arg(long)]
     pub poses: Option<PathBuf>,
+    /// Hold the `--poses` as given (no bundle adjustment of them, no pose search).
+    #[arg(long, requires = "poses")]
+    pub fixed_poses: bool,
     /// Largest image side for features and SfM, pixels (default: per quality).
     #[arg(long)]
     pub max_image_size: Option<u32>,

@@ -150,9 +150,12 @@ pub struct ReconstructOptions {
     pub recursive: bool,
     /// Cameras and intrinsics.
     pub cameras: CameraOptions,
-    /// Known poses: a COLMAP text model folder; SfM is skipped (the points are triangulated at these poses)
-    /// and the refine stage refines the poses after each depth update.
+    /// Known poses: a COLMAP text model folder; SfM is skipped. The points are triangulated at these poses,
+    /// then (unless `fixed_poses`) a bundle adjustment moves the poses too (the first view and the scale
+    /// held) and the refine stage's pose search runs after each depth update.
     pub poses: Option<PathBuf>,
+    /// Hold the known poses as given (default false).
+    pub fixed_poses: bool,
     /// Largest image side for features and SfM (default: the quality preset's).
     pub max_image_size: Option<u32>,
     /// Quality preset.
@@ -425,6 +428,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         "intrinsics": options.cameras.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]),
         "single_camera": options.cameras.single_camera,
         "poses": options.poses.as_ref().map(|p| p.display().to_string()),
+        "fixed_poses": options.fixed_poses,
         "photos_dir": std::path::absolute(photos).unwrap_or_else(|_| photos.to_path_buf()).display().to_string(),
     });
     Timer {
@@ -546,10 +550,11 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         Some(p) => Some(read_known_poses(p, &photos_loaded)?),
         None => None,
     };
+    let refine_known = known.is_some() && !options.fixed_poses;
     let init_key = stage_key(
         &match_key,
         &format!(
-            "{:?} {:?}",
+            "{:?} {refine_known} {:?}",
             sparse_options.mapper,
             known.as_ref().map(|k| k
                 .iter()
@@ -573,7 +578,12 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 Some(poses) => {
                     let input = mapper_input(&images, &cameras, &features, matches_of(&verified));
                     let task = progress.stage("init", images.len());
-                    let sr = triangulate_known_poses(&input, poses, false, &sparse_options.mapper);
+                    let sr = triangulate_known_poses(
+                        &input,
+                        poses,
+                        refine_known,
+                        &sparse_options.mapper,
+                    );
                     task.set(sr.reconstruction.num_registered());
                     sr
                 }
@@ -638,9 +648,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         },
         // Known poses are refined (the classical P-CV search after each depth update; with the learned
         // refiner, its pose subnet instead when trained); our SfM's are already at 0.01-0.09 degrees.
-        pose: known
-            .is_some()
-            .then(sfm_deepsfm::PoseSearchOptions::default),
+        pose: refine_known.then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
     let refine_key = stage_key(

@@ -144,6 +144,7 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> ReconstructOptions {
             single_camera: a.single_camera,
         },
         poses: a.poses.clone(),
+        fixed_poses: a.fixed_poses,
         max_image_size: a.max_image_size,
         quality: a.quality,
         iterations: a.iterations,

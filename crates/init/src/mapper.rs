@@ -173,8 +173,12 @@ pub fn reconstruct_sparse(input: &MapperInput, options: &MapperOptions) -> Spars
     m.finish(initial_pair)
 }
 
+/// Global adjustments (each followed by retriangulation) of the known-poses mode with the poses free.
+const KNOWN_POSE_BA_ROUNDS: usize = 3;
+
 /// Known-poses mode: takes `cam_from_world` for some views, triangulates every track, and — when
-/// `refine_poses` — runs a global bundle adjustment that also moves the poses (first view and scale fixed).
+/// `refine_poses` — runs [`KNOWN_POSE_BA_ROUNDS`] global bundle adjustments that also move the poses
+/// (first view and scale fixed), each followed by retriangulation.
 pub fn triangulate_known_poses(
     input: &MapperInput,
     poses: &BTreeMap<ViewId, Rigid3>,
@@ -194,14 +198,22 @@ pub fn triangulate_known_poses(
     } else {
         m.order.clone()
     };
-    m.adjust(
-        &m.order.clone(),
-        &constant,
-        options.refine_intrinsics,
-        options.ba,
-    );
-    m.num_global_ba += 1;
-    m.retriangulate();
+    // With the poses free, tracks rejected at the given poses come back after each adjustment.
+    let rounds = if refine_poses {
+        KNOWN_POSE_BA_ROUNDS
+    } else {
+        1
+    };
+    for _ in 0..rounds {
+        m.adjust(
+            &m.order.clone(),
+            &constant,
+            options.refine_intrinsics,
+            options.ba,
+        );
+        m.num_global_ba += 1;
+        m.retriangulate();
+    }
     m.finish(None)
 }
 
