@@ -12,7 +12,7 @@
 //! scales (`1,0`: the current depth only).
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
-//! `--local-hypotheses N`.
+//! `--local-hypotheses N`. `--edge-split` also scores the pixels near true depth edges apart from the rest.
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
@@ -265,5 +265,87 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             d.coverage,
         );
     }
+    if args.iter().any(|a| a == "--edge-split") {
+        // Pixels within 2 px of a true depth step of more than 2 % against the rest.
+        let near_edge: Vec<Vec<bool>> = out.history[0]
+            .iter()
+            .zip(&truths)
+            .map(|(d, t)| {
+                let g = t.resized_nearest(d.width, d.height);
+                let (w, h) = (d.width as usize, d.height as usize);
+                let at = |x: usize, y: usize| f64::from(g.depth[y * w + x]);
+                let mut step = vec![false; w * h];
+                for y in 0..h {
+                    for x in 0..w {
+                        let c = at(x, y);
+                        let right = (x + 1 < w).then(|| at(x + 1, y));
+                        let down = (y + 1 < h).then(|| at(x, y + 1));
+                        step[y * w + x] = [right, down]
+                            .into_iter()
+                            .flatten()
+                            .any(|n| c <= 0.0 || n <= 0.0 || (n / c).ln().abs() > 0.02);
+                    }
+                }
+                (0..w * h)
+                    .map(|i| {
+                        let (x, y) = ((i % w) as i64, (i / w) as i64);
+                        (-2..=2i64).any(|dy| {
+                            (-2..=2i64).any(|dx| {
+                                let (xx, yy) = (x + dx, y + dy);
+                                xx >= 0
+                                    && yy >= 0
+                                    && (xx as usize) < w
+                                    && (yy as usize) < h
+                                    && step[yy as usize * w + xx as usize]
+                            })
+                        })
+                    })
+                    .collect()
+            })
+            .collect();
+        let masked = |maps: &[DepthMap], keep_edge: bool| -> Vec<DepthMap> {
+            maps.iter()
+                .zip(&near_edge)
+                .map(|(d, m)| DepthMap {
+                    depth: d
+                        .depth
+                        .iter()
+                        .zip(m)
+                        .map(|(&v, &e)| if e == keep_edge { v } else { 0.0 })
+                        .collect(),
+                    ..d.clone()
+                })
+                .collect()
+        };
+        let share = near_edge.iter().flatten().filter(|e| **e).count() as f64
+            / near_edge.iter().map(Vec::len).sum::<usize>().max(1) as f64;
+        println!("| iteration | abs_rel near true depth edges ({:.0} % of pixels) / coverage | elsewhere / coverage |", share * 100.0);
+        println!("|---|---|---|");
+        for k in [0usize, 1, 2, 4, 6]
+            .into_iter()
+            .filter(|k| *k <= iterations)
+        {
+            let cell = |edge: bool| {
+                sfm::eval::depth_scores(
+                    &masked(&out.history[k], edge),
+                    &masked(&truths_at(&out.history[k], &truths), edge),
+                    1.0,
+                )
+                .map_or("-".to_string(), |d| {
+                    format!("{:.4} / {:.3}", d.median_scaled.abs_rel, d.coverage)
+                })
+            };
+            println!("| {k} | {} | {} |", cell(true), cell(false));
+        }
+    }
     Ok(())
+}
+
+/// The truths at the estimates' resolutions.
+fn truths_at(estimates: &[DepthMap], truths: &[DepthMap]) -> Vec<DepthMap> {
+    estimates
+        .iter()
+        .zip(truths)
+        .map(|(d, t)| t.resized_nearest(d.width, d.height))
+        .collect()
 }
