@@ -119,8 +119,22 @@ fn known_poses_a_degree_off_are_refined_unless_held() {
         after.rotation_median_deg < sparse.rotation_median_deg,
         "{sparse:?}\n{after:?}"
     );
-    // Held as given: the refined model has the input poses.
+    // Held as given: the refined model has the input poses, here read from a cameras.json.
+    let images: Vec<serde_json::Value> = noisy
+        .views
+        .values()
+        .map(|v| {
+            let m = v.cam_from_world.unwrap().to_matrix3x4();
+            let rows: Vec<Vec<f64>> = (0..3)
+                .map(|i| (0..4).map(|j| m[(i, j)]).collect())
+                .collect();
+            serde_json::json!({"name": v.name, "cam_from_world": rows})
+        })
+        .collect();
+    let json = out.path().join("cameras.json");
+    std::fs::write(&json, serde_json::json!({ "images": images }).to_string()).unwrap();
     let held = ReconstructOptions {
+        poses: Some(json),
         fixed_poses: true,
         workspace: Some(out.path().join("held.sfm")),
         ..opts

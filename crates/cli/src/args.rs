@@ -142,7 +142,8 @@ pub struct PipelineArgs {
     /// One camera (shared intrinsics) for all images of the same size.
     #[arg(long)]
     pub single_camera: bool,
-    /// Known poses: a COLMAP text model folder (cameras.txt, images.txt); SfM is skipped. The poses are
+    /// Known poses: a COLMAP text model folder (cameras.txt, images.txt) or a cameras.json file
+    /// ({"images": [{"name", "cam_from_world": 3x4 rows}]}, world to camera); SfM is skipped. The poses are
     /// refined: bundle adjustment after triangulating at them (the first view and the scale held), then
     /// the refine stage's pose search (written to WORKSPACE/sparse/ and refined/).
     #[arg(long)]

@@ -17,6 +17,7 @@
 pub mod args;
 pub mod error;
 pub mod eval;
+pub mod known_poses;
 pub mod photos;
 pub mod progress;
 pub mod reconstruct;

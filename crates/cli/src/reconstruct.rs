@@ -22,6 +22,7 @@ use sfm_fusion::{
 use sfm_init::{triangulate_known_poses, IntrinsicsRefinement, MapperOptions};
 
 use crate::error::{Error, Result};
+use crate::known_poses::read_known_poses;
 use crate::photos::{assign_cameras, list_photos, load_photos, view_stem, CameraOptions, Photo};
 use crate::progress::{Progress, ProgressMode};
 use crate::sparse::{
@@ -150,7 +151,7 @@ pub struct ReconstructOptions {
     pub recursive: bool,
     /// Cameras and intrinsics.
     pub cameras: CameraOptions,
-    /// Known poses: a COLMAP text model folder; SfM is skipped. The points are triangulated at these poses,
+    /// Known poses: a COLMAP text model folder or a `cameras.json` ([`crate::known_poses`]); SfM is skipped. The points are triangulated at these poses,
     /// then (unless `fixed_poses`) a bundle adjustment moves the poses too (the first view and the scale
     /// held) and the refine stage's pose search runs after each depth update.
     pub poses: Option<PathBuf>,
@@ -547,7 +548,10 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
 
     // Init.
     let known = match &options.poses {
-        Some(p) => Some(read_known_poses(p, &photos_loaded)?),
+        Some(p) => {
+            let names: Vec<&str> = photos_loaded.iter().map(|p| p.name.as_str()).collect();
+            Some(read_known_poses(p, &names)?)
+        }
         None => None,
     };
     let refine_known = known.is_some() && !options.fixed_poses;
@@ -929,44 +933,4 @@ fn read_refined(
         })
         .collect();
     Some((frames, depths?))
-}
-
-/// Poses of a COLMAP text model, keyed by the view id each image name has in this run.
-///
-/// # Errors
-/// [`Error::Input`] for an unreadable model or one naming images that are not in the photo folder.
-fn read_known_poses(dir: &Path, photos: &[Photo]) -> Result<BTreeMap<ViewId, sfm_core::Rigid3>> {
-    let model = read_text_model(dir).map_err(|e| Error::Input {
-        path: dir.to_path_buf(),
-        reason: format!("not a readable COLMAP text model ({e})"),
-    })?;
-    let mut poses = BTreeMap::new();
-    let mut missing = Vec::new();
-    for v in model.views.values() {
-        let Some(pose) = v.cam_from_world else {
-            continue;
-        };
-        match photos.iter().position(|p| p.name == v.name) {
-            Some(i) => {
-                poses.insert(i as ViewId + 1, pose);
-            }
-            None => missing.push(v.name.clone()),
-        }
-    }
-    if !missing.is_empty() {
-        return Err(Error::Input {
-            path: dir.join("images.txt"),
-            reason: format!(
-                "names images that are not in the photo folder: {}",
-                missing.join(", ")
-            ),
-        });
-    }
-    if poses.len() < 2 {
-        return Err(Error::Input {
-            path: dir.join("images.txt"),
-            reason: "fewer than two posed images".into(),
-        });
-    }
-    Ok(poses)
 }

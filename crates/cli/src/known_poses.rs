@@ -1,0 +1,216 @@
+//! Known poses for `--poses`: a COLMAP text model folder (`cameras.txt`, `images.txt`), or a
+//! `cameras.json` file listing each image's world-to-camera transform as a 3x4 (or 4x4) row-major matrix,
+//! the same convention as COLMAP's images.txt (`x_cam = R x_world + t`):
+//!
+//! ```json
+//! {"images": [{"name": "IMG_0001.jpg", "cam_from_world": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]}]}
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use nalgebra::{Matrix3, Matrix3x4};
+use serde::Deserialize;
+use sfm_core::io::colmap::read_text_model;
+use sfm_core::{Rigid3, ViewId};
+
+use crate::error::{Error, Result};
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CamerasJson {
+    images: Vec<PosedImage>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PosedImage {
+    name: String,
+    cam_from_world: Vec<Vec<f64>>,
+}
+
+/// Largest deviation of `RᵀR` from the identity accepted as a rotation.
+const MAX_ROTATION_ERROR: f64 = 1e-3;
+
+/// The poses at `path` (a COLMAP text model folder or a `.json` file) by view id (the index in `names`,
+/// the photos' names, + 1).
+///
+/// # Errors
+/// [`Error::Input`] naming the file: unreadable or malformed, a matrix that is not a rigid transform, an
+/// image that is not among `names` or is posed twice, or fewer than two posed images.
+pub fn read_known_poses(path: &Path, names: &[&str]) -> Result<BTreeMap<ViewId, Rigid3>> {
+    let bad = |file: &Path, reason: String| Error::Input {
+        path: file.to_path_buf(),
+        reason,
+    };
+    let (named, file): (Vec<(String, Rigid3)>, _) = if path.is_dir() {
+        let model = read_text_model(path)
+            .map_err(|e| bad(path, format!("not a readable COLMAP text model ({e})")))?;
+        let named = model
+            .views
+            .values()
+            .filter_map(|v| Some((v.name.clone(), v.cam_from_world?)))
+            .collect();
+        (named, path.join("images.txt"))
+    } else {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| bad(path, format!("cannot read the poses file ({e})")))?;
+        let json: CamerasJson = serde_json::from_str(&text).map_err(|e| {
+            bad(
+                path,
+                format!("not a cameras.json ({e}); expected {{\"images\": [{{\"name\": ..., \"cam_from_world\": 3x4 rows}}]}}"),
+            )
+        })?;
+        let named = json
+            .images
+            .into_iter()
+            .map(|im| {
+                let pose = rigid_from_rows(&im.cam_from_world)
+                    .map_err(|reason| bad(path, format!("image {}: {reason}", im.name)))?;
+                Ok((im.name, pose))
+            })
+            .collect::<Result<_>>()?;
+        (named, path.to_path_buf())
+    };
+    let mut poses = BTreeMap::new();
+    let mut missing = Vec::new();
+    for (name, pose) in named {
+        match names.iter().position(|n| *n == name) {
+            Some(i) => {
+                if poses.insert(i as ViewId + 1, pose).is_some() {
+                    return Err(bad(&file, format!("image {name} is posed twice")));
+                }
+            }
+            None => missing.push(name),
+        }
+    }
+    if !missing.is_empty() {
+        return Err(bad(
+            &file,
+            format!(
+                "names images that are not in the photo folder: {}",
+                missing.join(", ")
+            ),
+        ));
+    }
+    if poses.len() < 2 {
+        return Err(bad(&file, "fewer than two posed images".into()));
+    }
+    Ok(poses)
+}
+
+/// A rigid transform from 3 rows of 4 (or 4 with the last `0 0 0 1`).
+fn rigid_from_rows(rows: &[Vec<f64>]) -> std::result::Result<Rigid3, String> {
+    let shape_ok = (rows.len() == 3 || rows.len() == 4) && rows.iter().all(|r| r.len() == 4);
+    if !shape_ok {
+        return Err("cam_from_world must be 3 rows of 4 numbers (or 4 rows ending 0 0 0 1)".into());
+    }
+    if rows.iter().flatten().any(|v| !v.is_finite()) {
+        return Err("cam_from_world has a value that is not finite".into());
+    }
+    if let Some(last) = rows.get(3) {
+        if last
+            .iter()
+            .zip([0.0, 0.0, 0.0, 1.0])
+            .any(|(a, b)| (a - b).abs() > 1e-9)
+        {
+            return Err("the 4th row of cam_from_world must be 0 0 0 1".into());
+        }
+    }
+    let m = Matrix3x4::from_fn(|i, j| rows[i][j]);
+    let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+    let err = (r.transpose() * r - Matrix3::identity()).abs().max();
+    if err > MAX_ROTATION_ERROR || r.determinant() <= 0.0 {
+        return Err(format!(
+            "the left 3x3 of cam_from_world is not a rotation (|RᵀR − I| = {err:.2e}, det = {:.3})",
+            r.determinant()
+        ));
+    }
+    Ok(Rigid3::from_matrix3x4(&m))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, text: &str) -> std::path::PathBuf {
+        let p = dir.join("cameras.json");
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn a_cameras_json_gives_the_poses_by_photo_index() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = 0.6f64;
+        let s = 0.8f64;
+        let p = write(
+            dir.path(),
+            &format!(
+                r#"{{"images": [
+                {{"name": "b.jpg", "cam_from_world": [[{c}, -{s}, 0, 1], [{s}, {c}, 0, 2], [0, 0, 1, 3]]}},
+                {{"name": "a.jpg", "cam_from_world": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}}
+            ]}}"#
+            ),
+        );
+        let poses = read_known_poses(&p, &["a.jpg", "b.jpg", "c.jpg"]).unwrap();
+        assert_eq!(poses.len(), 2);
+        let b = poses[&2];
+        assert!((b.translation - nalgebra::Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-12);
+        let r = b.rotation_matrix();
+        assert!(
+            (r[(0, 0)] - c).abs() < 1e-9 && (r[(1, 0)] - s).abs() < 1e-9,
+            "{r}"
+        );
+        assert!(poses[&1].rotation_angle_deg_to(&Rigid3::identity()) < 1e-9);
+    }
+
+    #[test]
+    fn bad_cameras_json_files_are_named_with_the_problem() {
+        let dir = tempfile::tempdir().unwrap();
+        let ph = ["a.jpg", "b.jpg"];
+        let id = "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]";
+        let cases = [
+            ("{\"frames\": []}".to_string(), "not a cameras.json"),
+            (
+                r#"{"images": [{"name": "a.jpg", "cam_from_world": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}]}"#
+                    .to_string(),
+                "image a.jpg: cam_from_world must be 3 rows of 4",
+            ),
+            (
+                format!(
+                    r#"{{"images": [{{"name": "a.jpg", "cam_from_world": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]}}, {{"name": "b.jpg", "cam_from_world": {id}}}]}}"#
+                ),
+                "image a.jpg: the left 3x3 of cam_from_world is not a rotation",
+            ),
+            (
+                format!(
+                    r#"{{"images": [{{"name": "a.jpg", "cam_from_world": {id}}}, {{"name": "z.jpg", "cam_from_world": {id}}}]}}"#
+                ),
+                "not in the photo folder: z.jpg",
+            ),
+            (
+                format!(r#"{{"images": [{{"name": "a.jpg", "cam_from_world": {id}}}]}}"#),
+                "fewer than two posed images",
+            ),
+            (
+                format!(
+                    r#"{{"images": [{{"name": "a.jpg", "cam_from_world": {id}}}, {{"name": "a.jpg", "cam_from_world": {id}}}]}}"#
+                ),
+                "image a.jpg is posed twice",
+            ),
+        ];
+        for (text, expected) in cases {
+            let p = write(dir.path(), &text);
+            let e = read_known_poses(&p, &ph).unwrap_err().to_string();
+            assert!(
+                e.contains(expected) && e.contains("cameras.json"),
+                "{e} (expected {expected})"
+            );
+        }
+        let e = read_known_poses(&dir.path().join("none.json"), &ph)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("none.json") && e.contains("cannot read"), "{e}");
+    }
+}
