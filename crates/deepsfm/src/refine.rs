@@ -225,26 +225,34 @@ pub fn refine_with(
                     tick();
                 }
                 let next = filter_all(&frames, &next, &sources, options);
-                let (mut rot, mut dec) = (0.0, 0.0);
-                if let (false, Some(p)) = (*pose, &options.pose) {
-                    // The pose subnet is not used: the classical pose search on the net's depths.
-                    (rot, dec) = update_poses(&mut frames, &next, &sources, p);
-                } else if *pose {
-                    let updated = (0..frames.len())
-                        .map(|i| {
-                            learned::learned_pose(&frames, &features, &next, i, &sources[i], nets)
-                        })
-                        .collect::<Result<Vec<_>>>()?;
-                    let changes: Vec<f64> = frames
-                        .iter()
-                        .zip(&updated)
-                        .map(|(f, u)| f.cam_from_world.rotation_angle_deg_to(u))
-                        .collect();
-                    rot = sfm_core::alignment::median(&changes);
-                    for (f, u) in frames.iter_mut().zip(updated) {
-                        f.cam_from_world = u;
+                let (rot, dec) = match (*pose, &options.pose) {
+                    (true, _) => {
+                        let updated = (0..frames.len())
+                            .map(|i| {
+                                learned::learned_pose(
+                                    &frames,
+                                    &features,
+                                    &next,
+                                    i,
+                                    &sources[i],
+                                    nets,
+                                )
+                            })
+                            .collect::<Result<Vec<_>>>()?;
+                        let changes: Vec<f64> = frames
+                            .iter()
+                            .zip(&updated)
+                            .map(|(f, u)| f.cam_from_world.rotation_angle_deg_to(u))
+                            .collect();
+                        for (f, u) in frames.iter_mut().zip(updated) {
+                            f.cam_from_world = u;
+                        }
+                        (sfm_core::alignment::median(&changes), 0.0)
                     }
-                }
+                    // The pose subnet is not used: the classical pose search on the net's depths.
+                    (false, Some(p)) => update_poses(&mut frames, &next, &sources, p),
+                    (false, None) => (0.0, 0.0),
+                };
                 (next, scores, rot, dec)
             }
         };
