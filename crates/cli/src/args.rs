@@ -148,7 +148,8 @@ pub struct PipelineArgs {
     /// the refine stage's pose search (written to WORKSPACE/sparse/ and refined/).
     #[arg(long)]
     pub poses: Option<PathBuf>,
-    /// Hold the `--poses` as given (no bundle adjustment of them, no pose search).
+    /// Hold the `--poses` as given (no bundle adjustment of them, no pose search); give the intrinsics
+    /// they were made with (`--intrinsics`) too, since held poses cannot correct a wrong focal length.
     #[arg(long, requires = "poses")]
     pub fixed_poses: bool,
     /// Largest image side for features and SfM, pixels (default: per quality).

@@ -550,6 +550,14 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let known = match &options.poses {
         Some(p) => {
             let names: Vec<&str> = photos_loaded.iter().map(|p| p.name.as_str()).collect();
+            if options.fixed_poses && options.cameras.intrinsics.is_none() {
+                // Measured on the example photos with our SfM's own poses: 10938 fused points from the
+                // prior focal length (1.2 x width), 196789 with --intrinsics.
+                tracing::warn!(
+                    "--fixed-poses without --intrinsics: the poses are held, so a focal length from EXIF \
+                     or the prior that does not match them is not corrected; give --intrinsics"
+                );
+            }
             Some(read_known_poses(p, &names)?)
         }
         None => None,
