@@ -266,13 +266,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
     }
     if args.iter().any(|a| a == "--edge-split") {
-        // Pixels within 2 px of a true depth step of more than 2 % against the rest.
-        let near_edge: Vec<Vec<bool>> = out.history[0]
+        // Pixels within 2 px of a true depth step of more than 2 % against the rest, at the working
+        // resolution (every iteration's maps have the initial sweep's size).
+        let small_truths: Vec<DepthMap> = out.history[0]
             .iter()
             .zip(&truths)
-            .map(|(d, t)| {
-                let g = t.resized_nearest(d.width, d.height);
-                let (w, h) = (d.width as usize, d.height as usize);
+            .map(|(d, t)| t.resized_nearest(d.width, d.height))
+            .collect();
+        let near_edge: Vec<Vec<bool>> = small_truths
+            .iter()
+            .map(|g| {
+                let (w, h) = (g.width as usize, g.height as usize);
                 let at = |x: usize, y: usize| f64::from(g.depth[y * w + x]);
                 let mut step = vec![false; w * h];
                 for y in 0..h {
@@ -328,7 +332,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let cell = |edge: bool| {
                 sfm::eval::depth_scores(
                     &masked(&out.history[k], edge),
-                    &masked(&truths_at(&out.history[k], &truths), edge),
+                    &masked(&small_truths, edge),
                     1.0,
                 )
                 .map_or("-".to_string(), |d| {
@@ -339,13 +343,4 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     Ok(())
-}
-
-/// The truths at the estimates' resolutions.
-fn truths_at(estimates: &[DepthMap], truths: &[DepthMap]) -> Vec<DepthMap> {
-    estimates
-        .iter()
-        .zip(truths)
-        .map(|(d, t)| t.resized_nearest(d.width, d.height))
-        .collect()
 }

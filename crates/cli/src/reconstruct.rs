@@ -151,9 +151,10 @@ pub struct ReconstructOptions {
     pub recursive: bool,
     /// Cameras and intrinsics.
     pub cameras: CameraOptions,
-    /// Known poses: a COLMAP text model folder or a `cameras.json` ([`crate::known_poses`]); SfM is skipped. The points are triangulated at these poses,
-    /// then (unless `fixed_poses`) a bundle adjustment moves the poses too (the first view and the scale
-    /// held) and the refine stage's pose search runs after each depth update.
+    /// Known poses: a COLMAP text model folder or a `cameras.json` ([`crate::known_poses`]); SfM is
+    /// skipped. The points are triangulated at these poses, then (unless `fixed_poses`) a bundle adjustment
+    /// moves the poses too (the first view and the scale held) and the refine stage's pose search runs
+    /// after each depth update.
     pub poses: Option<PathBuf>,
     /// Hold the known poses as given (default false).
     pub fixed_poses: bool,

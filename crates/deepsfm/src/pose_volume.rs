@@ -9,7 +9,7 @@
 //! it lowers the total cost. With a [`DepthProfile`] each patch is scored at the best of a few scales of its
 //! depth (a profile likelihood over depth), so a depth swept at the wrong pose does not pin the pose there.
 
-use nalgebra::{Vector3, Vector6};
+use nalgebra::{Matrix3, Vector3, Vector6};
 use sfm_core::{DepthMap, Rigid3};
 
 use crate::frame::Frame;
@@ -144,12 +144,13 @@ fn sample(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> Option<f32> {
 }
 
 /// Photometric cost `1 - ZNCC` (2 when too few pixels project) and saturated geometric term (`None` when the
-/// centre has no source depth) of the patch at `(x, y)`, its depths scaled by `scale`, in one source.
+/// centre has no source depth) of the patch at `(x, y)`, its depths scaled by `scale`, in one source
+/// (`source_from_ref` as rotation matrix and translation).
 #[allow(clippy::too_many_arguments)]
 fn patch_cost(
     reference: &Frame,
     depth: &DepthMap,
-    source_from_ref: &Rigid3,
+    (rm, t): &(Matrix3<f64>, Vector3<f64>),
     src: &Frame,
     src_depth: &DepthMap,
     (x, y): (usize, usize),
@@ -159,8 +160,6 @@ fn patch_cost(
     let c = reference.camera;
     let w = depth.width as usize;
     let r = options.patch_radius as i64;
-    let rm = source_from_ref.rotation_matrix();
-    let t = source_from_ref.translation;
     let cs = src.camera;
     let (sw, sh) = (src.gray.width as usize, src.gray.height as usize);
     let mut a = Vec::with_capacity(25);
@@ -229,9 +228,12 @@ fn cost(
         return f64::INFINITY;
     }
     let world_from_ref = cam_from_world.inverse();
-    let rels: Vec<Rigid3> = sources
+    let rels: Vec<(Matrix3<f64>, Vector3<f64>)> = sources
         .iter()
-        .map(|(src, _)| src.cam_from_world * world_from_ref)
+        .map(|(src, _)| {
+            let rel = src.cam_from_world * world_from_ref;
+            (rel.rotation_matrix(), rel.translation)
+        })
         .collect();
     let scales = options.depth_profile.scales();
     let mut total = 0.0;
