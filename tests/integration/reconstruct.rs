@@ -147,3 +147,39 @@ fn known_poses_a_degree_off_are_refined_unless_held() {
         "{before:?}\n{same:?}"
     );
 }
+
+#[test]
+fn a_colmap_model_as_known_poses_brings_its_intrinsics() {
+    let data = sfm_tests::small_room(&root()).unwrap();
+    let truth = sfm_core::io::colmap::read_text_model(&data.join("sparse")).unwrap();
+    let out = tempfile::tempdir().unwrap();
+    // No --intrinsics: the cameras come from the model's cameras.txt (the prior would be 1.2 x width).
+    let opts = ReconstructOptions {
+        poses: Some(data.join("sparse")),
+        fixed_poses: true,
+        iterations: Some(0),
+        cameras: CameraOptions::default(),
+        ..options(out.path())
+    };
+    let run = reconstruct(&data.join("images"), &opts).unwrap();
+    let model = sfm_core::io::colmap::read_text_model(&run.workspace.join("sparse")).unwrap();
+    let want = truth.cameras.values().next().unwrap();
+    for (id, view) in &model.views {
+        let got = &model.cameras[&view.camera_id];
+        let want = want.scaled_to(got.size().0, got.size().1);
+        let (f, c) = (got.focal_lengths(), got.principal_point());
+        let (wf, wc) = (want.focal_lengths(), want.principal_point());
+        assert!(
+            (f.0 - wf.0).abs() < 1e-6
+                && (f.1 - wf.1).abs() < 1e-6
+                && (c.0 - wc.0).abs() < 1e-6
+                && (c.1 - wc.1).abs() < 1e-6,
+            "view {id}: {got:?} vs {want:?}"
+        );
+    }
+    let e = sfm::eval::evaluate(&run.workspace, &data).unwrap();
+    assert!(e.poses.rotation_median_deg < 1e-6, "{:?}", e.poses);
+    let depth = e.depth.unwrap();
+    eprintln!("{depth:?}");
+    assert!(depth.median_scaled.abs_rel < 0.06, "{depth:?}");
+}

@@ -5,6 +5,8 @@
 //! ```json
 //! {"images": [{"name": "IMG_0001.jpg", "cam_from_world": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]}]}
 //! ```
+//!
+//! A COLMAP model's `cameras.txt` gives the intrinsics too ([`read_known_cameras`]).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -12,7 +14,7 @@ use std::path::Path;
 use nalgebra::{Matrix3, Matrix3x4};
 use serde::Deserialize;
 use sfm_core::io::colmap::read_text_model;
-use sfm_core::{Rigid3, ViewId};
+use sfm_core::{Camera, CameraId, Rigid3, ViewId};
 
 use crate::error::{Error, Result};
 
@@ -97,6 +99,107 @@ pub fn read_known_poses(path: &Path, names: &[&str]) -> Result<BTreeMap<ViewId, 
         return Err(bad(&file, "fewer than two posed images".into()));
     }
     Ok(poses)
+}
+
+/// Largest relative difference between a model camera's aspect ratio and its photo's.
+const MAX_ASPECT_MISMATCH: f64 = 0.01;
+
+/// One photo as [`read_known_cameras`] needs it.
+pub struct PhotoSize<'a> {
+    /// File name (the view's name).
+    pub name: &'a str,
+    /// Size before downscaling.
+    pub original: (u32, u32),
+    /// Working size.
+    pub working: (u32, u32),
+}
+
+/// For each photo, the camera the COLMAP model at `path` (a folder) gives its image, scaled to the photo's
+/// working size, with the model's camera id; `None` for a photo the model does not pose, and for every
+/// photo when `path` is not a folder (a `cameras.json` has no intrinsics).
+///
+/// # Errors
+/// [`Error::Input`] naming `cameras.txt` when the model is unreadable or a camera's aspect ratio differs from
+/// its photo's (the model was made from other images).
+pub fn read_known_cameras(
+    path: &Path,
+    photos: &[PhotoSize],
+) -> Result<Vec<Option<(CameraId, Camera)>>> {
+    if !path.is_dir() {
+        return Ok(photos.iter().map(|_| None).collect());
+    }
+    let file = path.join("cameras.txt");
+    let model = read_text_model(path).map_err(|e| Error::Input {
+        path: path.to_path_buf(),
+        reason: format!("not a readable COLMAP text model ({e})"),
+    })?;
+    photos
+        .iter()
+        .map(|p| {
+            let Some(view) = model
+                .views
+                .values()
+                .find(|v| v.name == p.name && v.cam_from_world.is_some())
+            else {
+                return Ok(None);
+            };
+            let Some(camera) = model.cameras.get(&view.camera_id) else {
+                return Ok(None);
+            };
+            let (cw, ch) = camera.size();
+            let (w0, h0) = p.original;
+            let aspect = |w: u32, h: u32| f64::from(w) / f64::from(h.max(1));
+            if (aspect(cw, ch) / aspect(w0, h0) - 1.0).abs() > MAX_ASPECT_MISMATCH {
+                return Err(Error::Input {
+                    path: file.clone(),
+                    reason: format!(
+                        "camera {} is {cw}x{ch} but image {} is {w0}x{h0}: a different aspect ratio",
+                        view.camera_id, p.name
+                    ),
+                });
+            }
+            Ok(Some((
+                view.camera_id,
+                camera.scaled_to(p.working.0, p.working.1),
+            )))
+        })
+        .collect()
+}
+
+/// Cameras and each photo's camera id with `known` (from [`read_known_cameras`]) in place of the
+/// assigned ones: one camera per model camera and working size, the others kept.
+pub fn use_known_cameras(
+    cameras: &BTreeMap<CameraId, Camera>,
+    camera_of: &[CameraId],
+    known: Vec<Option<(CameraId, Camera)>>,
+) -> (BTreeMap<CameraId, Camera>, Vec<CameraId>) {
+    #[derive(PartialEq)]
+    enum Key {
+        Model(CameraId, (u32, u32)),
+        Assigned(CameraId),
+    }
+    let mut keys: Vec<Key> = Vec::new();
+    let mut out = BTreeMap::new();
+    let mut ids = Vec::with_capacity(camera_of.len());
+    for (&assigned, k) in camera_of.iter().zip(known) {
+        let (key, camera) = match k {
+            Some((model_id, c)) => (Key::Model(model_id, c.size()), Some(c)),
+            None => (Key::Assigned(assigned), cameras.get(&assigned).copied()),
+        };
+        let id = match keys.iter().position(|x| *x == key) {
+            Some(i) => i as CameraId + 1,
+            None => {
+                keys.push(key);
+                let id = keys.len() as CameraId;
+                if let Some(c) = camera {
+                    out.insert(id, c);
+                }
+                id
+            }
+        };
+        ids.push(id);
+    }
+    (out, ids)
 }
 
 /// A rigid transform from 3 rows of 4 (or 4 with the last `0 0 0 1`).
@@ -212,5 +315,89 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("none.json") && e.contains("cannot read"), "{e}");
+    }
+
+    fn model_with(camera: Camera, names: &[&str]) -> sfm_core::Reconstruction {
+        let mut r = sfm_core::Reconstruction::default();
+        r.cameras.insert(7, camera);
+        for (i, n) in names.iter().enumerate() {
+            r.views.insert(
+                i as ViewId + 1,
+                sfm_core::View {
+                    name: (*n).to_string(),
+                    camera_id: 7,
+                    cam_from_world: Some(Rigid3::identity()),
+                    observations: Vec::new(),
+                },
+            );
+        }
+        r
+    }
+
+    #[test]
+    fn a_colmap_model_gives_its_cameras_scaled_to_the_working_size() {
+        let dir = tempfile::tempdir().unwrap();
+        let camera =
+            Camera::from_colmap("PINHOLE", 1000, 750, &[800.0, 810.0, 500.0, 370.0]).unwrap();
+        sfm_core::io::colmap::write_text_model(
+            &model_with(camera, &["a.jpg", "b.jpg"]),
+            dir.path(),
+        )
+        .unwrap();
+        let photo = |name| PhotoSize {
+            name,
+            original: (2000, 1500),
+            working: (400, 300),
+        };
+        let photos = [photo("a.jpg"), photo("c.jpg"), photo("b.jpg")];
+        let known = read_known_cameras(dir.path(), &photos).unwrap();
+        let (id, c) = known[0].unwrap();
+        assert_eq!(id, 7);
+        assert_eq!(c.size(), (400, 300));
+        let (fx, fy) = c.focal_lengths();
+        let (cx, cy) = c.principal_point();
+        for (got, want) in [(fx, 320.0), (fy, 324.0), (cx, 200.0), (cy, 148.0)] {
+            assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+        }
+        assert!(known[1].is_none() && known[2].is_some());
+        // The unposed photo keeps its assigned camera; the two posed ones share the model's.
+        let assigned: BTreeMap<CameraId, Camera> = [(
+            1,
+            Camera::from_colmap("SIMPLE_PINHOLE", 400, 300, &[480.0, 200.0, 150.0]).unwrap(),
+        )]
+        .into();
+        let (cameras, ids) = use_known_cameras(&assigned, &[1, 1, 1], known);
+        assert_eq!(ids, vec![1, 2, 1]);
+        assert_eq!(cameras.len(), 2);
+        assert!((cameras[&1].focal_lengths().0 - 320.0).abs() < 1e-9);
+        assert!((cameras[&2].focal_lengths().0 - 480.0).abs() < 1e-9);
+        // A cameras.json has no intrinsics.
+        let json = write(dir.path(), "{}");
+        assert!(read_known_cameras(&json, &photos)
+            .unwrap()
+            .iter()
+            .all(Option::is_none));
+    }
+
+    #[test]
+    fn a_model_camera_of_another_aspect_ratio_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let camera =
+            Camera::from_colmap("PINHOLE", 1000, 1000, &[800.0, 800.0, 500.0, 500.0]).unwrap();
+        sfm_core::io::colmap::write_text_model(&model_with(camera, &["a.jpg"]), dir.path())
+            .unwrap();
+        let photos = [PhotoSize {
+            name: "a.jpg",
+            original: (2000, 1500),
+            working: (400, 300),
+        }];
+        let e = read_known_cameras(dir.path(), &photos)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("cameras.txt")
+                && e.contains("camera 7 is 1000x1000 but image a.jpg is 2000x1500"),
+            "{e}"
+        );
     }
 }

@@ -22,7 +22,7 @@ use sfm_fusion::{
 use sfm_init::{triangulate_known_poses, IntrinsicsRefinement, MapperOptions};
 
 use crate::error::{Error, Result};
-use crate::known_poses::read_known_poses;
+use crate::known_poses::{read_known_cameras, read_known_poses, use_known_cameras, PhotoSize};
 use crate::photos::{assign_cameras, list_photos, load_photos, view_stem, CameraOptions, Photo};
 use crate::progress::{Progress, ProgressMode};
 use crate::sparse::{
@@ -154,7 +154,8 @@ pub struct ReconstructOptions {
     /// Known poses: a COLMAP text model folder or a `cameras.json` ([`crate::known_poses`]); SfM is
     /// skipped. The points are triangulated at these poses, then (unless `fixed_poses`) a bundle adjustment
     /// moves the poses too (the first view and the scale held) and the refine stage's pose search runs
-    /// after each depth update.
+    /// after each depth update. A COLMAP model's cameras (scaled to the working size) replace the assigned
+    /// ones unless `cameras.intrinsics` is given, and are held.
     pub poses: Option<PathBuf>,
     /// Hold the known poses as given (default false).
     pub fixed_poses: bool,
@@ -413,6 +414,28 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     report.images = photos_loaded.len();
     let (cameras, camera_of) = assign_cameras(&photos_loaded, &options.cameras)?;
+    // A COLMAP model given as the poses brings its intrinsics (unless --intrinsics overrides them).
+    let known_cameras = match (&options.poses, options.cameras.intrinsics) {
+        (Some(p), None) => {
+            let sizes: Vec<PhotoSize> = photos_loaded
+                .iter()
+                .map(|p| PhotoSize {
+                    name: &p.name,
+                    original: p.original_size,
+                    working: (p.rgb.width, p.rgb.height),
+                })
+                .collect();
+            read_known_cameras(p, &sizes)?
+        }
+        _ => Vec::new(),
+    };
+    let intrinsics_from_poses = known_cameras.iter().any(Option::is_some);
+    let (cameras, camera_of) = if intrinsics_from_poses {
+        use_known_cameras(&cameras, &camera_of, known_cameras)
+    } else {
+        (cameras, camera_of)
+    };
+    let intrinsics_known = options.cameras.intrinsics.is_some() || intrinsics_from_poses;
     ws.manifest.inputs = photos_loaded
         .iter()
         .map(|p| InputRecord {
@@ -428,6 +451,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         "seed": options.seed,
         "camera_model": format!("{:?}", options.cameras.model),
         "intrinsics": options.cameras.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]),
+        "intrinsics_from_poses": intrinsics_from_poses,
         "single_camera": options.cameras.single_camera,
         "poses": options.poses.as_ref().map(|p| p.display().to_string()),
         "fixed_poses": options.fixed_poses,
@@ -441,7 +465,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let sparse_options = SparseOptions {
         mapper: MapperOptions {
             seed: options.seed,
-            refine_intrinsics: if options.cameras.intrinsics.is_some() {
+            refine_intrinsics: if intrinsics_known {
                 IntrinsicsRefinement::default()
             } else {
                 IntrinsicsRefinement::focal_and_distortion()
@@ -462,8 +486,10 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let features_key = stage_key(
         &inputs_text,
         &format!(
-            "{feature_size} {:?} {:?}",
-            sparse_options.features, options.cameras
+            "{feature_size} {:?} {:?} {:?}",
+            sparse_options.features,
+            options.cameras,
+            intrinsics_from_poses.then_some(&cameras)
         ),
     );
     let t = Instant::now();
@@ -551,7 +577,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let known = match &options.poses {
         Some(p) => {
             let names: Vec<&str> = photos_loaded.iter().map(|p| p.name.as_str()).collect();
-            if options.fixed_poses && options.cameras.intrinsics.is_none() {
+            if options.fixed_poses && !intrinsics_known {
                 // Measured on the example photos with our SfM's own poses: 10938 fused points from the
                 // prior focal length (1.2 x width), 196789 with --intrinsics.
                 tracing::warn!(
