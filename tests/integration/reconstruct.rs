@@ -109,7 +109,7 @@ fn known_poses_a_degree_off_are_refined_unless_held() {
     eprintln!("{before:?}\n{sparse:?}\n{after:?}");
     assert_eq!(after.registration_rate, 1.0);
     // Bundle adjustment on the tracks (sparse/), then the refine stage's pose search (refined/). Measured:
-    // rotation 0.757 -> 0.076 -> 0.071 deg, pair translation direction 1.479 -> 0.496 -> 0.494 deg.
+    // rotation 0.757 -> 0.076 -> 0.074 deg, pair translation direction 1.479 -> 0.496 -> 0.490 deg.
     assert!(
         after.rotation_median_deg < 0.15 * before.rotation_median_deg
             && after.pair_translation_median_deg < 0.45 * before.pair_translation_median_deg,

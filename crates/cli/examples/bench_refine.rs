@@ -9,11 +9,11 @@
 //! lite weights; the pose subnet only if the file says it was trained, or with `--poses`;
 //! `--classical-poses` runs the classical pose search on the net's depths instead). `--poses` with the
 //! classical refiner runs its pose search; `--pose-depth-profile STEPS,LOG_RANGE` sets the search's depth
-//! scales (`1,0`: the current depth only).
+//! scales (`1,0`: the current depth only), `--pose-one-way` scores only the reference's patches.
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
 //! `--local-hypotheses N`. `--edge-split` also scores the pixels near true depth edges apart from the rest.
-//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
+//! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE] [--pose-one-way]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -132,6 +132,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             steps: spec.0,
             log_range: spec.1,
         };
+    }
+    // `--pose-one-way`: the pose search warps only the sources into the reference.
+    if let Some(pose) = options.pose.as_mut() {
+        pose.both_directions = !args.iter().any(|a| a == "--pose-one-way");
     }
     // Ablations of the classical iteration: its geometric weight, and its readout.
     options.sweep.geometric_weight = arg(&args, "--geo-weight", options.sweep.geometric_weight);

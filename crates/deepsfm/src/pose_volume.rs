@@ -8,6 +8,8 @@
 //! volume), takes the soft-argmin over the slice, and repeats with shrinking ranges; the result is kept only if
 //! it lowers the total cost. With a [`DepthProfile`] each patch is scored at the best of a few scales of its
 //! depth (a profile likelihood over depth), so a depth swept at the wrong pose does not pin the pose there.
+//! With `both_directions` the sources' patches, at their own depths, are warped into the reference as well
+//! (a symmetric cost, as in forward-backward image alignment).
 
 use nalgebra::{Matrix3, Vector3, Vector6};
 use sfm_core::{DepthMap, Rigid3};
@@ -37,6 +39,10 @@ pub struct PoseSearchOptions {
     pub geometric_tau: f64,
     /// Depths each hypothesis is scored at (default: the current depth and +-2 %, 3 scales).
     pub depth_profile: DepthProfile,
+    /// Also score patches of each source at its own depth, projected into the reference (default true;
+    /// each source gets `samples / sources` patch centres). The reference's depth was swept at the pose
+    /// being corrected and favours it; the sources' depths were not.
+    pub both_directions: bool,
 }
 
 /// Scales of a patch's depths at which a pose hypothesis is scored; the lowest cost counts (a profile over
@@ -85,18 +91,46 @@ impl Default for PoseSearchOptions {
                 steps: 3,
                 log_range: 0.02,
             },
+            both_directions: true,
         }
     }
 }
 
-/// Patch centres of the reference: pixels with a valid depth whose neighbourhood is textured.
+/// Patch centres of a frame: pixels with a valid depth whose neighbourhood is textured.
 struct Samples {
     centers: Vec<(usize, usize)>,
 }
 
-fn pick_samples(frame: &Frame, depth: &DepthMap, options: &PoseSearchOptions) -> Samples {
+/// The reference's patch centres and, with [`PoseSearchOptions::both_directions`], each source's.
+struct SampleSet {
+    reference: Samples,
+    sources: Vec<Samples>,
+}
+
+impl SampleSet {
+    fn pick(
+        reference: &Frame,
+        depth: &DepthMap,
+        sources: &[(&Frame, &DepthMap)],
+        options: &PoseSearchOptions,
+    ) -> Self {
+        let per_source = options.samples / sources.len().max(1);
+        Self {
+            reference: pick_samples(reference, depth, options.samples, options.patch_radius),
+            sources: if options.both_directions {
+                sources
+                    .iter()
+                    .map(|(f, d)| pick_samples(f, d, per_source, options.patch_radius))
+                    .collect()
+            } else {
+                Vec::new()
+            },
+        }
+    }
+}
+
+fn pick_samples(frame: &Frame, depth: &DepthMap, samples: usize, r: usize) -> Samples {
     let (w, h) = (depth.width as usize, depth.height as usize);
-    let r = options.patch_radius;
     let mut candidates = Vec::new();
     for y in r..h.saturating_sub(r) {
         for x in r..w.saturating_sub(r) {
@@ -105,7 +139,7 @@ fn pick_samples(frame: &Frame, depth: &DepthMap, options: &PoseSearchOptions) ->
             }
         }
     }
-    let step = (candidates.len() / options.samples.max(1)).max(1);
+    let step = (candidates.len() / samples.max(1)).max(1);
     let g = &frame.gray.data;
     let centers = candidates
         .into_iter()
@@ -214,17 +248,18 @@ fn patch_cost(
     (photometric, geo)
 }
 
-/// Mean cost of the reference posed at `cam_from_world` against the sources: per patch, the lowest over the
-/// depth profile's scales of its cost summed over the sources.
+/// Mean cost of the reference posed at `cam_from_world` against the sources: per reference patch, the
+/// lowest over the depth profile's scales of its cost summed over the sources; per source patch (both
+/// directions), the lowest of its cost in the reference.
 fn cost(
     reference: &Frame,
     depth: &DepthMap,
     cam_from_world: &Rigid3,
     sources: &[(&Frame, &DepthMap)],
-    samples: &Samples,
+    samples: &SampleSet,
     options: &PoseSearchOptions,
 ) -> f64 {
-    if sources.is_empty() || samples.centers.is_empty() {
+    if sources.is_empty() || samples.reference.centers.is_empty() {
         return f64::INFINITY;
     }
     let world_from_ref = cam_from_world.inverse();
@@ -237,7 +272,7 @@ fn cost(
         .collect();
     let scales = options.depth_profile.scales();
     let mut total = 0.0;
-    for &center in &samples.centers {
+    for &center in &samples.reference.centers {
         let mut best = f64::INFINITY;
         for &scale in &scales {
             let mut sum = 0.0;
@@ -251,7 +286,29 @@ fn cost(
         }
         total += best;
     }
-    total / (samples.centers.len() * sources.len()) as f64
+    let mut n = samples.reference.centers.len() * sources.len();
+    for (((src, src_depth), (rm, t)), ss) in sources.iter().zip(&rels).zip(&samples.sources) {
+        let ref_from_src = (rm.transpose(), -(rm.transpose() * t));
+        for &center in &ss.centers {
+            let mut best = f64::INFINITY;
+            for &scale in &scales {
+                let (photometric, geo) = patch_cost(
+                    src,
+                    src_depth,
+                    &ref_from_src,
+                    reference,
+                    depth,
+                    center,
+                    scale,
+                    options,
+                );
+                best = best.min(photometric + options.geometric_weight * geo.unwrap_or(1.0));
+            }
+            total += best;
+        }
+        n += ss.centers.len();
+    }
+    total / n as f64
 }
 
 /// What the pose search did for one frame.
@@ -273,14 +330,14 @@ pub fn refine_pose(
     options: &PoseSearchOptions,
 ) -> PoseUpdate {
     let start = reference.cam_from_world;
-    let samples = pick_samples(reference, depth, options);
+    let samples = SampleSet::pick(reference, depth, sources, options);
     let c0 = cost(reference, depth, &start, sources, &samples, options);
     let unchanged = PoseUpdate {
         cam_from_world: start,
         cost_before: c0,
         cost_after: c0,
     };
-    if sources.is_empty() || samples.centers.len() < 50 || !c0.is_finite() {
+    if sources.is_empty() || samples.reference.centers.len() < 50 || !c0.is_finite() {
         return unchanged;
     }
     let baseline = sources
@@ -355,7 +412,7 @@ mod tests {
         let options = PoseSearchOptions::default();
         let sources = [(&frames[0], &depths[0]), (&frames[2], &depths[2])];
         let truth = frames[1].cam_from_world;
-        let samples = pick_samples(&frames[1], &depths[1], &options);
+        let samples = SampleSet::pick(&frames[1], &depths[1], &sources, &options);
         let at = |pose: &Rigid3| cost(&frames[1], &depths[1], pose, &sources, &samples, &options);
         let c_true = at(&truth);
         for axis in 0..3 {
@@ -371,9 +428,9 @@ mod tests {
                 at(&off)
             );
         }
-        // A 0.54 degree, 3 cm perturbation is partly undone in one call (measured 0.54 -> 0.33 degrees, 0.34
-        // without the depth profile: the axis-wise search crawls along the rotation/translation valley, so
-        // the loop calls it every iteration).
+        // A 0.54 degree, 3 cm perturbation is partly undone in one call (measured 0.54 -> 0.33 degrees, the
+        // same one way; 0.34 without the depth profile: the axis-wise search crawls along the
+        // rotation/translation valley, so the loop calls it every iteration).
         let mut perturbed = frames[1].clone();
         perturbed.cam_from_world = Rigid3::new(
             nalgebra::UnitQuaternion::from_euler_angles(0.004, -0.008, 0.003),
@@ -403,6 +460,7 @@ mod tests {
         let truth = frames[1].cam_from_world;
         let current = PoseSearchOptions {
             depth_profile: DepthProfile::CURRENT,
+            both_directions: false,
             ..PoseSearchOptions::default()
         };
         let profiled = PoseSearchOptions {
@@ -412,7 +470,7 @@ mod tests {
             },
             ..current
         };
-        let samples = pick_samples(&frames[1], &depths[1], &current);
+        let samples = SampleSet::pick(&frames[1], &depths[1], &sources, &current);
         let at = |depth: &DepthMap, pose: &Rigid3, o: &PoseSearchOptions| {
             cost(&frames[1], depth, pose, &sources, &samples, o)
         };
@@ -436,5 +494,42 @@ mod tests {
             // Measured 1.140 / 0.871 / 0.776 against 0.643.
             assert!(c > profile + 0.08, "axis {axis}: {c} vs {profile}");
         }
+    }
+
+    #[test]
+    fn both_directions_pin_the_pose_when_the_reference_depth_is_off() {
+        let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
+        let images = images_by_view(&rendered);
+        let frames = frames_from_reconstruction(&rec, &images, 320).unwrap();
+        let depths: Vec<DepthMap> = rendered.iter().map(|r| r.depth.clone()).collect();
+        // The reference's depth 8 % short, beyond the depth profile's reach: warping the sources with it
+        // no longer marks the true pose; the sources' own (true) depths still do.
+        let mut short = depths[1].clone();
+        for d in &mut short.depth {
+            *d *= 0.92;
+        }
+        let sources = [(&frames[0], &depths[0]), (&frames[2], &depths[2])];
+        let truth = frames[1].cam_from_world;
+        let mut perturbed = frames[1].clone();
+        perturbed.cam_from_world = Rigid3::new(
+            nalgebra::UnitQuaternion::from_euler_angles(0.004, -0.008, 0.003),
+            Vector3::new(0.02, -0.01, 0.02),
+        ) * truth;
+        let before = perturbed.cam_from_world.rotation_angle_deg_to(&truth);
+        let error = |both_directions: bool| {
+            let o = PoseSearchOptions {
+                both_directions,
+                ..PoseSearchOptions::default()
+            };
+            refine_pose(&perturbed, &short, &sources, &o)
+                .cam_from_world
+                .rotation_angle_deg_to(&truth)
+        };
+        // Measured: 0.54 -> 0.50 degrees one way, 0.16 both ways.
+        let (one_way, both) = (error(false), error(true));
+        assert!(
+            both < 0.7 * before && both < 0.8 * one_way,
+            "{before} -> one way {one_way}, both {both}"
+        );
     }
 }
