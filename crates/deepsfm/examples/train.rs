@@ -215,7 +215,15 @@ fn main() {
         options.unroll_passes = s.parse().expect("--unroll-passes N");
     }
     if let Some(s) = get("--source-rotation") {
-        options.data.noise.source_rotation = s.parse().expect("--source-rotation RAD");
+        // RAD, or LO,HI: per sample log-uniform in LO..HI.
+        match s.split_once(',') {
+            Some((lo, hi)) => {
+                options.data.noise.source_rotation = lo.parse().expect("--source-rotation LO,HI");
+                options.data.noise.source_rotation_max =
+                    Some(hi.parse().expect("--source-rotation LO,HI"));
+            }
+            None => options.data.noise.source_rotation = s.parse().expect("--source-rotation RAD"),
+        }
     }
     let every_ckpt: usize = get("--checkpoint-every").map_or(100, |s| s.parse().expect("N"));
     let every_val: usize = get("--validate-every").map_or(250, |s| s.parse().expect("N"));

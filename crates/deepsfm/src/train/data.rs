@@ -32,6 +32,11 @@ pub struct InitNoise {
     pub hole_fraction: f64,
     /// Per-axis rotation error of the sources' poses, radians (default 0.003 ≈ 0.17°).
     pub source_rotation: f64,
+    /// With it, each sample's per-axis bound of the source rotation error is log-uniform between
+    /// `source_rotation` and this (default `None`: `source_rotation` for every sample): mostly the
+    /// initializer's errors, some much heavier.
+    #[serde(default)]
+    pub source_rotation_max: Option<f64>,
     /// Reference correction the pose net must find: per-axis uniform within this many radians
     /// (default 0.02 ≈ 1.1°).
     pub reference_rotation: f64,
@@ -78,6 +83,7 @@ impl Default for InitNoise {
             depth_sigma: 0.05,
             hole_fraction: 0.2,
             source_rotation: 0.003,
+            source_rotation_max: None,
             reference_rotation: 0.02,
             reference_translation: 0.1,
             depth_source: InitDepth::Perturbed,
@@ -434,7 +440,13 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
         angles: unif(&mut rng, noise.reference_rotation),
         translation: unif(&mut rng, noise.reference_translation) * tau,
     };
-    // T_init = T_gt·ΔT, so that T_init·ΔT⁻¹ = T_gt; plus a little independent source noise.
+    // T_init = T_gt·ΔT, so that T_init·ΔT⁻¹ = T_gt; plus independent source noise.
+    let source_rotation = match noise.source_rotation_max {
+        Some(hi) if hi > noise.source_rotation && noise.source_rotation > 0.0 => {
+            (noise.source_rotation.ln() + rng.uniform() * (hi / noise.source_rotation).ln()).exp()
+        }
+        _ => noise.source_rotation,
+    };
     let init_poses = gt_poses
         .iter()
         .map(|p| {
@@ -443,7 +455,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
                 r: p.r * d,
                 t: p.r * correction.translation + p.t,
             };
-            let e = euler_sxyz(&unif(&mut rng, noise.source_rotation));
+            let e = euler_sxyz(&unif(&mut rng, source_rotation));
             RelPose {
                 r: e * with_ref.r,
                 t: e * with_ref.t,
@@ -499,6 +511,38 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_source_rotation_range_draws_a_bound_per_sample() {
+        let options = DataOptions {
+            noise: InitNoise {
+                source_rotation: 1e-4,
+                source_rotation_max: Some(0.03),
+                ..InitNoise::default()
+            },
+            ..DataOptions::default()
+        };
+        // Per sample, the largest source rotation left after the reference correction.
+        let errors: Vec<f64> = (0..8)
+            .map(|i| {
+                let a = make_sample(training_seed(5, i), &options, &Device::Cpu)
+                    .unwrap_or_else(|e| panic!("{e}"));
+                a.init_poses
+                    .iter()
+                    .zip(&a.gt_poses)
+                    .map(|(init, gt)| {
+                        let r = a.correction.apply(init).r * gt.r.transpose();
+                        ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
+                    })
+                    .fold(0.0, f64::max)
+            })
+            .collect();
+        let (lo, hi) = errors
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(l, h), &e| (l.min(e), h.max(e)));
+        // Within the widest bound (per axis, so up to √3 of it), and spread over orders of magnitude.
+        assert!(hi < 0.03 * 3f64.sqrt() && hi > 20.0 * lo, "{errors:?}");
+    }
 
     #[test]
     fn samples_are_deterministic_and_the_correction_recovers_the_truth() {
