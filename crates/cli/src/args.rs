@@ -146,12 +146,13 @@ pub struct PipelineArgs {
     /// ({"images": [{"name", "cam_from_world": 3x4 rows}]}, world to camera); SfM is skipped. The poses are
     /// refined: bundle adjustment after triangulating at them (the first view and the scale held), then
     /// the refine stage's pose search (written to WORKSPACE/sparse/ and refined/). A COLMAP model's
-    /// cameras.txt gives the intrinsics (held), unless --intrinsics is given.
+    /// cameras.txt, or an image's optional "intrinsics": [fx, fy, cx, cy] in a cameras.json, gives the
+    /// intrinsics (held), unless --intrinsics is given.
     #[arg(long)]
     pub poses: Option<PathBuf>,
-    /// Hold the `--poses` as given (no bundle adjustment of them, no pose search); with a cameras.json,
-    /// give the intrinsics they were made with (`--intrinsics`) too, since held poses cannot correct a
-    /// wrong focal length.
+    /// Hold the `--poses` as given (no bundle adjustment of them, no pose search); with a cameras.json
+    /// without intrinsics, give the ones they were made with (`--intrinsics`) too, since held poses cannot
+    /// correct a wrong focal length.
     #[arg(long, requires = "poses")]
     pub fixed_poses: bool,
     /// Largest image side for features and SfM, pixels (default: per quality).

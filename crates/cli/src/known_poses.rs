@@ -6,7 +6,8 @@
 //! {"images": [{"name": "IMG_0001.jpg", "cam_from_world": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]}]}
 //! ```
 //!
-//! A COLMAP model's `cameras.txt` gives the intrinsics too ([`read_known_cameras`]).
+//! A COLMAP model's `cameras.txt` gives the intrinsics too, as does an image's optional `"intrinsics": [fx,
+//! fy, cx, cy]` (pixels of the original image) in a cameras.json ([`read_known_cameras`]).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -29,6 +30,9 @@ struct CamerasJson {
 struct PosedImage {
     name: String,
     cam_from_world: Vec<Vec<f64>>,
+    /// Pinhole `[fx, fy, cx, cy]` of the original image, pixels (optional).
+    #[serde(default)]
+    intrinsics: Option<[f64; 4]>,
 }
 
 /// Largest deviation of `RᵀR` from the identity accepted as a rotation.
@@ -115,8 +119,8 @@ pub struct PhotoSize<'a> {
 }
 
 /// For each photo, the camera the COLMAP model at `path` (a folder) gives its image, scaled to the photo's
-/// working size, with the model's camera id; `None` for a photo the model does not pose, and for every
-/// photo when `path` is not a folder (a `cameras.json` has no intrinsics).
+/// working size, with the model's camera id; `None` for a photo the model does not pose. For a
+/// `cameras.json` (not a folder), the images' optional `intrinsics` instead (`None` without).
 ///
 /// # Errors
 /// [`Error::Input`] naming `cameras.txt` when the model is unreadable or a camera's aspect ratio differs from
@@ -126,7 +130,7 @@ pub fn read_known_cameras(
     photos: &[PhotoSize],
 ) -> Result<Vec<Option<(CameraId, Camera)>>> {
     if !path.is_dir() {
-        return Ok(photos.iter().map(|_| None).collect());
+        return json_cameras(path, photos);
     }
     let file = path.join("cameras.txt");
     let model = read_text_model(path).map_err(|e| Error::Input {
@@ -160,6 +164,62 @@ pub fn read_known_cameras(
             }
             Ok(Some((
                 view.camera_id,
+                camera.scaled_to(p.working.0, p.working.1),
+            )))
+        })
+        .collect()
+}
+
+/// The optional `intrinsics` of a cameras.json's images, one camera id per distinct value.
+fn json_cameras(path: &Path, photos: &[PhotoSize]) -> Result<Vec<Option<(CameraId, Camera)>>> {
+    let bad = |reason: String| Error::Input {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| bad(format!("cannot read the poses file ({e})")))?;
+    let json: CamerasJson =
+        serde_json::from_str(&text).map_err(|e| bad(format!("not a cameras.json ({e})")))?;
+    let mut distinct: Vec<[f64; 4]> = Vec::new();
+    photos
+        .iter()
+        .map(|p| {
+            let Some(k) = json
+                .images
+                .iter()
+                .find(|im| im.name == p.name)
+                .and_then(|im| im.intrinsics)
+            else {
+                return Ok(None);
+            };
+            let [fx, fy, cx, cy] = k;
+            let (w0, h0) = p.original;
+            let focal_ok = fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite();
+            let centre_ok = cx > 0.0 && cx < f64::from(w0) && cy > 0.0 && cy < f64::from(h0);
+            if !(focal_ok && centre_ok) {
+                return Err(bad(format!(
+                    "image {}: intrinsics {k:?} are not [fx, fy, cx, cy] of its {w0}x{h0} pixels \
+                     (positive focal lengths, the principal point inside)",
+                    p.name
+                )));
+            }
+            let index = match distinct.iter().position(|d| *d == k) {
+                Some(i) => i,
+                None => {
+                    distinct.push(k);
+                    distinct.len() - 1
+                }
+            };
+            let camera = Camera::Pinhole(sfm_core::PinholeCamera {
+                width: w0,
+                height: h0,
+                fx,
+                fy,
+                cx,
+                cy,
+            });
+            Ok(Some((
+                index as CameraId + 1,
                 camera.scaled_to(p.working.0, p.working.1),
             )))
         })
@@ -371,12 +431,33 @@ mod tests {
         assert_eq!(cameras.len(), 2);
         assert!((cameras[&1].focal_lengths().0 - 320.0).abs() < 1e-9);
         assert!((cameras[&2].focal_lengths().0 - 480.0).abs() < 1e-9);
-        // A cameras.json has no intrinsics.
-        let json = write(dir.path(), "{}");
-        assert!(read_known_cameras(&json, &photos)
-            .unwrap()
-            .iter()
-            .all(Option::is_none));
+        // A cameras.json's optional intrinsics, of the original image.
+        let id = "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]";
+        let json = write(
+            dir.path(),
+            &format!(
+                r#"{{"images": [{{"name": "a.jpg", "cam_from_world": {id}, "intrinsics": [1600, 1600, 1000, 750]}},
+                {{"name": "b.jpg", "cam_from_world": {id}}}]}}"#
+            ),
+        );
+        let known = read_known_cameras(&json, &photos).unwrap();
+        let (_, c) = known[0].unwrap();
+        assert!(
+            (c.focal_lengths().0 - 320.0).abs() < 1e-9
+                && (c.principal_point().1 - 150.0).abs() < 1e-9
+        );
+        assert!(known[1].is_none() && known[2].is_none());
+        let json = write(
+            dir.path(),
+            &format!(
+                r#"{{"images": [{{"name": "a.jpg", "cam_from_world": {id}, "intrinsics": [1600, 1600, 3000, 750]}}]}}"#
+            ),
+        );
+        let e = read_known_cameras(&json, &photos).unwrap_err().to_string();
+        assert!(
+            e.contains("cameras.json") && e.contains("image a.jpg: intrinsics"),
+            "{e}"
+        );
     }
 
     #[test]

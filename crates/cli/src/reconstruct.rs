@@ -154,8 +154,8 @@ pub struct ReconstructOptions {
     /// Known poses: a COLMAP text model folder or a `cameras.json` ([`crate::known_poses`]); SfM is
     /// skipped. The points are triangulated at these poses, then (unless `fixed_poses`) a bundle adjustment
     /// moves the poses too (the first view and the scale held) and the refine stage's pose search runs
-    /// after each depth update. A COLMAP model's cameras (scaled to the working size) replace the assigned
-    /// ones unless `cameras.intrinsics` is given, and are held.
+    /// after each depth update. A COLMAP model's cameras, or a cameras.json's per-image intrinsics (scaled
+    /// to the working size), replace the assigned ones unless `cameras.intrinsics` is given, and are held.
     pub poses: Option<PathBuf>,
     /// Hold the known poses as given (default false).
     pub fixed_poses: bool,
@@ -414,7 +414,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     report.images = photos_loaded.len();
     let (cameras, camera_of) = assign_cameras(&photos_loaded, &options.cameras)?;
-    // A COLMAP model given as the poses brings its intrinsics (unless --intrinsics overrides them).
+    // Poses given with intrinsics bring them (unless --intrinsics overrides them).
     let known_cameras = match (&options.poses, options.cameras.intrinsics) {
         (Some(p), None) => {
             let sizes: Vec<PhotoSize> = photos_loaded
@@ -581,8 +581,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 // Measured on the example photos with our SfM's own poses: 10938 fused points from the
                 // prior focal length (1.2 x width), 196789 with --intrinsics.
                 tracing::warn!(
-                    "--fixed-poses without --intrinsics: the poses are held, so a focal length from EXIF \
-                     or the prior that does not match them is not corrected; give --intrinsics"
+                    "--fixed-poses without intrinsics: the poses are held, so a focal length from EXIF \
+                     or the prior that does not match them is not corrected; give --intrinsics, or \
+                     \"intrinsics\" per image in the cameras.json"
                 );
             }
             Some(read_known_poses(p, &names)?)
