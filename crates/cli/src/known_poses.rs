@@ -7,7 +7,7 @@
 //! ```
 //!
 //! A COLMAP model's `cameras.txt` gives the intrinsics too, as does an image's optional `"intrinsics": [fx,
-//! fy, cx, cy]` (pixels of the original image) in a cameras.json ([`read_known_cameras`]).
+//! fy, cx, cy]` (pixels of the original image) in a cameras.json ([`KnownPosesFile::cameras`]).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -25,9 +25,10 @@ struct CamerasJson {
     images: Vec<PosedImage>,
 }
 
+/// One image of a cameras.json.
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct PosedImage {
+pub struct PosedImage {
     name: String,
     cam_from_world: Vec<Vec<f64>>,
     /// Pinhole `[fx, fy, cx, cy]` of the original image, pixels (optional).
@@ -38,77 +39,130 @@ struct PosedImage {
 /// Largest deviation of `RᵀR` from the identity accepted as a rotation.
 const MAX_ROTATION_ERROR: f64 = 1e-3;
 
-/// The poses at `path` (a COLMAP text model folder or a `.json` file) by view id (the index in `names`,
-/// the photos' names, + 1).
-///
-/// # Errors
-/// [`Error::Input`] naming the file: unreadable or malformed, a matrix that is not a rigid transform, an
-/// image that is not among `names` or is posed twice, or fewer than two posed images.
-pub fn read_known_poses(path: &Path, names: &[&str]) -> Result<BTreeMap<ViewId, Rigid3>> {
-    let bad = |file: &Path, reason: String| Error::Input {
-        path: file.to_path_buf(),
-        reason,
-    };
-    let (named, file): (Vec<(String, Rigid3)>, _) = if path.is_dir() {
-        let model = read_text_model(path)
-            .map_err(|e| bad(path, format!("not a readable COLMAP text model ({e})")))?;
-        let named = model
-            .views
-            .values()
-            .filter_map(|v| Some((v.name.clone(), v.cam_from_world?)))
-            .collect();
-        (named, path.join("images.txt"))
-    } else {
+/// A known-poses input, read once: a COLMAP text model or a cameras.json.
+pub enum KnownPosesFile {
+    /// A COLMAP text model folder.
+    Model {
+        /// The folder.
+        dir: std::path::PathBuf,
+        /// Its model.
+        model: sfm_core::Reconstruction,
+    },
+    /// A cameras.json file.
+    Json {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Its images.
+        images: Vec<PosedImage>,
+    },
+}
+
+impl KnownPosesFile {
+    /// Reads `path` (a COLMAP text model folder or a `.json` file).
+    ///
+    /// # Errors
+    /// [`Error::Input`] naming the file when it is unreadable or malformed.
+    pub fn read(path: &Path) -> Result<Self> {
+        let bad = |reason: String| Error::Input {
+            path: path.to_path_buf(),
+            reason,
+        };
+        if path.is_dir() {
+            let model = read_text_model(path)
+                .map_err(|e| bad(format!("not a readable COLMAP text model ({e})")))?;
+            return Ok(Self::Model {
+                dir: path.to_path_buf(),
+                model,
+            });
+        }
         let text = std::fs::read_to_string(path)
-            .map_err(|e| bad(path, format!("cannot read the poses file ({e})")))?;
+            .map_err(|e| bad(format!("cannot read the poses file ({e})")))?;
         let json: CamerasJson = serde_json::from_str(&text).map_err(|e| {
-            bad(
-                path,
-                format!("not a cameras.json ({e}); expected {{\"images\": [{{\"name\": ..., \"cam_from_world\": 3x4 rows}}]}}"),
-            )
+            bad(format!("not a cameras.json ({e}); expected {{\"images\": [{{\"name\": ..., \"cam_from_world\": 3x4 rows}}]}}"))
         })?;
-        let named = json
-            .images
-            .into_iter()
-            .map(|im| {
-                let pose = rigid_from_rows(&im.cam_from_world)
-                    .map_err(|reason| bad(path, format!("image {}: {reason}", im.name)))?;
-                Ok((im.name, pose))
-            })
-            .collect::<Result<_>>()?;
-        (named, path.to_path_buf())
-    };
-    let mut poses = BTreeMap::new();
-    let mut missing = Vec::new();
-    for (name, pose) in named {
-        match names.iter().position(|n| *n == name) {
-            Some(i) => {
-                if poses.insert(i as ViewId + 1, pose).is_some() {
-                    return Err(bad(&file, format!("image {name} is posed twice")));
+        Ok(Self::Json {
+            path: path.to_path_buf(),
+            images: json.images,
+        })
+    }
+
+    /// The poses by view id (the index in `names`, the photos' names, + 1).
+    ///
+    /// # Errors
+    /// [`Error::Input`] naming the file: a matrix that is not a rigid transform, an image that is not among
+    /// `names` or is posed twice, or fewer than two posed images.
+    pub fn poses(&self, names: &[&str]) -> Result<BTreeMap<ViewId, Rigid3>> {
+        let bad = |file: &Path, reason: String| Error::Input {
+            path: file.to_path_buf(),
+            reason,
+        };
+        let (named, file): (Vec<(String, Rigid3)>, _) = match self {
+            Self::Model { dir, model } => (
+                model
+                    .views
+                    .values()
+                    .filter_map(|v| Some((v.name.clone(), v.cam_from_world?)))
+                    .collect(),
+                dir.join("images.txt"),
+            ),
+            Self::Json { path, images } => (
+                images
+                    .iter()
+                    .map(|im| {
+                        let pose = rigid_from_rows(&im.cam_from_world)
+                            .map_err(|reason| bad(path, format!("image {}: {reason}", im.name)))?;
+                        Ok((im.name.clone(), pose))
+                    })
+                    .collect::<Result<_>>()?,
+                path.clone(),
+            ),
+        };
+        let mut poses = BTreeMap::new();
+        let mut missing = Vec::new();
+        for (name, pose) in named {
+            match names.iter().position(|n| *n == name) {
+                Some(i) => {
+                    if poses.insert(i as ViewId + 1, pose).is_some() {
+                        return Err(bad(&file, format!("image {name} is posed twice")));
+                    }
                 }
+                None => missing.push(name),
             }
-            None => missing.push(name),
+        }
+        if !missing.is_empty() {
+            return Err(bad(
+                &file,
+                format!(
+                    "names images that are not in the photo folder: {}",
+                    missing.join(", ")
+                ),
+            ));
+        }
+        if poses.len() < 2 {
+            return Err(bad(&file, "fewer than two posed images".into()));
+        }
+        Ok(poses)
+    }
+
+    /// For each photo, the camera the input gives its image, scaled to the photo's working size, with a
+    /// camera id: a COLMAP model's camera and id; a cameras.json image's optional `intrinsics`, one id
+    /// per distinct value. `None` for a photo without one.
+    ///
+    /// # Errors
+    /// [`Error::Input`] naming `cameras.txt` when a model camera's aspect ratio differs from its photo's (the
+    /// model was made from other images), or the cameras.json when an image's intrinsics do not fit it.
+    pub fn cameras(&self, photos: &[PhotoSize]) -> Result<Vec<Option<(CameraId, Camera)>>> {
+        match self {
+            Self::Model { dir, model } => model_cameras(&dir.join("cameras.txt"), model, photos),
+            Self::Json { path, images } => json_cameras(path, images, photos),
         }
     }
-    if !missing.is_empty() {
-        return Err(bad(
-            &file,
-            format!(
-                "names images that are not in the photo folder: {}",
-                missing.join(", ")
-            ),
-        ));
-    }
-    if poses.len() < 2 {
-        return Err(bad(&file, "fewer than two posed images".into()));
-    }
-    Ok(poses)
 }
 
 /// Largest relative difference between a model camera's aspect ratio and its photo's.
 const MAX_ASPECT_MISMATCH: f64 = 0.01;
 
-/// One photo as [`read_known_cameras`] needs it.
+/// One photo as [`KnownPosesFile::cameras`] needs it.
 pub struct PhotoSize<'a> {
     /// File name (the view's name).
     pub name: &'a str,
@@ -118,25 +172,12 @@ pub struct PhotoSize<'a> {
     pub working: (u32, u32),
 }
 
-/// For each photo, the camera the COLMAP model at `path` (a folder) gives its image, scaled to the photo's
-/// working size, with the model's camera id; `None` for a photo the model does not pose. For a
-/// `cameras.json` (not a folder), the images' optional `intrinsics` instead (`None` without).
-///
-/// # Errors
-/// [`Error::Input`] naming `cameras.txt` when the model is unreadable or a camera's aspect ratio differs from
-/// its photo's (the model was made from other images).
-pub fn read_known_cameras(
-    path: &Path,
+/// The model's camera of each posed photo (see [`KnownPosesFile::cameras`]).
+fn model_cameras(
+    file: &Path,
+    model: &sfm_core::Reconstruction,
     photos: &[PhotoSize],
 ) -> Result<Vec<Option<(CameraId, Camera)>>> {
-    if !path.is_dir() {
-        return json_cameras(path, photos);
-    }
-    let file = path.join("cameras.txt");
-    let model = read_text_model(path).map_err(|e| Error::Input {
-        path: path.to_path_buf(),
-        reason: format!("not a readable COLMAP text model ({e})"),
-    })?;
     photos
         .iter()
         .map(|p| {
@@ -155,7 +196,7 @@ pub fn read_known_cameras(
             let aspect = |w: u32, h: u32| f64::from(w) / f64::from(h.max(1));
             if (aspect(cw, ch) / aspect(w0, h0) - 1.0).abs() > MAX_ASPECT_MISMATCH {
                 return Err(Error::Input {
-                    path: file.clone(),
+                    path: file.to_path_buf(),
                     reason: format!(
                         "camera {} is {cw}x{ch} but image {} is {w0}x{h0}: a different aspect ratio",
                         view.camera_id, p.name
@@ -171,21 +212,20 @@ pub fn read_known_cameras(
 }
 
 /// The optional `intrinsics` of a cameras.json's images, one camera id per distinct value.
-fn json_cameras(path: &Path, photos: &[PhotoSize]) -> Result<Vec<Option<(CameraId, Camera)>>> {
+fn json_cameras(
+    path: &Path,
+    images: &[PosedImage],
+    photos: &[PhotoSize],
+) -> Result<Vec<Option<(CameraId, Camera)>>> {
     let bad = |reason: String| Error::Input {
         path: path.to_path_buf(),
         reason,
     };
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| bad(format!("cannot read the poses file ({e})")))?;
-    let json: CamerasJson =
-        serde_json::from_str(&text).map_err(|e| bad(format!("not a cameras.json ({e})")))?;
     let mut distinct: Vec<[f64; 4]> = Vec::new();
     photos
         .iter()
         .map(|p| {
-            let Some(k) = json
-                .images
+            let Some(k) = images
                 .iter()
                 .find(|im| im.name == p.name)
                 .and_then(|im| im.intrinsics)
@@ -226,7 +266,7 @@ fn json_cameras(path: &Path, photos: &[PhotoSize]) -> Result<Vec<Option<(CameraI
         .collect()
 }
 
-/// Cameras and each photo's camera id with `known` (from [`read_known_cameras`]) in place of the
+/// Cameras and each photo's camera id with `known` (from [`KnownPosesFile::cameras`]) in place of the
 /// assigned ones: one camera per model camera and working size, the others kept.
 pub fn use_known_cameras(
     cameras: &BTreeMap<CameraId, Camera>,
@@ -316,7 +356,9 @@ mod tests {
             ]}}"#
             ),
         );
-        let poses = read_known_poses(&p, &["a.jpg", "b.jpg", "c.jpg"]).unwrap();
+        let poses = KnownPosesFile::read(&p)
+            .and_then(|f| f.poses(&["a.jpg", "b.jpg", "c.jpg"]))
+            .unwrap();
         assert_eq!(poses.len(), 2);
         let b = poses[&2];
         assert!((b.translation - nalgebra::Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-12);
@@ -365,13 +407,17 @@ mod tests {
         ];
         for (text, expected) in cases {
             let p = write(dir.path(), &text);
-            let e = read_known_poses(&p, &ph).unwrap_err().to_string();
+            let e = KnownPosesFile::read(&p)
+                .and_then(|f| f.poses(&ph))
+                .unwrap_err()
+                .to_string();
             assert!(
                 e.contains(expected) && e.contains("cameras.json"),
                 "{e} (expected {expected})"
             );
         }
-        let e = read_known_poses(&dir.path().join("none.json"), &ph)
+        let e = KnownPosesFile::read(&dir.path().join("none.json"))
+            .and_then(|f| f.poses(&ph))
             .unwrap_err()
             .to_string();
         assert!(e.contains("none.json") && e.contains("cannot read"), "{e}");
@@ -410,7 +456,9 @@ mod tests {
             working: (400, 300),
         };
         let photos = [photo("a.jpg"), photo("c.jpg"), photo("b.jpg")];
-        let known = read_known_cameras(dir.path(), &photos).unwrap();
+        let known = KnownPosesFile::read(dir.path())
+            .and_then(|f| f.cameras(&photos))
+            .unwrap();
         let (id, c) = known[0].unwrap();
         assert_eq!(id, 7);
         assert_eq!(c.size(), (400, 300));
@@ -440,7 +488,9 @@ mod tests {
                 {{"name": "b.jpg", "cam_from_world": {id}}}]}}"#
             ),
         );
-        let known = read_known_cameras(&json, &photos).unwrap();
+        let known = KnownPosesFile::read(&json)
+            .and_then(|f| f.cameras(&photos))
+            .unwrap();
         let (_, c) = known[0].unwrap();
         assert!(
             (c.focal_lengths().0 - 320.0).abs() < 1e-9
@@ -453,7 +503,10 @@ mod tests {
                 r#"{{"images": [{{"name": "a.jpg", "cam_from_world": {id}, "intrinsics": [1600, 1600, 3000, 750]}}]}}"#
             ),
         );
-        let e = read_known_cameras(&json, &photos).unwrap_err().to_string();
+        let e = KnownPosesFile::read(&json)
+            .and_then(|f| f.cameras(&photos))
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("cameras.json") && e.contains("image a.jpg: intrinsics"),
             "{e}"
@@ -472,7 +525,8 @@ mod tests {
             original: (2000, 1500),
             working: (400, 300),
         }];
-        let e = read_known_cameras(dir.path(), &photos)
+        let e = KnownPosesFile::read(dir.path())
+            .and_then(|f| f.cameras(&photos))
             .unwrap_err()
             .to_string();
         assert!(

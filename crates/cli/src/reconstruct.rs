@@ -22,7 +22,7 @@ use sfm_fusion::{
 use sfm_init::{triangulate_known_poses, IntrinsicsRefinement, MapperOptions};
 
 use crate::error::{Error, Result};
-use crate::known_poses::{read_known_cameras, read_known_poses, use_known_cameras, PhotoSize};
+use crate::known_poses::{use_known_cameras, KnownPosesFile, PhotoSize};
 use crate::photos::{assign_cameras, list_photos, load_photos, view_stem, CameraOptions, Photo};
 use crate::progress::{Progress, ProgressMode};
 use crate::sparse::{
@@ -414,9 +414,14 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
     report.images = photos_loaded.len();
     let (cameras, camera_of) = assign_cameras(&photos_loaded, &options.cameras)?;
+    let poses_file = options
+        .poses
+        .as_deref()
+        .map(KnownPosesFile::read)
+        .transpose()?;
     // Poses given with intrinsics bring them (unless --intrinsics overrides them).
-    let known_cameras = match (&options.poses, options.cameras.intrinsics) {
-        (Some(p), None) => {
+    let known_cameras = match (&poses_file, options.cameras.intrinsics) {
+        (Some(file), None) => {
             let sizes: Vec<PhotoSize> = photos_loaded
                 .iter()
                 .map(|p| PhotoSize {
@@ -425,7 +430,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                     working: (p.rgb.width, p.rgb.height),
                 })
                 .collect();
-            read_known_cameras(p, &sizes)?
+            file.cameras(&sizes)?
         }
         _ => Vec::new(),
     };
@@ -574,8 +579,8 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     }
 
     // Init.
-    let known = match &options.poses {
-        Some(p) => {
+    let known = match &poses_file {
+        Some(file) => {
             let names: Vec<&str> = photos_loaded.iter().map(|p| p.name.as_str()).collect();
             if options.fixed_poses && !intrinsics_known {
                 // Measured on the example photos with our SfM's own poses: 10938 fused points from the
@@ -586,7 +591,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                      \"intrinsics\" per image in the cameras.json"
                 );
             }
-            Some(read_known_poses(p, &names)?)
+            Some(file.poses(&names)?)
         }
         None => None,
     };

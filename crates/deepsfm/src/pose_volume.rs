@@ -402,13 +402,26 @@ mod tests {
     use crate::refine::tests::{images_by_view, scene_with_points};
     use sfm_core::synthetic::SceneKind;
 
-    #[test]
-    fn the_true_pose_has_the_lowest_cost_and_a_perturbed_pose_moves_back() {
+    /// A small rendered room's frames and true depths (at the working resolution: the renders are
+    /// 320x240 already).
+    fn room() -> (Vec<Frame>, Vec<DepthMap>) {
         let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
         let images = images_by_view(&rendered);
         let frames = frames_from_reconstruction(&rec, &images, 320).unwrap();
-        // True depth at the working resolution (the renders are 320x240 already).
-        let depths: Vec<DepthMap> = rendered.iter().map(|r| r.depth.clone()).collect();
+        (frames, rendered.iter().map(|r| r.depth.clone()).collect())
+    }
+
+    /// `truth` turned by 0.54 degrees and moved by 3 cm.
+    fn perturbed_by_half_a_degree(truth: &Rigid3) -> Rigid3 {
+        Rigid3::new(
+            nalgebra::UnitQuaternion::from_euler_angles(0.004, -0.008, 0.003),
+            Vector3::new(0.02, -0.01, 0.02),
+        ) * *truth
+    }
+
+    #[test]
+    fn the_true_pose_has_the_lowest_cost_and_a_perturbed_pose_moves_back() {
+        let (frames, depths) = room();
         let options = PoseSearchOptions::default();
         let sources = [(&frames[0], &depths[0]), (&frames[2], &depths[2])];
         let truth = frames[1].cam_from_world;
@@ -432,10 +445,7 @@ mod tests {
         // same one way; 0.34 without the depth profile: the axis-wise search crawls along the
         // rotation/translation valley, so the loop calls it every iteration).
         let mut perturbed = frames[1].clone();
-        perturbed.cam_from_world = Rigid3::new(
-            nalgebra::UnitQuaternion::from_euler_angles(0.004, -0.008, 0.003),
-            Vector3::new(0.02, -0.01, 0.02),
-        ) * truth;
+        perturbed.cam_from_world = perturbed_by_half_a_degree(&truth);
         let before = perturbed.cam_from_world.rotation_angle_deg_to(&truth);
         let u = refine_pose(&perturbed, &depths[1], &sources, &options);
         let after = u.cam_from_world.rotation_angle_deg_to(&truth);
@@ -448,10 +458,7 @@ mod tests {
 
     #[test]
     fn a_depth_profile_scores_the_true_pose_at_a_scaled_depth_as_at_the_true_one() {
-        let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
-        let images = images_by_view(&rendered);
-        let frames = frames_from_reconstruction(&rec, &images, 320).unwrap();
-        let depths: Vec<DepthMap> = rendered.iter().map(|r| r.depth.clone()).collect();
+        let (frames, depths) = room();
         let mut scaled = depths[1].clone();
         for d in &mut scaled.depth {
             *d *= 0.98;
@@ -498,10 +505,7 @@ mod tests {
 
     #[test]
     fn both_directions_pin_the_pose_when_the_reference_depth_is_off() {
-        let (rec, rendered) = scene_with_points(SceneKind::Room, 4, 40);
-        let images = images_by_view(&rendered);
-        let frames = frames_from_reconstruction(&rec, &images, 320).unwrap();
-        let depths: Vec<DepthMap> = rendered.iter().map(|r| r.depth.clone()).collect();
+        let (frames, depths) = room();
         // The reference's depth 8 % short, beyond the depth profile's reach: warping the sources with it
         // no longer marks the true pose; the sources' own (true) depths still do.
         let mut short = depths[1].clone();
@@ -511,10 +515,7 @@ mod tests {
         let sources = [(&frames[0], &depths[0]), (&frames[2], &depths[2])];
         let truth = frames[1].cam_from_world;
         let mut perturbed = frames[1].clone();
-        perturbed.cam_from_world = Rigid3::new(
-            nalgebra::UnitQuaternion::from_euler_angles(0.004, -0.008, 0.003),
-            Vector3::new(0.02, -0.01, 0.02),
-        ) * truth;
+        perturbed.cam_from_world = perturbed_by_half_a_degree(&truth);
         let before = perturbed.cam_from_world.rotation_angle_deg_to(&truth);
         let error = |both_directions: bool| {
             let o = PoseSearchOptions {
