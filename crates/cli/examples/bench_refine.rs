@@ -12,7 +12,9 @@
 //! scales (`1,0`: the current depth only), `--pose-one-way` scores only the reference's patches.
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
-//! `--local-hypotheses N`. `--edge-split` also scores the pixels near true depth edges apart from the rest.
+//! `--local-hypotheses N`. `--zncc-window follows|fronto` and `--align-cost on|off` override how the
+//! learned depth net warps its photometric windows and whether it re-indexes its cost (`DepthNetConfig`).
+//! `--edge-split` also scores the pixels near true depth edges apart from the rest.
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE] [--pose-one-way]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
@@ -157,11 +159,32 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .position(|a| a == "--weights")
         .and_then(|i| args.get(i + 1))
         .map(PathBuf::from);
-    let nets = if learned {
+    let mut nets = if learned {
         Some(sfm::reconstruct::load_networks(weights.as_deref())?)
     } else {
         None
     };
+    // `--zncc-window follows|fronto`: the photometric channel's windows, overriding the file's.
+    if let (Some((n, _, _)), Some(w)) = (
+        nets.as_mut(),
+        args.iter().position(|a| a == "--zncc-window"),
+    ) {
+        n.set_zncc_window(match args.get(w + 1).map(String::as_str) {
+            Some("fronto") => sfm_deepsfm::nn::ZnccWindow::FrontoParallel,
+            Some("follows") => sfm_deepsfm::nn::ZnccWindow::FollowsDepth,
+            _ => return Err("--zncc-window follows|fronto".into()),
+        });
+    }
+    // `--align-cost on|off`: the depth net's cost re-indexing, overriding the file's.
+    if let (Some((n, _, _)), Some(w)) =
+        (nets.as_mut(), args.iter().position(|a| a == "--align-cost"))
+    {
+        n.set_align_cost(match args.get(w + 1).map(String::as_str) {
+            Some("on") => true,
+            Some("off") => false,
+            _ => return Err("--align-cost on|off".into()),
+        });
+    }
     let aggregator = match &nets {
         Some((n, _, pose_trained)) => Aggregator::Learned {
             nets: n,

@@ -4,7 +4,7 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
+//!         [--zncc-radius R] [--zncc-window follows|fronto] [--align-cost] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -164,6 +164,18 @@ fn main() {
     }
     if let Some(s) = get("--zncc-radius") {
         options.config.depth.zncc_radius = s.parse().expect("--zncc-radius R");
+    }
+    if let Some(s) = get("--zncc-window") {
+        // How the photometric channel warps its windows: follows (each pixel at its own depth) or fronto.
+        options.config.depth.zncc_window = match s.as_str() {
+            "follows" => sfm_deepsfm::nn::ZnccWindow::FollowsDepth,
+            "fronto" => sfm_deepsfm::nn::ZnccWindow::FrontoParallel,
+            _ => panic!("--zncc-window follows|fronto"),
+        };
+    }
+    if args.iter().any(|a| a == "--align-cost") {
+        // Re-index the upsampled cost to each pixel's own centre (DepthNetConfig::align_cost).
+        options.config.depth.align_cost = true;
     }
     if args.iter().any(|a| a == "--sweep-at-init-pose") {
         // The initial sweep with the reference at its perturbed pose, as the loop's depths are.

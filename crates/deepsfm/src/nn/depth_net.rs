@@ -15,7 +15,7 @@ use super::feature::{FeatureConfig, FeatureExtractor};
 use super::fill::fill_holes;
 use super::layers::{Conv2d, Conv3d, Conv3dNorm, NormKind};
 use super::ops::{leaky_relu, resize_bilinear, softmax, SampleMode};
-use super::photometric::{gray_of, pool_volume, zncc_volume};
+use super::photometric::{gray_of, pool_volume, zncc_volume, zncc_volume_fronto, ZnccWindow};
 use super::volume::{depth_volume, plane_depths, RelPose, Sweep};
 
 /// Where the depth subnet's hypotheses lie.
@@ -64,6 +64,17 @@ pub struct DepthNetConfig {
     /// costs before the soft-argmax.
     #[serde(default)]
     pub zncc_radius: usize,
+    /// How the photometric channel's windows are warped (files from before this option: each window
+    /// pixel at its own depth).
+    #[serde(default)]
+    pub zncc_window: ZnccWindow,
+    /// With hypotheses around the current depth: re-index the upsampled cost of the 1/4-resolution D-CV
+    /// to each pixel's own centre before the soft-argmax. That D-CV tests `small·e^o` with `small` the
+    /// centre resized to the features, while the regression reads `centre·e^o`; without the re-indexing
+    /// the learned evidence is off by `log(centre / upsampled small)` at every pixel, the input's own
+    /// per-pixel noise (default false: files from before this option).
+    #[serde(default)]
+    pub align_cost: bool,
 }
 
 impl DepthNetConfig {
@@ -89,6 +100,8 @@ impl DepthNetConfig {
             round_half_pixel: true,
             hypotheses: DepthHypotheses::Planes,
             zncc_radius: 0,
+            zncc_window: ZnccWindow::FollowsDepth,
+            align_cost: false,
         }
     }
 
@@ -147,6 +160,67 @@ fn centre_depth(
         .flatten_all()?
         .to_vec1::<f32>()?;
     Ok((full, small))
+}
+
+/// The re-indexing of an upsampled `1 x L x H x W` cost to each pixel's own centre
+/// ([`DepthNetConfig::align_cost`]): slice l at pixel i becomes the upsampled cost at the fractional
+/// hypothesis `l + log(centre_i / upsampled small_i) / step`, linear between neighbours and clamped to the
+/// end slices.
+struct CostAlignment {
+    lower: Tensor,
+    upper: Tensor,
+    weight: Tensor,
+}
+
+impl CostAlignment {
+    fn new(
+        full: &Tensor,
+        small: &[f32],
+        (h, w): (usize, usize),
+        step: f64,
+        l: usize,
+    ) -> Result<Self> {
+        let (_, _, hf, wf) = full.dims4()?;
+        let dev = full.device();
+        let up = resize_bilinear(
+            &Tensor::from_vec(small.to_vec(), (1, 1, h, w), dev)?,
+            hf,
+            wf,
+        )?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+        let full = full.flatten_all()?.to_vec1::<f32>()?;
+        let n = hf * wf;
+        let last = (l - 1) as f64;
+        let (mut lower, mut upper) = (vec![0u32; l * n], vec![0u32; l * n]);
+        let mut weight = vec![0.0f32; l * n];
+        for i in 0..n {
+            let shift = if full[i] > 0.0 && up[i] > 0.0 {
+                (f64::from(full[i]) / f64::from(up[i])).ln() / step
+            } else {
+                0.0
+            };
+            for j in 0..l {
+                let pos = (j as f64 + shift).clamp(0.0, last);
+                let k = (pos.floor() as usize).min(l - 2);
+                lower[j * n + i] = k as u32;
+                upper[j * n + i] = (k + 1) as u32;
+                weight[j * n + i] = (pos - k as f64) as f32;
+            }
+        }
+        Ok(Self {
+            lower: Tensor::from_vec(lower, (1, l, hf, wf), dev)?,
+            upper: Tensor::from_vec(upper, (1, l, hf, wf), dev)?,
+            weight: Tensor::from_vec(weight, (1, l, hf, wf), dev)?,
+        })
+    }
+
+    fn apply(&self, up: &Tensor) -> Result<Tensor> {
+        let a = up.contiguous()?.gather(&self.lower, 1)?;
+        let b = up.contiguous()?.gather(&self.upper, 1)?;
+        let one_minus = self.weight.affine(-1.0, 1.0)?;
+        (a * one_minus)? + (b * &self.weight)?
+    }
 }
 
 /// The depth subnet.
@@ -244,6 +318,18 @@ impl DepthNet {
         &self.config
     }
 
+    /// Changes how the photometric channel's windows are warped (an inference-time ablation; the
+    /// weights stay as trained).
+    pub fn set_zncc_window(&mut self, window: ZnccWindow) {
+        self.config.zncc_window = window;
+    }
+
+    /// Turns the cost re-indexing ([`DepthNetConfig::align_cost`]) on or off (an inference-time
+    /// ablation; the weights stay as trained).
+    pub fn set_align_cost(&mut self, align: bool) {
+        self.config.align_cost = align;
+    }
+
     /// The full-resolution ZNCC volumes of `images` (reference, sources; `1 x 3 x H x W`) around `centre`
     /// (`1 x 1 x H x W`, network units), pooled to the features' `(h, w)`.
     fn photometric(
@@ -278,7 +364,11 @@ impl DepthNet {
             if gray_src.len() != gray_ref.len() {
                 candle_core::bail!("depth net: source image of another size than the reference");
             }
-            let v = zncc_volume(
+            let volume = match self.config.zncc_window {
+                ZnccWindow::FollowsDepth => zncc_volume,
+                ZnccWindow::FrontoParallel => zncc_volume_fronto,
+            };
+            let v = volume(
                 &gray_ref,
                 &gray_src,
                 (hf, wf),
@@ -410,9 +500,23 @@ impl DepthNet {
         let cost_refined = (x.reshape((1, l, h, w))? + &cost)?;
         let centre_full = centre.as_ref().map(|(full, _)| full);
         let extra = photometric.as_ref().map(|p| &p.full);
-        let (depth0, _) = self.regress(&cost, size, centre_full, &offsets, extra)?;
-        let (depth, probability) =
-            self.regress(&cost_refined, size, centre_full, &offsets, extra)?;
+        let align = match (&centre, cfg.align_cost, offsets.len()) {
+            (Some((full, small)), true, 2..) => {
+                let step = offsets[1] - offsets[0];
+                Some(CostAlignment::new(full, small, (h, w), step, l)?)
+            }
+            _ => None,
+        };
+        let (depth0, _) =
+            self.regress(&cost, size, centre_full, &offsets, extra, align.as_ref())?;
+        let (depth, probability) = self.regress(
+            &cost_refined,
+            size,
+            centre_full,
+            &offsets,
+            extra,
+            align.as_ref(),
+        )?;
         Ok(DepthNetOutput {
             cost,
             cost_refined,
@@ -424,7 +528,7 @@ impl DepthNet {
 
     /// Upsamples a `1 x L x h x w` cost to `size` and regresses depth = min_depth·L / (Σ p_i·i + 1e-16), or
     /// with a `centre` (`1 x 1 x H x W`) depth = centre·exp(Σ p_i·o_i); `extra` (`1 x L x H x W`) is added to
-    /// the upsampled cost.
+    /// the upsampled cost (after `align`, when given, re-indexes it to the centre).
     fn regress(
         &self,
         cost: &Tensor,
@@ -432,9 +536,14 @@ impl DepthNet {
         centre: Option<&Tensor>,
         offsets: &[f64],
         extra: Option<&Tensor>,
+        align: Option<&CostAlignment>,
     ) -> Result<(Tensor, Tensor)> {
         let l = self.config.planes;
         let up = resize_bilinear(cost, size.0, size.1)?;
+        let up = match align {
+            Some(a) => a.apply(&up)?,
+            None => up,
+        };
         let up = match extra {
             Some(e) => (up + e)?,
             None => up,
@@ -488,7 +597,7 @@ mod tests {
         .unwrap_or_else(|e| panic!("{e}"));
         let ratio = |cost: &Tensor| {
             let (d, _) = net
-                .regress(cost, (8, 8), Some(&centre), &offsets, None)
+                .regress(cost, (8, 8), Some(&centre), &offsets, None, None)
                 .unwrap_or_else(|e| panic!("{e}"));
             (d / &centre)
                 .and_then(|r| r.flatten_all()?.to_vec1::<f32>())
@@ -503,6 +612,45 @@ mod tests {
         let peaked = Tensor::from_vec(v, (1, l, 2, 2), &dev).unwrap_or_else(|e| panic!("{e}"));
         let want = offsets[17].exp() as f32;
         assert!(ratio(&peaked).iter().all(|r| (r - want).abs() < 1e-4));
+    }
+
+    #[test]
+    fn the_realigned_cost_reads_the_depth_the_coarse_cost_found() {
+        let net = lite_net();
+        let offsets = net.config().log_offsets();
+        let (l, step) = (offsets.len(), offsets[1] - offsets[0]);
+        let dev = Device::Cpu;
+        // The coarse D-CV's centre is 2 everywhere; the full-resolution centre is two hypothesis steps
+        // above or below it on alternate pixels (per-pixel noise of the current depth).
+        let small = vec![2.0f32; 4];
+        let full: Vec<f32> = (0..64)
+            .map(|i| 2.0 * (if i % 2 == 0 { 2.0 * step } else { -2.0 * step }).exp() as f32)
+            .collect();
+        let full = Tensor::from_vec(full, (1, 1, 8, 8), &dev).unwrap_or_else(|e| panic!("{e}"));
+        // The coarse cost says hypothesis 12 of its own centre: depth 2·exp(o_12).
+        let mut v = vec![0f32; l * 4];
+        v[12 * 4..13 * 4].fill(40.0);
+        let cost = Tensor::from_vec(v, (1, l, 2, 2), &dev).unwrap_or_else(|e| panic!("{e}"));
+        let align =
+            CostAlignment::new(&full, &small, (2, 2), step, l).unwrap_or_else(|e| panic!("{e}"));
+        let depth = |a: Option<&CostAlignment>| {
+            let (d, _) = net
+                .regress(&cost, (8, 8), Some(&full), &offsets, None, a)
+                .unwrap_or_else(|e| panic!("{e}"));
+            d.flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let want = 2.0 * offsets[12].exp() as f32;
+        // Re-indexed, every pixel gets that depth; read against its own centre, each pixel keeps its noise.
+        assert!(depth(Some(&align))
+            .iter()
+            .all(|d| (d / want - 1.0).abs() < 1e-4));
+        let off = (2.0 * step).exp() as f32;
+        for (i, d) in depth(None).iter().enumerate() {
+            let noisy = if i % 2 == 0 { want * off } else { want / off };
+            assert!((d / noisy - 1.0).abs() < 1e-4, "{i}: {d} against {noisy}");
+        }
     }
 
     #[test]

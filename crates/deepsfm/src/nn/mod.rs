@@ -21,6 +21,7 @@ pub use depth_net::{DepthHypotheses, DepthNet, DepthNetConfig, DepthNetOutput};
 pub use feature::{FeatureConfig, FeatureExtractor};
 pub use layers::NormKind;
 pub use ops::SampleMode;
+pub use photometric::ZnccWindow;
 pub use pose_net::{PoseCorrection, PoseNet, PoseNetConfig, PoseNetOutput};
 pub use volume::RelPose;
 pub use weights::{Networks, WeightsInfo};
@@ -93,6 +94,8 @@ impl NetConfig {
                 round_half_pixel: false,
                 hypotheses: DepthHypotheses::AroundCurrent { log_range: 0.2 },
                 zncc_radius: 0,
+                zncc_window: ZnccWindow::FollowsDepth,
+                align_cost: false,
             },
             pose: PoseNetConfig {
                 features,

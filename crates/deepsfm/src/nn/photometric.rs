@@ -6,13 +6,32 @@
 //! resolution, where errors of a per cent of depth are a fraction of a feature pixel (MODEL.md); this
 //! channel carries the full-resolution evidence. [`zncc_pose_volume`] scores pose hypotheses the same way
 //! for the pose subnet's P-CV.
+//!
+//! Two window shapes ([`ZnccWindow`]): every window pixel at its own hypothesis depth (the window follows
+//! the current depth map, so its noise shapes the evidence and feeds back over the loop's passes), or the
+//! whole window on the fronto-parallel plane through its centre's hypothesis, as in the plane sweep, so a
+//! pixel's evidence does not depend on its neighbours' current depths.
 
 use candle_core::{Result, Tensor};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use super::volume::RelPose;
 use crate::box_filter::box_mean;
+
+/// How the photometric channel warps a ZNCC window.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ZnccWindow {
+    /// Every window pixel at its own hypothesis depth (cheap: one warp per pixel and box sums; the
+    /// weight files from before this option).
+    #[default]
+    FollowsDepth,
+    /// The window on the fronto-parallel plane through its centre pixel's hypothesis depth (a warp per
+    /// window pixel, the plane sweep's window); pixels whose window leaves the reference get no evidence.
+    FrontoParallel,
+}
 
 /// Grey values (the mean of the channels) of a `1 x C x H x W` image tensor, row-major.
 ///
@@ -139,6 +158,97 @@ pub fn zncc_volume(
             r.score(source, k, pose, |i| f64::from(centre[i]) * factor, slice);
         });
     out
+}
+
+/// [`zncc_volume`] with [`ZnccWindow::FrontoParallel`] windows: for hypothesis `l` the window of pixel i
+/// lies on the plane z = `centre[i]·factors[l]` of the reference, whatever its neighbours' depths. 0 (no
+/// evidence) where the window leaves the reference or the source, or is flat.
+#[allow(clippy::too_many_arguments)]
+pub fn zncc_volume_fronto(
+    reference: &[f32],
+    source: &[f32],
+    (h, w): (usize, usize),
+    centre: &[f32],
+    factors: &[f64],
+    k: &Matrix3<f64>,
+    pose: &RelPose,
+    radius: usize,
+) -> Vec<f32> {
+    let n = h * w;
+    let r = Reference::new(reference, (h, w), k, radius);
+    // A reference pixel q = (x, y, 1) on the plane z goes to z·M·q + K·t in the source; within a window
+    // the projection is taken as affine about its centre (the homography's curvature over a 7x7 window
+    // is below 0.01 px for rotations under 15°).
+    let kinv = k.try_inverse().unwrap_or_else(Matrix3::identity);
+    let m = (k * pose.r * kinv).cast::<f32>();
+    let kt = (k * pose.t).cast::<f32>();
+    let (mx, my) = (m.column(0).into_owned(), m.column(1).into_owned());
+    let side = 2 * radius + 1;
+    let count = (side * side) as f32;
+    let rad = radius as f32;
+    let mut out = vec![0.0f32; factors.len() * n];
+    if h <= 2 * radius || w <= 2 * radius || h < 2 || w < 2 {
+        return out;
+    }
+    let (umax, vmax) = ((w - 1) as f32, (h - 1) as f32);
+    out.par_chunks_mut(n)
+        .zip(factors.par_iter())
+        .for_each(|(slice, &factor)| {
+            for y in radius..h - radius {
+                for x in radius..w - radius {
+                    let i = y * w + x;
+                    let z = centre[i] * factor as f32;
+                    if !(z > 0.0) || r.var[i] < 1e-10 {
+                        continue;
+                    }
+                    let p = (m * Vector3::new(x as f32, y as f32, 1.0)) * z + kt;
+                    if p.z <= 1e-6 {
+                        continue;
+                    }
+                    let (u, v) = (p.x / p.z, p.y / p.z);
+                    // d(u, v) / d(x, y) at the centre.
+                    let (ex, ey) = (mx * z, my * z);
+                    let (dux, duy) = ((ex.x - u * ex.z) / p.z, (ey.x - u * ey.z) / p.z);
+                    let (dvx, dvy) = ((ex.y - v * ex.z) / p.z, (ey.y - v * ey.z) / p.z);
+                    let (su, sv) = (rad * (dux.abs() + duy.abs()), rad * (dvx.abs() + dvy.abs()));
+                    if !(u - su >= 0.0 && v - sv >= 0.0 && u + su <= umax && v + sv <= vmax) {
+                        continue;
+                    }
+                    let (mut sw, mut sww, mut srw) = (0.0f32, 0.0f32, 0.0f32);
+                    for dy in 0..side {
+                        let oy = dy as f32 - rad;
+                        let (mut uu, mut vv) = (u + duy * oy - dux * rad, v + dvy * oy - dvx * rad);
+                        let row = &reference[(y + dy - radius) * w + x - radius..][..side];
+                        for &rv in row {
+                            let val = bilinear_inside(source, w, h, uu, vv);
+                            sw += val;
+                            sww += val * val;
+                            srw += val * rv;
+                            uu += dux;
+                            vv += dvx;
+                        }
+                    }
+                    let mean_w = sw / count;
+                    let var_w = (sww / count - mean_w * mean_w).max(0.0);
+                    let denom = r.var[i] * var_w;
+                    if denom < 1e-10 {
+                        continue;
+                    }
+                    slice[i] = ((srw / count - r.mean[i] * mean_w) / denom.sqrt()).clamp(-1.0, 1.0);
+                }
+            }
+        });
+    out
+}
+
+/// Bilinear sample at (u, v) known to lie within `[0, w-1] x [0, h-1]` (`w, h >= 2`).
+#[inline]
+fn bilinear_inside(data: &[f32], w: usize, h: usize, u: f32, v: f32) -> f32 {
+    let (x0, y0) = ((u as usize).min(w - 2), (v as usize).min(h - 2));
+    let (fx, fy) = (u - x0 as f32, v - y0 as f32);
+    let i = y0 * w + x0;
+    let (a, b, c, d) = (data[i], data[i + 1], data[i + w], data[i + w + 1]);
+    (a + (b - a) * fx) * (1.0 - fy) + (c + (d - c) * fx) * fy
 }
 
 /// ZNCC per pose hypothesis and pixel (`poses.len() x h x w`) of `reference` against `source`, each
@@ -269,14 +379,46 @@ pub(crate) mod tests {
         // Centre 5 % too far; the hypothesis 1/1.05 is the truth.
         let centre = vec![2.1f32; n];
         let factors = [0.8, 0.9, 1.0 / 1.05, 1.0, 1.1, 1.2];
-        let v = zncc_volume(&r, &s, size, &centre, &factors, &k, &pose, 3);
-        let scores = inner_means(&v, size);
-        assert!(scores[2] > 0.99, "{scores:?}");
-        for (l, s) in scores.iter().enumerate() {
-            if l != 2 {
-                assert!(*s < scores[2] - 0.03, "{scores:?}");
+        for volume in [zncc_volume, zncc_volume_fronto] {
+            let v = volume(&r, &s, size, &centre, &factors, &k, &pose, 3);
+            let scores = inner_means(&v, size);
+            assert!(scores[2] > 0.99, "{scores:?}");
+            for (l, s) in scores.iter().enumerate() {
+                if l != 2 {
+                    assert!(*s < scores[2] - 0.03, "{scores:?}");
+                }
             }
         }
+    }
+
+    #[test]
+    fn fronto_parallel_windows_do_not_follow_the_neighbours_depths() {
+        let size = (48, 64);
+        let (r, s, k, pose) = textured_plane(size);
+        let n = size.0 * size.1;
+        // The current depth 5 % off the plane z = 2, in alternate directions on alternate columns.
+        let sign = |i: usize| if i % 2 == 0 { 1.0f32 } else { -1.0 };
+        let centre: Vec<f32> = (0..n).map(|i| 2.0 * (1.0 + 0.05 * sign(i))).collect();
+        // Hypothesis 0 puts the even columns on the plane.
+        let factors = [1.0 / 1.05];
+        let even_mean = |v: &[f32]| {
+            let (h, w) = size;
+            let even: Vec<f32> = (0..n)
+                .filter(|i| i % 2 == 0 && i % w >= 16 && i % w < 60 && i / w >= 4 && i / w < h - 4)
+                .map(|i| v[i])
+                .collect();
+            even.iter().sum::<f32>() / even.len() as f32
+        };
+        let fronto = even_mean(&zncc_volume_fronto(
+            &r, &s, size, &centre, &factors, &k, &pose, 3,
+        ));
+        let follows = even_mean(&zncc_volume(&r, &s, size, &centre, &factors, &k, &pose, 3));
+        assert!(fronto > 0.99, "fronto-parallel {fronto}");
+        // Each window pixel at its own depth: the odd columns, 10 % off, blur the window (0.84).
+        assert!(
+            follows < fronto - 0.1,
+            "follows {follows}, fronto-parallel {fronto}"
+        );
     }
 
     #[test]

@@ -64,6 +64,18 @@ fn build(vb: &VarBuilder, config: &NetConfig) -> candle_core::Result<(DepthNet, 
 }
 
 impl Networks {
+    /// Changes how the depth subnet's photometric channel warps its windows ([`DepthNet::set_zncc_window`]).
+    pub fn set_zncc_window(&mut self, window: super::ZnccWindow) {
+        self.depth.set_zncc_window(window);
+        self.config.depth.zncc_window = window;
+    }
+
+    /// Turns the depth subnet's cost re-indexing on or off ([`DepthNet::set_align_cost`]).
+    pub fn set_align_cost(&mut self, align: bool) {
+        self.depth.set_align_cost(align);
+        self.config.depth.align_cost = align;
+    }
+
     /// Fresh networks with the official initialisation (He-normal convolutions, unit norms), their
     /// parameters in `varmap` for training.
     ///
