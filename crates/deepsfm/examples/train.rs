@@ -107,8 +107,47 @@ fn plot(rows: &[(usize, f64, f64)], vals: &[(usize, Validation)], path: &Path) {
     let _ = img.save(path);
 }
 
+/// Every option this command reads; anything else is a typo or an option of another build.
+const OPTIONS: &[&str] = &[
+    "--align-cost",
+    "--checkpoint-every",
+    "--config",
+    "--depth-sigma",
+    "--feature-stride",
+    "--focal",
+    "--from",
+    "--huber-beta",
+    "--init",
+    "--log-range",
+    "--lr",
+    "--net",
+    "--out",
+    "--pose-noise",
+    "--pose-zncc-radius",
+    "--precise",
+    "--repeat-sample",
+    "--resume",
+    "--seed",
+    "--size",
+    "--source-rotation",
+    "--steps",
+    "--sweep-at-init-pose",
+    "--unroll",
+    "--unroll-passes",
+    "--validate-every",
+    "--zncc-radius",
+    "--zncc-window",
+];
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
+    if let Some(bad) = args
+        .iter()
+        .find(|a| a.starts_with("--") && !OPTIONS.contains(&a.as_str()))
+    {
+        eprintln!("train: unknown option {bad}");
+        std::process::exit(2);
+    }
     let get = |name: &str| {
         args.iter()
             .position(|a| a == name)
