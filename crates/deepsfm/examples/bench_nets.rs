@@ -2,7 +2,8 @@
 //! not depend on their values).
 //!
 //!     cargo run --release -p sfm-deepsfm --example bench_nets -- [--config lite|official] [--size 320x240]
-//!         [--skip-pose] [--repeat N] [--feature-stride 2|4] [--zncc-radius R] [--pose-zncc-radius R]
+//!         [--skip-pose] [--repeat N] [--feature-stride 2|4] [--zncc-radius R] [--zncc-window follows|fronto]
+//!         [--align-cost] [--pose-zncc-radius R]
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::time::Instant;
@@ -40,6 +41,13 @@ fn main() {
     if let Some(r) = get("--zncc-radius") {
         // The depth net's full-resolution photometric channel (0 = none).
         config.depth.zncc_radius = r.parse().expect("--zncc-radius R");
+    }
+    if get("--zncc-window").as_deref() == Some("fronto") {
+        // The photometric channel's windows on fronto-parallel planes (DepthNetConfig::zncc_window).
+        config.depth.zncc_window = sfm_deepsfm::nn::ZnccWindow::FrontoParallel;
+    }
+    if args.iter().any(|a| a == "--align-cost") {
+        config.depth.align_cost = true;
     }
     if let Some(r) = get("--pose-zncc-radius") {
         // The pose net's photometric channel (0 = none).

@@ -198,7 +198,7 @@ pub fn zncc_volume_fronto(
                 for x in radius..w - radius {
                     let i = y * w + x;
                     let z = centre[i] * factor as f32;
-                    if !(z > 0.0) || r.var[i] < 1e-10 {
+                    if z.is_nan() || z <= 0.0 || r.var[i] < 1e-10 {
                         continue;
                     }
                     let p = (m * Vector3::new(x as f32, y as f32, 1.0)) * z + kt;
