@@ -12,7 +12,7 @@
 //! scales (`1,0`: the current depth only), `--pose-one-way` scores only the reference's patches.
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
-//! `--local-hypotheses N`. `--zncc-window follows|fronto` and `--align-cost on|off` override how the
+//! `--local-hypotheses N`. `--zncc-window follows|fronto|slanted` and `--align-cost on|off` override how the
 //! learned depth net warps its photometric windows and whether it re-indexes its cost (`DepthNetConfig`).
 //! `--edge-split` also scores the pixels near true depth edges apart from the rest.
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE] [--pose-one-way]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
@@ -171,8 +171,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     ) {
         n.set_zncc_window(match args.get(w + 1).map(String::as_str) {
             Some("fronto") => sfm_deepsfm::nn::ZnccWindow::FrontoParallel,
+            Some("slanted") => sfm_deepsfm::nn::ZnccWindow::Slanted,
             Some("follows") => sfm_deepsfm::nn::ZnccWindow::FollowsDepth,
-            _ => return Err("--zncc-window follows|fronto".into()),
+            _ => return Err("--zncc-window follows|fronto|slanted".into()),
         });
     }
     // `--align-cost on|off`: the depth net's cost re-indexing, overriding the file's.

@@ -2,7 +2,7 @@
 //! not depend on their values).
 //!
 //!     cargo run --release -p sfm-deepsfm --example bench_nets -- [--config lite|official] [--size 320x240]
-//!         [--skip-pose] [--repeat N] [--feature-stride 2|4] [--zncc-radius R] [--zncc-window follows|fronto]
+//!         [--skip-pose] [--repeat N] [--feature-stride 2|4] [--zncc-radius R] [--zncc-window follows|fronto|slanted]
 //!         [--align-cost] [--pose-zncc-radius R]
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -42,9 +42,11 @@ fn main() {
         // The depth net's full-resolution photometric channel (0 = none).
         config.depth.zncc_radius = r.parse().expect("--zncc-radius R");
     }
-    if get("--zncc-window").as_deref() == Some("fronto") {
-        // The photometric channel's windows on fronto-parallel planes (DepthNetConfig::zncc_window).
-        config.depth.zncc_window = sfm_deepsfm::nn::ZnccWindow::FrontoParallel;
+    // The photometric channel's windows (DepthNetConfig::zncc_window).
+    match get("--zncc-window").as_deref() {
+        Some("fronto") => config.depth.zncc_window = sfm_deepsfm::nn::ZnccWindow::FrontoParallel,
+        Some("slanted") => config.depth.zncc_window = sfm_deepsfm::nn::ZnccWindow::Slanted,
+        _ => {}
     }
     if args.iter().any(|a| a == "--align-cost") {
         config.depth.align_cost = true;

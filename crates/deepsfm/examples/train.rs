@@ -4,7 +4,7 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--zncc-window follows|fronto] [--align-cost] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
+//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -209,7 +209,8 @@ fn main() {
         options.config.depth.zncc_window = match s.as_str() {
             "follows" => sfm_deepsfm::nn::ZnccWindow::FollowsDepth,
             "fronto" => sfm_deepsfm::nn::ZnccWindow::FrontoParallel,
-            _ => panic!("--zncc-window follows|fronto"),
+            "slanted" => sfm_deepsfm::nn::ZnccWindow::Slanted,
+            _ => panic!("--zncc-window follows|fronto|slanted"),
         };
     }
     if args.iter().any(|a| a == "--align-cost") {

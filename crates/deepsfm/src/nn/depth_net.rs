@@ -15,7 +15,9 @@ use super::feature::{FeatureConfig, FeatureExtractor};
 use super::fill::fill_holes;
 use super::layers::{Conv2d, Conv3d, Conv3dNorm, NormKind};
 use super::ops::{leaky_relu, resize_bilinear, softmax, SampleMode};
-use super::photometric::{gray_of, pool_volume, zncc_volume, zncc_volume_fronto, ZnccWindow};
+use super::photometric::{
+    gray_of, pool_volume, zncc_volume, zncc_volume_fronto, zncc_volume_slanted, ZnccWindow,
+};
 use super::volume::{depth_volume, plane_depths, RelPose, Sweep};
 
 /// Where the depth subnet's hypotheses lie.
@@ -367,6 +369,7 @@ impl DepthNet {
             let volume = match self.config.zncc_window {
                 ZnccWindow::FollowsDepth => zncc_volume,
                 ZnccWindow::FrontoParallel => zncc_volume_fronto,
+                ZnccWindow::Slanted => zncc_volume_slanted,
             };
             let v = volume(
                 &gray_ref,

@@ -31,6 +31,10 @@ pub enum ZnccWindow {
     /// The window on the fronto-parallel plane through its centre pixel's hypothesis depth (a warp per
     /// window pixel, the plane sweep's window); pixels whose window leaves the reference get no evidence.
     FrontoParallel,
+    /// As `FrontoParallel`, with the window tilted to the slope of the current log depth smoothed over
+    /// the window (slanted support windows, Bleyer et al., BMVC 2011): slanted surfaces match as with
+    /// `FollowsDepth`, while a pixel's own noise does not shape its window.
+    Slanted,
 }
 
 /// Grey values (the mean of the channels) of a `1 x C x H x W` image tensor, row-major.
@@ -167,8 +171,71 @@ pub fn zncc_volume(
 pub fn zncc_volume_fronto(
     reference: &[f32],
     source: &[f32],
+    size: (usize, usize),
+    centre: &[f32],
+    factors: &[f64],
+    k: &Matrix3<f64>,
+    pose: &RelPose,
+    radius: usize,
+) -> Vec<f32> {
+    planar_windows(
+        reference, source, size, centre, None, factors, k, pose, radius,
+    )
+}
+
+/// [`zncc_volume`] with [`ZnccWindow::Slanted`] windows: for hypothesis `l` the window of pixel i lies on
+/// the surface through `centre[i]·factors[l]` whose log depth has the slope of `log centre` smoothed over
+/// the window (central differences, at most 5 % per pixel).
+#[allow(clippy::too_many_arguments)]
+pub fn zncc_volume_slanted(
+    reference: &[f32],
+    source: &[f32],
     (h, w): (usize, usize),
     centre: &[f32],
+    factors: &[f64],
+    k: &Matrix3<f64>,
+    pose: &RelPose,
+    radius: usize,
+) -> Vec<f32> {
+    let mut log: Vec<f32> = centre
+        .iter()
+        .map(|&d| if d > 0.0 { d.ln() } else { 0.0 })
+        .collect();
+    let mut scratch = vec![0.0f32; log.len()];
+    box_mean(&mut log, w, h, radius, &mut scratch);
+    let slopes: Vec<[f32; 2]> = (0..h * w)
+        .map(|i| {
+            let (x, y) = (i % w, i / w);
+            if x == 0 || y == 0 || x + 1 >= w || y + 1 >= h || centre[i] <= 0.0 {
+                return [0.0, 0.0];
+            }
+            let gx = (log[i + 1] - log[i - 1]) / 2.0;
+            let gy = (log[i + w] - log[i - w]) / 2.0;
+            [gx.clamp(-0.05, 0.05), gy.clamp(-0.05, 0.05)]
+        })
+        .collect();
+    planar_windows(
+        reference,
+        source,
+        (h, w),
+        centre,
+        Some(&slopes),
+        factors,
+        k,
+        pose,
+        radius,
+    )
+}
+
+/// The windows of [`zncc_volume_fronto`] (`slopes` = None) and [`zncc_volume_slanted`]: per pixel the
+/// window's log depth rises by `slopes[i]` per pixel in x and y about its centre's hypothesis.
+#[allow(clippy::too_many_arguments)]
+fn planar_windows(
+    reference: &[f32],
+    source: &[f32],
+    (h, w): (usize, usize),
+    centre: &[f32],
+    slopes: Option<&[[f32; 2]]>,
     factors: &[f64],
     k: &Matrix3<f64>,
     pose: &RelPose,
@@ -201,13 +268,15 @@ pub fn zncc_volume_fronto(
                     if z.is_nan() || z <= 0.0 || r.var[i] < 1e-10 {
                         continue;
                     }
-                    let p = (m * Vector3::new(x as f32, y as f32, 1.0)) * z + kt;
+                    let c = m * Vector3::new(x as f32, y as f32, 1.0);
+                    let p = c * z + kt;
                     if p.z <= 1e-6 {
                         continue;
                     }
                     let (u, v) = (p.x / p.z, p.y / p.z);
-                    // d(u, v) / d(x, y) at the centre.
-                    let (ex, ey) = (mx * z, my * z);
+                    // d(u, v) / d(x, y) at the centre; the depth z·exp(gx·dx + gy·dy) adds gx·z·c.
+                    let [gx, gy] = slopes.map_or([0.0, 0.0], |s| s[i]);
+                    let (ex, ey) = ((mx + c * gx) * z, (my + c * gy) * z);
                     let (dux, duy) = ((ex.x - u * ex.z) / p.z, (ey.x - u * ey.z) / p.z);
                     let (dvx, dvy) = ((ex.y - v * ex.z) / p.z, (ey.y - v * ey.z) / p.z);
                     let (su, sv) = (rad * (dux.abs() + duy.abs()), rad * (dvx.abs() + dvy.abs()));
@@ -418,6 +487,71 @@ pub(crate) mod tests {
         assert!(
             follows < fronto - 0.1,
             "follows {follows}, fronto-parallel {fronto}"
+        );
+    }
+
+    #[test]
+    fn slanted_windows_match_a_slanted_plane_that_fronto_parallel_ones_blur() {
+        // The plane z = 2 + x (45° about the y axis), textured by its (x, y), seen from the origin and
+        // from a source 0.4 to the right (f = 60 px).
+        let (h, w) = (48usize, 64usize);
+        let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+        let k = Matrix3::new(60.0, 0.0, cx, 0.0, 60.0, cy, 0.0, 0.0, 1.0);
+        let pose = RelPose {
+            r: Matrix3::identity(),
+            t: Vector3::new(-0.4, 0.0, 0.0),
+        };
+        let hit = |camera_x: f64, i: usize| {
+            let (dx, dy) = (((i % w) as f64 - cx) / 60.0, ((i / w) as f64 - cy) / 60.0);
+            // camera_x + s·dx = x and s = 2 + x on the plane.
+            let s = (2.0 + camera_x) / (1.0 - dx);
+            (camera_x + s * dx, s * dy, s)
+        };
+        let tex = |x: f64, y: f64| {
+            ((23.0 * x).sin() * (17.0 * y).cos() + (41.0 * x + 9.0 * y).sin()) as f32
+        };
+        let render = |camera_x: f64| -> Vec<f32> {
+            (0..h * w)
+                .map(|i| {
+                    let (x, y, _) = hit(camera_x, i);
+                    tex(x, y)
+                })
+                .collect()
+        };
+        let (r, s) = (render(0.0), render(0.4));
+        let depth: Vec<f32> = (0..h * w).map(|i| hit(0.0, i).2 as f32).collect();
+        let inner = |v: &[f32]| {
+            let vals: Vec<f32> = (0..h * w)
+                .filter(|i| i % w >= 20 && i % w < 56 && i / w >= 6 && i / w < h - 6)
+                .map(|i| v[i])
+                .collect();
+            vals.iter().sum::<f32>() / vals.len() as f32
+        };
+        let run =
+            |f: fn(
+                &[f32],
+                &[f32],
+                (usize, usize),
+                &[f32],
+                &[f64],
+                &Matrix3<f64>,
+                &RelPose,
+                usize,
+            ) -> Vec<f32>| { inner(&f(&r, &s, (h, w), &depth, &[1.0], &k, &pose, 3)) };
+        let (slanted, fronto, follows) = (
+            run(zncc_volume_slanted),
+            run(zncc_volume_fronto),
+            run(zncc_volume),
+        );
+        // Slanted and following windows both match (0.977: bilinear resampling of a texture near its
+        // Nyquist rate limits both); fronto-parallel ones see the texture sheared (0.84).
+        assert!(
+            slanted > 0.97 && (slanted - follows).abs() < 0.005,
+            "slanted {slanted}, follows {follows}"
+        );
+        assert!(
+            fronto < slanted - 0.1,
+            "fronto-parallel {fronto}, slanted {slanted}"
         );
     }
 
