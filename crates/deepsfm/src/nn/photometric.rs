@@ -490,6 +490,18 @@ pub(crate) mod tests {
         );
     }
 
+    /// The signature shared by the ZNCC volumes.
+    type VolumeFn = fn(
+        &[f32],
+        &[f32],
+        (usize, usize),
+        &[f32],
+        &[f64],
+        &Matrix3<f64>,
+        &RelPose,
+        usize,
+    ) -> Vec<f32>;
+
     #[test]
     fn slanted_windows_match_a_slanted_plane_that_fronto_parallel_ones_blur() {
         // The plane z = 2 + x (45° about the y axis), textured by its (x, y), seen from the origin and
@@ -527,17 +539,7 @@ pub(crate) mod tests {
                 .collect();
             vals.iter().sum::<f32>() / vals.len() as f32
         };
-        let run =
-            |f: fn(
-                &[f32],
-                &[f32],
-                (usize, usize),
-                &[f32],
-                &[f64],
-                &Matrix3<f64>,
-                &RelPose,
-                usize,
-            ) -> Vec<f32>| { inner(&f(&r, &s, (h, w), &depth, &[1.0], &k, &pose, 3)) };
+        let run = |f: VolumeFn| inner(&f(&r, &s, (h, w), &depth, &[1.0], &k, &pose, 3));
         let (slanted, fronto, follows) = (
             run(zncc_volume_slanted),
             run(zncc_volume_fronto),
