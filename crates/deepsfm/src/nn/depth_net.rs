@@ -15,9 +15,7 @@ use super::feature::{FeatureConfig, FeatureExtractor};
 use super::fill::fill_holes;
 use super::layers::{Conv2d, Conv3d, Conv3dNorm, NormKind};
 use super::ops::{leaky_relu, resize_bilinear, softmax, SampleMode};
-use super::photometric::{
-    gray_of, pool_volume, zncc_volume, zncc_volume_fronto, zncc_volume_slanted, ZnccWindow,
-};
+use super::photometric::{gray_of, pool_volume, zncc_volume, ZnccWindow};
 use super::volume::{depth_volume, plane_depths, RelPose, Sweep};
 
 /// Where the depth subnet's hypotheses lie.
@@ -366,12 +364,7 @@ impl DepthNet {
             if gray_src.len() != gray_ref.len() {
                 candle_core::bail!("depth net: source image of another size than the reference");
             }
-            let volume = match self.config.zncc_window {
-                ZnccWindow::FollowsDepth => zncc_volume,
-                ZnccWindow::FrontoParallel => zncc_volume_fronto,
-                ZnccWindow::Slanted => zncc_volume_slanted,
-            };
-            let v = volume(
+            let v = zncc_volume(
                 &gray_ref,
                 &gray_src,
                 (hf, wf),
@@ -380,6 +373,7 @@ impl DepthNet {
                 k,
                 pose,
                 self.config.zncc_radius,
+                self.config.zncc_window,
             );
             let stride = self.features.stride();
             let small = pool_volume(&v, l, (hf, wf), (h, w), stride);

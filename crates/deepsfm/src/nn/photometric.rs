@@ -140,8 +140,16 @@ impl<'a> Reference<'a> {
 
 /// ZNCC in [−1, 1] per hypothesis and pixel (`factors.len() x h x w`, row-major) of `reference` against
 /// `source` (grey, both `h x w`), each reference pixel warped at depth `centre[i]·factors[l]` (network
-/// units; `k` with pixel centres at integers, `pose` = source_from_reference) and its window's pixels at
-/// their own depths. 0 (no evidence) where the window is not wholly inside the source or flat.
+/// units; `k` with pixel centres at integers, `pose` = source_from_reference), its window shaped by
+/// `window`:
+/// - [`ZnccWindow::FollowsDepth`]: the window's pixels at their own depths `centre[j]·factors[l]`;
+/// - [`ZnccWindow::FrontoParallel`]: the window on the plane z = `centre[i]·factors[l]`, whatever its
+///   neighbours' depths;
+/// - [`ZnccWindow::Slanted`]: the window on the surface through `centre[i]·factors[l]` whose log depth has
+///   the slope of `log centre` smoothed over the window (central differences, at most 5 % per pixel).
+///
+/// 0 (no evidence) where the window is not wholly inside the source (with planar windows, also the
+/// reference) or is flat.
 #[allow(clippy::too_many_arguments)]
 pub fn zncc_volume(
     reference: &[f32],
@@ -152,8 +160,27 @@ pub fn zncc_volume(
     k: &Matrix3<f64>,
     pose: &RelPose,
     radius: usize,
+    window: ZnccWindow,
 ) -> Vec<f32> {
     let n = h * w;
+    let planar = |slopes: Option<&[[f32; 2]]>| {
+        planar_windows(
+            reference,
+            source,
+            (h, w),
+            centre,
+            slopes,
+            factors,
+            k,
+            pose,
+            radius,
+        )
+    };
+    match window {
+        ZnccWindow::FrontoParallel => return planar(None),
+        ZnccWindow::Slanted => return planar(Some(&log_depth_slopes(centre, (h, w), radius))),
+        ZnccWindow::FollowsDepth => {}
+    }
     let r = Reference::new(reference, (h, w), k, radius);
     let mut out = vec![0.0f32; factors.len() * n];
     out.par_chunks_mut(n)
@@ -164,46 +191,16 @@ pub fn zncc_volume(
     out
 }
 
-/// [`zncc_volume`] with [`ZnccWindow::FrontoParallel`] windows: for hypothesis `l` the window of pixel i
-/// lies on the plane z = `centre[i]·factors[l]` of the reference, whatever its neighbours' depths. 0 (no
-/// evidence) where the window leaves the reference or the source, or is flat.
-#[allow(clippy::too_many_arguments)]
-pub fn zncc_volume_fronto(
-    reference: &[f32],
-    source: &[f32],
-    size: (usize, usize),
-    centre: &[f32],
-    factors: &[f64],
-    k: &Matrix3<f64>,
-    pose: &RelPose,
-    radius: usize,
-) -> Vec<f32> {
-    planar_windows(
-        reference, source, size, centre, None, factors, k, pose, radius,
-    )
-}
-
-/// [`zncc_volume`] with [`ZnccWindow::Slanted`] windows: for hypothesis `l` the window of pixel i lies on
-/// the surface through `centre[i]·factors[l]` whose log depth has the slope of `log centre` smoothed over
-/// the window (central differences, at most 5 % per pixel).
-#[allow(clippy::too_many_arguments)]
-pub fn zncc_volume_slanted(
-    reference: &[f32],
-    source: &[f32],
-    (h, w): (usize, usize),
-    centre: &[f32],
-    factors: &[f64],
-    k: &Matrix3<f64>,
-    pose: &RelPose,
-    radius: usize,
-) -> Vec<f32> {
+/// Per pixel the slope of `log depth` per pixel in x and y, smoothed over the (2·radius+1)² window and
+/// clamped to ±0.05 (0 at the border and where there is no depth).
+fn log_depth_slopes(centre: &[f32], (h, w): (usize, usize), radius: usize) -> Vec<[f32; 2]> {
     let mut log: Vec<f32> = centre
         .iter()
         .map(|&d| if d > 0.0 { d.ln() } else { 0.0 })
         .collect();
     let mut scratch = vec![0.0f32; log.len()];
     box_mean(&mut log, w, h, radius, &mut scratch);
-    let slopes: Vec<[f32; 2]> = (0..h * w)
+    (0..h * w)
         .map(|i| {
             let (x, y) = (i % w, i / w);
             if x == 0 || y == 0 || x + 1 >= w || y + 1 >= h || centre[i] <= 0.0 {
@@ -213,22 +210,11 @@ pub fn zncc_volume_slanted(
             let gy = (log[i + w] - log[i - w]) / 2.0;
             [gx.clamp(-0.05, 0.05), gy.clamp(-0.05, 0.05)]
         })
-        .collect();
-    planar_windows(
-        reference,
-        source,
-        (h, w),
-        centre,
-        Some(&slopes),
-        factors,
-        k,
-        pose,
-        radius,
-    )
+        .collect()
 }
 
-/// The windows of [`zncc_volume_fronto`] (`slopes` = None) and [`zncc_volume_slanted`]: per pixel the
-/// window's log depth rises by `slopes[i]` per pixel in x and y about its centre's hypothesis.
+/// The planar windows of [`zncc_volume`] (`slopes` = None: fronto-parallel): per pixel the window's log
+/// depth rises by `slopes[i]` per pixel in x and y about its centre's hypothesis.
 #[allow(clippy::too_many_arguments)]
 fn planar_windows(
     reference: &[f32],
@@ -448,8 +434,12 @@ pub(crate) mod tests {
         // Centre 5 % too far; the hypothesis 1/1.05 is the truth.
         let centre = vec![2.1f32; n];
         let factors = [0.8, 0.9, 1.0 / 1.05, 1.0, 1.1, 1.2];
-        for volume in [zncc_volume, zncc_volume_fronto] {
-            let v = volume(&r, &s, size, &centre, &factors, &k, &pose, 3);
+        for window in [
+            ZnccWindow::FollowsDepth,
+            ZnccWindow::FrontoParallel,
+            ZnccWindow::Slanted,
+        ] {
+            let v = zncc_volume(&r, &s, size, &centre, &factors, &k, &pose, 3, window);
             let scores = inner_means(&v, size);
             assert!(scores[2] > 0.99, "{scores:?}");
             for (l, s) in scores.iter().enumerate() {
@@ -478,10 +468,28 @@ pub(crate) mod tests {
                 .collect();
             even.iter().sum::<f32>() / even.len() as f32
         };
-        let fronto = even_mean(&zncc_volume_fronto(
-            &r, &s, size, &centre, &factors, &k, &pose, 3,
+        let fronto = even_mean(&zncc_volume(
+            &r,
+            &s,
+            size,
+            &centre,
+            &factors,
+            &k,
+            &pose,
+            3,
+            ZnccWindow::FrontoParallel,
         ));
-        let follows = even_mean(&zncc_volume(&r, &s, size, &centre, &factors, &k, &pose, 3));
+        let follows = even_mean(&zncc_volume(
+            &r,
+            &s,
+            size,
+            &centre,
+            &factors,
+            &k,
+            &pose,
+            3,
+            ZnccWindow::FollowsDepth,
+        ));
         assert!(fronto > 0.99, "fronto-parallel {fronto}");
         // Each window pixel at its own depth: the odd columns, 10 % off, blur the window (0.84).
         assert!(
@@ -489,18 +497,6 @@ pub(crate) mod tests {
             "follows {follows}, fronto-parallel {fronto}"
         );
     }
-
-    /// The signature shared by the ZNCC volumes.
-    type VolumeFn = fn(
-        &[f32],
-        &[f32],
-        (usize, usize),
-        &[f32],
-        &[f64],
-        &Matrix3<f64>,
-        &RelPose,
-        usize,
-    ) -> Vec<f32>;
 
     #[test]
     fn slanted_windows_match_a_slanted_plane_that_fronto_parallel_ones_blur() {
@@ -539,11 +535,23 @@ pub(crate) mod tests {
                 .collect();
             vals.iter().sum::<f32>() / vals.len() as f32
         };
-        let run = |f: VolumeFn| inner(&f(&r, &s, (h, w), &depth, &[1.0], &k, &pose, 3));
+        let run = |window| {
+            inner(&zncc_volume(
+                &r,
+                &s,
+                (h, w),
+                &depth,
+                &[1.0],
+                &k,
+                &pose,
+                3,
+                window,
+            ))
+        };
         let (slanted, fronto, follows) = (
-            run(zncc_volume_slanted),
-            run(zncc_volume_fronto),
-            run(zncc_volume),
+            run(ZnccWindow::Slanted),
+            run(ZnccWindow::FrontoParallel),
+            run(ZnccWindow::FollowsDepth),
         );
         // Slanted and following windows both match (0.977: bilinear resampling of a texture near its
         // Nyquist rate limits both); fronto-parallel ones see the texture sheared (0.84).
