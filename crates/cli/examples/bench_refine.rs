@@ -164,17 +164,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     } else {
         None
     };
-    // `--zncc-window follows|fronto`: the photometric channel's windows, overriding the file's.
+    // `--zncc-window follows|fronto|slanted`: the photometric channel's windows, overriding the file's.
     if let (Some((n, _, _)), Some(w)) = (
         nets.as_mut(),
         args.iter().position(|a| a == "--zncc-window"),
     ) {
-        n.set_zncc_window(match args.get(w + 1).map(String::as_str) {
-            Some("fronto") => sfm_deepsfm::nn::ZnccWindow::FrontoParallel,
-            Some("slanted") => sfm_deepsfm::nn::ZnccWindow::Slanted,
-            Some("follows") => sfm_deepsfm::nn::ZnccWindow::FollowsDepth,
-            _ => return Err("--zncc-window follows|fronto|slanted".into()),
-        });
+        n.set_zncc_window(args.get(w + 1).map_or("", String::as_str).parse()?);
     }
     // `--align-cost on|off`: the depth net's cost re-indexing, overriding the file's.
     if let (Some((n, _, _)), Some(w)) =

@@ -42,11 +42,9 @@ fn main() {
         // The depth net's full-resolution photometric channel (0 = none).
         config.depth.zncc_radius = r.parse().expect("--zncc-radius R");
     }
-    // The photometric channel's windows (DepthNetConfig::zncc_window).
-    match get("--zncc-window").as_deref() {
-        Some("fronto") => config.depth.zncc_window = sfm_deepsfm::nn::ZnccWindow::FrontoParallel,
-        Some("slanted") => config.depth.zncc_window = sfm_deepsfm::nn::ZnccWindow::Slanted,
-        _ => {}
+    if let Some(w) = get("--zncc-window") {
+        // The photometric channel's windows (DepthNetConfig::zncc_window).
+        config.depth.zncc_window = w.parse().unwrap_or_else(|e| panic!("--zncc-window: {e}"));
     }
     if args.iter().any(|a| a == "--align-cost") {
         config.depth.align_cost = true;

@@ -205,13 +205,9 @@ fn main() {
         options.config.depth.zncc_radius = s.parse().expect("--zncc-radius R");
     }
     if let Some(s) = get("--zncc-window") {
-        // How the photometric channel warps its windows: follows (each pixel at its own depth) or fronto.
-        options.config.depth.zncc_window = match s.as_str() {
-            "follows" => sfm_deepsfm::nn::ZnccWindow::FollowsDepth,
-            "fronto" => sfm_deepsfm::nn::ZnccWindow::FrontoParallel,
-            "slanted" => sfm_deepsfm::nn::ZnccWindow::Slanted,
-            _ => panic!("--zncc-window follows|fronto|slanted"),
-        };
+        // How the photometric channel warps its windows (DepthNetConfig::zncc_window).
+        options.config.depth.zncc_window =
+            s.parse().unwrap_or_else(|e| panic!("--zncc-window: {e}"));
     }
     if args.iter().any(|a| a == "--align-cost") {
         // Re-index the upsampled cost to each pixel's own centre (DepthNetConfig::align_cost).

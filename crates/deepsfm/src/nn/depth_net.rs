@@ -216,8 +216,9 @@ impl CostAlignment {
     }
 
     fn apply(&self, up: &Tensor) -> Result<Tensor> {
-        let a = up.contiguous()?.gather(&self.lower, 1)?;
-        let b = up.contiguous()?.gather(&self.upper, 1)?;
+        let up = up.contiguous()?;
+        let a = up.gather(&self.lower, 1)?;
+        let b = up.gather(&self.upper, 1)?;
         let one_minus = self.weight.affine(-1.0, 1.0)?;
         (a * one_minus)? + (b * &self.weight)?
     }

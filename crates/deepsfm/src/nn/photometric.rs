@@ -7,10 +7,11 @@
 //! channel carries the full-resolution evidence. [`zncc_pose_volume`] scores pose hypotheses the same way
 //! for the pose subnet's P-CV.
 //!
-//! Two window shapes ([`ZnccWindow`]): every window pixel at its own hypothesis depth (the window follows
-//! the current depth map, so its noise shapes the evidence and feeds back over the loop's passes), or the
-//! whole window on the fronto-parallel plane through its centre's hypothesis, as in the plane sweep, so a
-//! pixel's evidence does not depend on its neighbours' current depths.
+//! Three window shapes ([`ZnccWindow`]): every window pixel at its own hypothesis depth (the window
+//! follows the current depth map, so its noise shapes the evidence and feeds back over the loop's passes);
+//! the whole window on the fronto-parallel plane through its centre's hypothesis, as in the plane sweep, so
+//! a pixel's evidence does not depend on its neighbours' current depths; or that plane tilted to the
+//! smoothed slope of the current depth.
 
 use candle_core::{Result, Tensor};
 use nalgebra::{Matrix3, Vector3};
@@ -35,6 +36,22 @@ pub enum ZnccWindow {
     /// the window (slanted support windows, Bleyer et al., BMVC 2011): slanted surfaces match as with
     /// `FollowsDepth`, while a pixel's own noise does not shape its window.
     Slanted,
+}
+
+impl std::str::FromStr for ZnccWindow {
+    type Err = String;
+
+    /// `follows`, `fronto` or `slanted` (the command-line spelling).
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "follows" => Ok(Self::FollowsDepth),
+            "fronto" => Ok(Self::FrontoParallel),
+            "slanted" => Ok(Self::Slanted),
+            _ => Err(format!(
+                "unknown ZNCC window '{s}' (follows|fronto|slanted)"
+            )),
+        }
+    }
 }
 
 /// Grey values (the mean of the channels) of a `1 x C x H x W` image tensor, row-major.
@@ -468,28 +485,15 @@ pub(crate) mod tests {
                 .collect();
             even.iter().sum::<f32>() / even.len() as f32
         };
-        let fronto = even_mean(&zncc_volume(
-            &r,
-            &s,
-            size,
-            &centre,
-            &factors,
-            &k,
-            &pose,
-            3,
-            ZnccWindow::FrontoParallel,
-        ));
-        let follows = even_mean(&zncc_volume(
-            &r,
-            &s,
-            size,
-            &centre,
-            &factors,
-            &k,
-            &pose,
-            3,
-            ZnccWindow::FollowsDepth,
-        ));
+        let score = |window| {
+            even_mean(&zncc_volume(
+                &r, &s, size, &centre, &factors, &k, &pose, 3, window,
+            ))
+        };
+        let (fronto, follows) = (
+            score(ZnccWindow::FrontoParallel),
+            score(ZnccWindow::FollowsDepth),
+        );
         assert!(fronto > 0.99, "fronto-parallel {fronto}");
         // Each window pixel at its own depth: the odd columns, 10 % off, blur the window (0.84).
         assert!(
