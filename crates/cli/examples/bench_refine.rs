@@ -13,7 +13,10 @@
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
 //! `--local-hypotheses N`. `--zncc-window follows|fronto|slanted` and `--align-cost on|off` override how the
-//! learned depth net warps its photometric windows and whether it re-indexes its cost (`DepthNetConfig`).
+//! learned depth net warps its photometric windows and whether it re-indexes its cost (`DepthNetConfig`);
+//! `--log-range R` sets its hypotheses to within ±R in log depth of the current depth, and
+//! `--min-confidence C` the confidence below which its output pixels are left out
+//! (`RefineOptions::min_learned_confidence`, default 0.25).
 //! `--edge-split` also scores the pixels near true depth edges apart from the rest.
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE] [--pose-one-way]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
@@ -123,6 +126,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
+    // `--min-confidence C`: the learned output's confidence threshold (RefineOptions).
+    if let Some(i) = args.iter().position(|a| a == "--min-confidence") {
+        options.min_learned_confidence = args.get(i + 1).map_or("", String::as_str).parse()?;
+    }
     // `--pose-depth-profile STEPS,LOG_RANGE`: score each pose hypothesis at its best depth scale.
     if let (Some(pose), Some(spec)) = (
         options.pose.as_mut(),
@@ -180,6 +187,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             Some("off") => false,
             _ => return Err("--align-cost on|off".into()),
         });
+    }
+    // `--log-range R`: the depth net's hypotheses around the current depth, within +-R in log depth.
+    if let (Some((n, _, _)), Some(w)) =
+        (nets.as_mut(), args.iter().position(|a| a == "--log-range"))
+    {
+        let log_range: f64 = args.get(w + 1).map_or("", String::as_str).parse()?;
+        n.set_depth_hypotheses(sfm_deepsfm::nn::DepthHypotheses::AroundCurrent { log_range });
     }
     let aggregator = match &nets {
         Some((n, _, pose_trained)) => Aggregator::Learned {

@@ -50,6 +50,10 @@ pub struct RefineOptions {
     /// fixed features; with [`Aggregator::Learned`] only when its pose subnet is not used); `None` keeps
     /// the input poses (default).
     pub pose: Option<PoseSearchOptions>,
+    /// With [`Aggregator::Learned`]: pixels whose most likely hypothesis has a lower probability (the
+    /// depth net's confidence) are left out of each iteration's depth maps and of the pose update; the
+    /// next iteration still starts from every pixel (default 0.25; 0 keeps every pixel).
+    pub min_learned_confidence: f32,
 }
 
 impl Default for RefineOptions {
@@ -65,6 +69,7 @@ impl Default for RefineOptions {
             consistency: Some(ConsistencyOptions::default()),
             keep_history: false,
             pose: None,
+            min_learned_confidence: 0.25,
         }
     }
 }
@@ -194,9 +199,12 @@ pub fn refine_with(
         history.push(depths.clone());
     }
     reports.push(report(0, &depths, None, &scores, t.elapsed().as_secs_f64()));
+    // What the next iteration starts from: the depths, or with the learned aggregator every pixel of its
+    // last output, confident or not.
+    let mut start = depths.clone();
     for k in 1..=options.iterations {
         let t = std::time::Instant::now();
-        let (next, scores, rot_change, cost_decrease) = match aggregator {
+        let (next, next_start, scores, rot_change, cost_decrease) = match aggregator {
             Aggregator::Classical => {
                 let (next, scores) = sweep_all(
                     &frames,
@@ -212,19 +220,24 @@ pub fn refine_with(
                     Some(p) => update_poses(&mut frames, &next, &sources, p),
                     None => (0.0, 0.0),
                 };
-                (next, scores, rot, dec)
+                (next.clone(), next, scores, rot, dec)
             }
             Aggregator::Learned { nets, pose } => {
                 let features = learned::frame_features(&frames, nets, *pose)?;
                 let mut next = Vec::with_capacity(frames.len());
                 let mut scores = Vec::with_capacity(frames.len());
                 for (i, src) in sources.iter().enumerate() {
-                    let (d, c) = learned::learned_depth(&frames, &features, &depths, i, src, nets)?;
+                    let (d, c) = learned::learned_depth(&frames, &features, &start, i, src, nets)?;
                     next.push(d);
                     scores.push(c);
                     tick();
                 }
-                let next = filter_all(&frames, &next, &sources, options);
+                let all = filter_all(&frames, &next, &sources, options);
+                let next: Vec<DepthMap> = all
+                    .iter()
+                    .zip(&scores)
+                    .map(|(d, c)| confident(d, c, options.min_learned_confidence))
+                    .collect();
                 let (rot, dec) = match (*pose, &options.pose) {
                     (true, _) => {
                         let updated = (0..frames.len())
@@ -253,7 +266,7 @@ pub fn refine_with(
                     (false, Some(p)) => update_poses(&mut frames, &next, &sources, p),
                     (false, None) => (0.0, 0.0),
                 };
-                (next, scores, rot, dec)
+                (next, all, scores, rot, dec)
             }
         };
         let mut r = report(k, &next, Some(&depths), &scores, t.elapsed().as_secs_f64());
@@ -261,6 +274,7 @@ pub fn refine_with(
         r.mean_pose_cost_decrease = cost_decrease;
         reports.push(r);
         depths = next;
+        start = next_start;
         if options.keep_history {
             history.push(depths.clone());
         }
@@ -278,6 +292,17 @@ pub fn refine_with(
         iterations: reports,
         history,
     })
+}
+
+/// `depth` without the pixels whose confidence is below `min_confidence`.
+fn confident(depth: &DepthMap, confidence: &[f32], min_confidence: f32) -> DepthMap {
+    let mut out = depth.clone();
+    for (d, &c) in out.depth.iter_mut().zip(confidence) {
+        if c < min_confidence {
+            *d = 0.0;
+        }
+    }
+    out
 }
 
 /// Pose update of every frame against its sources, all from the same (previous) poses; returns the median
@@ -680,6 +705,51 @@ pub(crate) mod tests {
         });
         // Measured 0.448 -> 0.276 degrees.
         assert!(refined < 0.7 * before, "{before} -> {refined} deg");
+    }
+
+    /// The learned output leaves out the pixels where the depth net is unsure, and those are its worst:
+    /// the mean abs_rel falls faster than the coverage.
+    #[test]
+    fn the_learned_refiner_leaves_out_its_unconfident_pixels() {
+        let (rec, rendered) = scene_with_points(SceneKind::Room, 5, 40);
+        let images = images_by_view(&rendered);
+        let (nets, _) = Networks::embedded(&candle_core::Device::Cpu).unwrap();
+        let aggregator = Aggregator::Learned {
+            nets: &nets,
+            pose: false,
+        };
+        let score = |min_learned_confidence: f32| {
+            let options = RefineOptions {
+                iterations: 1,
+                min_learned_confidence,
+                ..RefineOptions::default()
+            };
+            let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
+            let (mut sum, mut n, mut total) = (0.0, 0usize, 0usize);
+            for (f, d) in out.frames.iter().zip(&out.depths) {
+                let t = rendered[f.view_id as usize - 1]
+                    .depth
+                    .resized_nearest(d.width, d.height);
+                for (e, g) in d.depth.iter().zip(&t.depth) {
+                    if *g > 0.0 {
+                        total += 1;
+                        if *e > 0.0 {
+                            sum += f64::from((e - g).abs() / g);
+                            n += 1;
+                        }
+                    }
+                }
+            }
+            (sum / n.max(1) as f64, n as f64 / total.max(1) as f64)
+        };
+        let (all, confident) = (score(0.0), score(0.25));
+        eprintln!("every pixel {all:?}, confident {confident:?}");
+        assert!(
+            confident.1 < all.1 && confident.1 > 0.9 * all.1,
+            "{all:?} {confident:?}"
+        );
+        // Measured: mean abs_rel 0.0148 -> 0.0134 (-10 %), coverage 0.618 -> 0.604 (-2 %).
+        assert!(confident.0 < 0.95 * all.0, "{all:?} {confident:?}");
     }
 
     /// Scaling the whole scene by 10 scales the refined depths and camera centres by 10 and leaves the

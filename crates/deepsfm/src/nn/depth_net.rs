@@ -331,6 +331,11 @@ impl DepthNet {
         self.config.align_cost = align;
     }
 
+    /// Changes the hypotheses (an inference-time ablation; the weights stay as trained).
+    pub fn set_hypotheses(&mut self, hypotheses: DepthHypotheses) {
+        self.config.hypotheses = hypotheses;
+    }
+
     /// The full-resolution ZNCC volumes of `images` (reference, sources; `1 x 3 x H x W`) around `centre`
     /// (`1 x 1 x H x W`, network units), pooled to the features' `(h, w)`.
     fn photometric(

@@ -76,6 +76,12 @@ impl Networks {
         self.config.depth.align_cost = align;
     }
 
+    /// Changes the depth subnet's hypotheses ([`DepthNet::set_hypotheses`]).
+    pub fn set_depth_hypotheses(&mut self, hypotheses: super::DepthHypotheses) {
+        self.depth.set_hypotheses(hypotheses);
+        self.config.depth.hypotheses = hypotheses;
+    }
+
     /// Fresh networks with the official initialisation (He-normal convolutions, unit norms), their
     /// parameters in `varmap` for training.
     ///
