@@ -170,6 +170,11 @@ pub struct PipelineArgs {
     /// Weights of the learned refiner (.safetensors).
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Learned refiner: leave out depth pixels whose confidence (the probability of the net's most likely
+    /// hypothesis) is below C, in [0, 1] (default 0.25; 0 keeps every pixel: a more complete cloud, a
+    /// less accurate depth).
+    #[arg(long, value_name = "C", value_parser = confidence)]
+    pub min_confidence: Option<f32>,
     /// Seed of every randomised step.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -217,4 +222,12 @@ pub struct SynthArgs {
     /// Output folder.
     #[arg(short, long)]
     pub output: PathBuf,
+}
+
+/// A confidence threshold in [0, 1].
+fn confidence(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(c) if (0.0..=1.0).contains(&c) => Ok(c),
+        _ => Err(format!("{s:?} is not a number in [0, 1]")),
+    }
 }

@@ -169,6 +169,9 @@ pub struct ReconstructOptions {
     pub refiner: Refiner,
     /// Weights for the learned refiner.
     pub weights: Option<PathBuf>,
+    /// The learned refiner's confidence threshold (default: `RefineOptions`'s, 0.25; 0 keeps every
+    /// pixel).
+    pub min_confidence: Option<f32>,
     /// Seed of every randomised step.
     pub seed: u64,
     /// Progress display.
@@ -694,6 +697,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
         // Known poses are refined (the classical P-CV search after each depth update; with the learned
         // refiner, its pose subnet instead when trained); our SfM's are already at 0.01-0.09 degrees.
         pose: refine_known.then(sfm_deepsfm::PoseSearchOptions::default),
+        min_learned_confidence: options
+            .min_confidence
+            .unwrap_or(RefineOptions::default().min_learned_confidence),
         ..Default::default()
     };
     let refine_key = stage_key(

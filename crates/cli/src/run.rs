@@ -150,6 +150,7 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> ReconstructOptions {
         iterations: a.iterations,
         refiner: a.refiner,
         weights: a.weights.clone(),
+        min_confidence: a.min_confidence,
         seed: a.seed,
         progress: if quiet && a.progress == ProgressMode::Auto {
             ProgressMode::None
