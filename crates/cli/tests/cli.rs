@@ -459,37 +459,7 @@ fn the_learned_refiner_runs_with_the_embedded_weights() {
     let ply = tmp.path().join("scene.ply");
     let ws = tmp.path().join("ws");
     let images = room().join("images");
-    let o = sfm(&[
-        "reconstruct",
-        images.to_str().unwrap(),
-        "-o",
-        ply.to_str().unwrap(),
-        "--workspace",
-        ws.to_str().unwrap(),
-        "--intrinsics",
-        K,
-        "--refiner",
-        "learned",
-        "--iterations",
-        "1",
-        "--quality",
-        "draft",
-    ]);
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(ws.join("report.json")).unwrap()).unwrap();
-    assert_eq!(report["registered"], 8, "{report}");
-    let refinement = report["refinement"].as_array().unwrap();
-    assert_eq!(refinement.len(), 2, "initial sweep + 1 learned iteration");
-    // The learned iteration produced depth for most pixels and the cloud was fused from it.
-    assert!(
-        refinement[1]["valid_fraction"].as_f64().unwrap() > 0.3,
-        "{report}"
-    );
-    assert!(report["fused_points"].as_u64().unwrap() > 1000, "{report}");
-    // `--min-confidence 0` keeps every pixel of the net's output: the refine stage reruns (the threshold
-    // is in its key) and covers more than the default 0.25 did.
-    let mut again: Vec<&str> = vec![
+    let mut args: Vec<&str> = vec![
         "reconstruct",
         images.to_str().unwrap(),
         "-o",
@@ -505,16 +475,31 @@ fn the_learned_refiner_runs_with_the_embedded_weights() {
         "--quality",
         "draft",
     ];
-    again.extend(["--min-confidence", "0"]);
-    let o = sfm(&again);
+    let o = sfm(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["registered"], 8, "{report}");
+    let refinement = report["refinement"].as_array().unwrap();
+    assert_eq!(refinement.len(), 2, "initial sweep + 1 learned iteration");
+    // The learned iteration produced depth for most pixels and the cloud was fused from it.
+    assert!(
+        refinement[1]["valid_fraction"].as_f64().unwrap() > 0.3,
+        "{report}"
+    );
+    assert!(report["fused_points"].as_u64().unwrap() > 1000, "{report}");
+    // `--min-confidence 0` keeps every pixel of the net's output: the refine stage reruns (the threshold
+    // is in its key) and covers more than the default 0.25 did.
+    args.extend(["--min-confidence", "0"]);
+    let o = sfm(&args);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let every: serde_json::Value =
         serde_json::from_slice(&std::fs::read(ws.join("report.json")).unwrap()).unwrap();
     let fraction = |r: &serde_json::Value| r["refinement"][1]["valid_fraction"].as_f64().unwrap();
     assert!(fraction(&every) > fraction(&report), "{every} {report}");
-    again.pop();
-    again.push("1.5");
-    let o = sfm(&again);
+    args.pop();
+    args.push("1.5");
+    let o = sfm(&args);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("--min-confidence"), "{}", stderr(&o));
 }
