@@ -199,9 +199,9 @@ pub fn refine_with(
         history.push(depths.clone());
     }
     reports.push(report(0, &depths, None, &scores, t.elapsed().as_secs_f64()));
-    // What the next iteration starts from: the depths, or with the learned aggregator every pixel of its
-    // last output, confident or not.
-    let mut start = depths.clone();
+    // With the learned aggregator, what the next iteration starts from: every pixel of its last output,
+    // confident or not (`None`: the depths).
+    let mut start: Option<Vec<DepthMap>> = None;
     for k in 1..=options.iterations {
         let t = std::time::Instant::now();
         let (next, next_start, scores, rot_change, cost_decrease) = match aggregator {
@@ -220,14 +220,16 @@ pub fn refine_with(
                     Some(p) => update_poses(&mut frames, &next, &sources, p),
                     None => (0.0, 0.0),
                 };
-                (next.clone(), next, scores, rot, dec)
+                (next, None, scores, rot, dec)
             }
             Aggregator::Learned { nets, pose } => {
                 let features = learned::frame_features(&frames, nets, *pose)?;
                 let mut next = Vec::with_capacity(frames.len());
                 let mut scores = Vec::with_capacity(frames.len());
                 for (i, src) in sources.iter().enumerate() {
-                    let (d, c) = learned::learned_depth(&frames, &features, &start, i, src, nets)?;
+                    let previous = start.as_deref().unwrap_or(&depths);
+                    let (d, c) =
+                        learned::learned_depth(&frames, &features, previous, i, src, nets)?;
                     next.push(d);
                     scores.push(c);
                     tick();
@@ -266,7 +268,7 @@ pub fn refine_with(
                     (false, Some(p)) => update_poses(&mut frames, &next, &sources, p),
                     (false, None) => (0.0, 0.0),
                 };
-                (next, all, scores, rot, dec)
+                (next, Some(all), scores, rot, dec)
             }
         };
         let mut r = report(k, &next, Some(&depths), &scores, t.elapsed().as_secs_f64());
