@@ -226,8 +226,8 @@ pub fn refine_with(
                 let features = learned::frame_features(&frames, nets, *pose)?;
                 let mut next = Vec::with_capacity(frames.len());
                 let mut scores = Vec::with_capacity(frames.len());
+                let previous = start.as_deref().unwrap_or(&depths);
                 for (i, src) in sources.iter().enumerate() {
-                    let previous = start.as_deref().unwrap_or(&depths);
                     let (d, c) =
                         learned::learned_depth(&frames, &features, previous, i, src, nets)?;
                     next.push(d);
