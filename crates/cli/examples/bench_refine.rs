@@ -16,7 +16,9 @@
 //! learned depth net warps its photometric windows and whether it re-indexes its cost (`DepthNetConfig`);
 //! `--log-range R` sets its hypotheses to within ±R in log depth of the current depth, and
 //! `--min-confidence C` the confidence below which its output pixels are left out
-//! (`RefineOptions::min_learned_confidence`, default 0.25).
+//! (`RefineOptions::min_learned_confidence`, default 0.8), `--confidence-window N` the half-width in
+//! hypotheses of the probability mass that confidence is (`learned_confidence_window`, default 2; 0 with
+//! 0.25: the peak probability used before 2026-12-21).
 //! `--edge-split` also scores the pixels near true depth edges apart from the rest.
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE] [--pose-one-way]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
@@ -126,9 +128,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
-    // `--min-confidence C`: the learned output's confidence threshold (RefineOptions).
+    // `--min-confidence C`, `--confidence-window N`: the learned output's confidence (RefineOptions).
     if let Some(i) = args.iter().position(|a| a == "--min-confidence") {
         options.min_learned_confidence = args.get(i + 1).map_or("", String::as_str).parse()?;
+    }
+    if let Some(i) = args.iter().position(|a| a == "--confidence-window") {
+        options.learned_confidence_window = args.get(i + 1).map_or("", String::as_str).parse()?;
     }
     // `--pose-depth-profile STEPS,LOG_RANGE`: score each pose hypothesis at its best depth scale.
     if let (Some(pose), Some(spec)) = (

@@ -170,9 +170,9 @@ pub struct PipelineArgs {
     /// Weights of the learned refiner (.safetensors).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Learned refiner: leave out depth pixels whose confidence (the probability of the net's most likely
-    /// hypothesis) is below C, in [0, 1] (default 0.25; 0 keeps every pixel: a more complete cloud, a
-    /// less accurate depth).
+    /// Learned refiner: leave out depth pixels whose confidence (the probability the net puts within two
+    /// hypotheses of its most likely one) is below C, in [0, 1] (default 0.8; 0 keeps every pixel: a more
+    /// complete cloud, a less accurate depth).
     #[arg(long, value_name = "C", value_parser = confidence)]
     pub min_confidence: Option<f32>,
     /// Seed of every randomised step.

@@ -169,7 +169,7 @@ pub struct ReconstructOptions {
     pub refiner: Refiner,
     /// Weights for the learned refiner.
     pub weights: Option<PathBuf>,
-    /// The learned refiner's confidence threshold (default: `RefineOptions`'s, 0.25; 0 keeps every
+    /// The learned refiner's confidence threshold (default: `RefineOptions`'s, 0.8; 0 keeps every
     /// pixel).
     pub min_confidence: Option<f32>,
     /// Seed of every randomised step.

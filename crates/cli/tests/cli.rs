@@ -489,7 +489,7 @@ fn the_learned_refiner_runs_with_the_embedded_weights() {
     );
     assert!(report["fused_points"].as_u64().unwrap() > 1000, "{report}");
     // `--min-confidence 0` keeps every pixel of the net's output: the refine stage reruns (the threshold
-    // is in its key) and covers more than the default 0.25 did.
+    // is in its key) and covers more than the default 0.8 did.
     args.extend(["--min-confidence", "0"]);
     let o = sfm(&args);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));

@@ -76,7 +76,8 @@ pub fn frame_features(frames: &[Frame], nets: &Networks, pose: bool) -> Result<F
 
 /// Depth of frame `i` from its sources' previous depths (scene units), the current poses and, for
 /// hypotheses around the current depth, its own previous depth (a frame without one gets none); returns the
-/// depth and the per-pixel probability of the most likely plane (a confidence in [0, 1]).
+/// depth and a per-pixel confidence in [0, 1]: the probability mass of the hypotheses within
+/// `confidence_window` of the most likely one ([`peak_mass`]; 0: that hypothesis's probability alone).
 ///
 /// # Errors
 /// [`Error::Invalid`] when an op fails.
@@ -87,6 +88,7 @@ pub fn learned_depth(
     i: usize,
     sources: &[usize],
     nets: &Networks,
+    confidence_window: usize,
 ) -> Result<(DepthMap, Vec<f32>)> {
     let f = &frames[i];
     let (w, h) = (f.rgb.width as usize, f.rgb.height as usize);
@@ -154,11 +156,12 @@ pub fn learned_depth(
         .flatten_all()
         .and_then(|t| t.to_vec1::<f32>())
         .map_err(cerr)?;
-    let conf = out
+    let probability = out
         .probability
-        .max_keepdim(1)
-        .and_then(|t| t.flatten_all()?.to_vec1::<f32>())
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
         .map_err(cerr)?;
+    let conf = peak_mass(&probability, w * h, confidence_window);
     let (near, far) = (f.depth_range.0 * 0.5, f.depth_range.1 * 2.0);
     let depth = d
         .iter()
@@ -179,6 +182,24 @@ pub fn learned_depth(
         },
         conf,
     ))
+}
+
+/// Per pixel, the probability mass of the hypotheses within `radius` of its most likely one
+/// (`probability`: the planes one after another, `n` pixels each). A peak spread over neighbouring
+/// hypotheses (broad but consistent evidence) scores higher than one among scattered modes.
+pub fn peak_mass(probability: &[f32], n: usize, radius: usize) -> Vec<f32> {
+    let levels = probability.len().checked_div(n).unwrap_or(0);
+    (0..n)
+        .map(|px| {
+            let p = |l: usize| probability[l * n + px];
+            let Some(peak) = (0..levels).max_by(|&a, &b| p(a).total_cmp(&p(b))) else {
+                return 0.0;
+            };
+            let lo = peak.saturating_sub(radius);
+            let hi = (peak + radius).min(levels - 1);
+            (lo..=hi).map(p).sum()
+        })
+        .collect()
 }
 
 /// The pose of frame `i` corrected by the pose subnet from its current depth and its sources'.
@@ -238,4 +259,25 @@ pub fn learned_pose(
         c.translation * scale,
     );
     Ok(delta * f.cam_from_world)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::peak_mass;
+
+    #[test]
+    fn the_peak_mass_sums_the_window_around_the_most_likely_hypothesis() {
+        // Two pixels, five hypotheses, plane-major. Pixel 0: a broad peak at 2; pixel 1: two modes with
+        // the larger at the last hypothesis.
+        let p0 = [0.05, 0.25, 0.3, 0.25, 0.15];
+        let p1 = [0.35, 0.05, 0.05, 0.15, 0.4];
+        let probability: Vec<f32> = (0..5).flat_map(|l| [p0[l], p1[l]]).collect();
+        let at = |radius| peak_mass(&probability, 2, radius);
+        let close = |a: &[f32], b: [f32; 2]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+        assert!(close(&at(0), [0.3, 0.4]), "{:?}", at(0));
+        assert!(close(&at(1), [0.8, 0.55]), "{:?}", at(1));
+        // The window is clipped at the ends of the range.
+        assert!(close(&at(2), [1.0, 0.6]), "{:?}", at(2));
+        assert!(peak_mass(&[], 0, 2).is_empty());
+    }
 }

@@ -50,10 +50,15 @@ pub struct RefineOptions {
     /// fixed features; with [`Aggregator::Learned`] only when its pose subnet is not used); `None` keeps
     /// the input poses (default).
     pub pose: Option<PoseSearchOptions>,
-    /// With [`Aggregator::Learned`]: pixels whose most likely hypothesis has a lower probability (the
-    /// depth net's confidence) are left out of each iteration's depth maps and of the pose update; the
-    /// next iteration still starts from every pixel (default 0.25; 0 keeps every pixel).
+    /// With [`Aggregator::Learned`]: pixels with a lower confidence (the probability mass the depth net
+    /// puts within [`Self::learned_confidence_window`] hypotheses of its most likely one) are left out of
+    /// each iteration's depth maps and of the pose update; the next iteration still starts from every
+    /// pixel (default 0.8; 0 keeps every pixel).
     pub min_learned_confidence: f32,
+    /// Half-width, in hypotheses, of the window whose probability mass is the learned confidence
+    /// (default 2, about ±1.7 % of depth with the shipped weights' 24 hypotheses over ±10 %; 0: the most
+    /// likely hypothesis's probability alone).
+    pub learned_confidence_window: usize,
 }
 
 impl Default for RefineOptions {
@@ -69,7 +74,8 @@ impl Default for RefineOptions {
             consistency: Some(ConsistencyOptions::default()),
             keep_history: false,
             pose: None,
-            min_learned_confidence: 0.25,
+            min_learned_confidence: 0.8,
+            learned_confidence_window: 2,
         }
     }
 }
@@ -229,7 +235,15 @@ pub fn refine_with(
                 let previous = start.as_deref().unwrap_or(&depths);
                 for (i, src) in sources.iter().enumerate() {
                     let (d, c) =
-                        learned::learned_depth(&frames, &features, previous, i, src, nets)?;
+                        learned::learned_depth(
+                        &frames,
+                        &features,
+                        previous,
+                        i,
+                        src,
+                        nets,
+                        options.learned_confidence_window,
+                    )?;
                     next.push(d);
                     scores.push(c);
                     tick();
@@ -744,14 +758,17 @@ pub(crate) mod tests {
             }
             (sum / n.max(1) as f64, n as f64 / total.max(1) as f64)
         };
-        let (all, confident) = (score(0.0), score(0.25));
+        let (all, confident) = (
+            score(0.0),
+            score(RefineOptions::default().min_learned_confidence),
+        );
         eprintln!("every pixel {all:?}, confident {confident:?}");
         assert!(
             confident.1 < all.1 && confident.1 > 0.9 * all.1,
             "{all:?} {confident:?}"
         );
-        // Measured: mean abs_rel 0.0148 -> 0.0134 (-10 %), coverage 0.618 -> 0.604 (-2 %).
-        assert!(confident.0 < 0.95 * all.0, "{all:?} {confident:?}");
+        // Measured: mean abs_rel 0.0148 -> 0.0109 (-27 %), coverage 0.618 -> 0.597 (-3 %).
+        assert!(confident.0 < 0.85 * all.0, "{all:?} {confident:?}");
     }
 
     /// Scaling the whole scene by 10 scales the refined depths and camera centres by 10 and leaves the
