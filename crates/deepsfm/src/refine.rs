@@ -234,8 +234,7 @@ pub fn refine_with(
                 let mut scores = Vec::with_capacity(frames.len());
                 let previous = start.as_deref().unwrap_or(&depths);
                 for (i, src) in sources.iter().enumerate() {
-                    let (d, c) =
-                        learned::learned_depth(
+                    let (d, c) = learned::learned_depth(
                         &frames,
                         &features,
                         previous,
