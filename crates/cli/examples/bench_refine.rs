@@ -9,7 +9,8 @@
 //! lite weights; the pose subnet only if the file says it was trained, or with `--poses`;
 //! `--classical-poses` runs the classical pose search on the net's depths instead). `--poses` with the
 //! classical refiner runs its pose search; `--pose-depth-profile STEPS,LOG_RANGE` sets the search's depth
-//! scales (`1,0`: the current depth only), `--pose-one-way` scores only the reference's patches.
+//! scales (`1,0`: the current depth only), `--pose-one-way` scores only the reference's patches,
+//! `--pose-no-orbit` leaves out its rotations about the scene point (`PoseSearchOptions::orbit_axes`).
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
 //! `--local-hypotheses N`. `--zncc-window follows|fronto|slanted` and `--align-cost on|off` override how the
@@ -147,9 +148,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             log_range: spec.1,
         };
     }
-    // `--pose-one-way`: the pose search warps only the sources into the reference.
+    // `--pose-one-way`: the pose search warps only the sources into the reference; `--pose-no-orbit`: it
+    // searches the six axes alone.
     if let Some(pose) = options.pose.as_mut() {
         pose.both_directions = !args.iter().any(|a| a == "--pose-one-way");
+        pose.orbit_axes = !args.iter().any(|a| a == "--pose-no-orbit");
     }
     // Ablations of the classical iteration: its geometric weight, and its readout.
     options.sweep.geometric_weight = arg(&args, "--geo-weight", options.sweep.geometric_weight);

@@ -9,7 +9,9 @@
 //! it lowers the total cost. With a [`DepthProfile`] each patch is scored at the best of a few scales of its
 //! depth (a profile likelihood over depth), so a depth swept at the wrong pose does not pin the pose there.
 //! With `both_directions` the sources' patches, at their own depths, are warped into the reference as well
-//! (a symmetric cost, as in forward-backward image alignment).
+//! (a symmetric cost, as in forward-backward image alignment). With `orbit_axes` the search also slides
+//! along rotations about the scene point at the median depth ahead, where a rotation and a sideways
+//! translation explain the same image motion and a one-axis search would crawl.
 
 use nalgebra::{Matrix3, Vector3, Vector6};
 use sfm_core::{DepthMap, Rigid3};
@@ -43,6 +45,11 @@ pub struct PoseSearchOptions {
     /// each source gets `samples / sources` patch centres). The reference's depth was swept at the pose
     /// being corrected and favours it; the sources' depths were not.
     pub both_directions: bool,
+    /// Also search rotations about x and y around the point at the reference's median depth on its optical
+    /// axis (the rotation with the translation that holds that point): the direction along which a
+    /// rotation and a sideways translation shift the image alike, which one axis at a time crawls along
+    /// (default true; false: the six axes alone, as before 2026-12-21).
+    pub orbit_axes: bool,
 }
 
 /// Scales of a patch's depths at which a pose hypothesis is scored; the lowest cost counts (a profile over
@@ -92,6 +99,7 @@ impl Default for PoseSearchOptions {
                 log_range: 0.02,
             },
             both_directions: true,
+            orbit_axes: true,
         }
     }
 }
@@ -348,15 +356,29 @@ pub fn refine_pose(
     let mut rot = options.rotation_range_deg.to_radians();
     let mut trans = options.translation_range * baseline;
     let m = options.hypotheses.max(3) | 1;
+    let mut depths: Vec<f64> = samples
+        .reference
+        .centers
+        .iter()
+        .map(|&(x, y)| f64::from(depth.depth[y * depth.width as usize + x]))
+        .collect();
+    depths.sort_by(f64::total_cmp);
+    let z = depths.get(depths.len() / 2).copied().unwrap_or(0.0);
+    let axes = if options.orbit_axes { 8 } else { 6 };
     for _ in 0..options.rounds {
-        for axis in 0..6 {
-            let range = if axis < 3 { rot } else { trans };
+        for axis in 0..axes {
+            let range = if axis < 3 || axis >= 6 { rot } else { trans };
             let steps: Vec<f64> = (0..m)
                 .map(|k| range * (2.0 * k as f64 / (m - 1) as f64 - 1.0))
                 .collect();
             let hyp = |s: f64| {
                 let mut d = Vector6::zeros();
-                d[axis] = s;
+                match axis {
+                    // About the point (0, 0, z): R p + t = p for small rotations.
+                    6 => (d[0], d[4]) = (s, s * z),
+                    7 => (d[1], d[3]) = (s, -s * z),
+                    _ => d[axis] = s,
+                }
                 // Perturbation in the reference camera's frame: rotation about its axes, translation along them.
                 let delta = Rigid3::new(
                     nalgebra::UnitQuaternion::from_scaled_axis(Vector3::new(d[0], d[1], d[2])),
@@ -531,6 +553,37 @@ mod tests {
         assert!(
             both < 0.7 * before && both < 0.8 * one_way,
             "{before} -> one way {one_way}, both {both}"
+        );
+    }
+
+    #[test]
+    fn orbit_axes_follow_the_valley_where_a_rotation_and_a_translation_look_alike() {
+        let (frames, depths) = room();
+        let sources = [(&frames[0], &depths[0]), (&frames[2], &depths[2])];
+        let truth = frames[1].cam_from_world;
+        // Turned 0.8 degrees about the camera's x and y axes around the point 3 m ahead: the image centre
+        // stays put and the error is a slide along the valley.
+        let (w, z) = (0.8f64.to_radians() / 2f64.sqrt(), 3.0);
+        let mut perturbed = frames[1].clone();
+        perturbed.cam_from_world = Rigid3::new(
+            nalgebra::UnitQuaternion::from_scaled_axis(Vector3::new(w, w, 0.0)),
+            Vector3::new(-w * z, w * z, 0.0),
+        ) * truth;
+        let before = perturbed.cam_from_world.rotation_angle_deg_to(&truth);
+        let error = |orbit_axes: bool| {
+            let o = PoseSearchOptions {
+                orbit_axes,
+                ..PoseSearchOptions::default()
+            };
+            refine_pose(&perturbed, &depths[1], &sources, &o)
+                .cam_from_world
+                .rotation_angle_deg_to(&truth)
+        };
+        // Measured: 0.80 -> 0.61 degrees with the six axes, 0.044 with the orbit axes.
+        let (axes, orbit) = (error(false), error(true));
+        assert!(
+            orbit < 0.25 * axes && orbit < 0.2 * before,
+            "{before} -> six axes {axes}, orbit {orbit}"
         );
     }
 }
