@@ -367,7 +367,7 @@ pub fn refine_pose(
     let axes = if options.orbit_axes { 8 } else { 6 };
     for _ in 0..options.rounds {
         for axis in 0..axes {
-            let range = if axis < 3 || axis >= 6 { rot } else { trans };
+            let range = if (3..6).contains(&axis) { trans } else { rot };
             let steps: Vec<f64> = (0..m)
                 .map(|k| range * (2.0 * k as f64 / (m - 1) as f64 - 1.0))
                 .collect();
