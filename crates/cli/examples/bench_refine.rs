@@ -20,7 +20,9 @@
 //! (`RefineOptions::min_learned_confidence`, default 0.8), `--confidence-window N` the half-width in
 //! hypotheses of the probability mass that confidence is (`learned_confidence_window`, default 2; 0 with
 //! 0.25: the peak probability used before 2026-12-21).
-//! `--edge-split` also scores the pixels near true depth edges apart from the rest.
+//! `--edge-split` also scores the pixels near true depth edges apart from the rest. `--per-frame` prints,
+//! per frame and iteration, its abs_rel and the mean ZNCC (the sweep's window, photometric only) at its
+//! depth against its sources.
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE] [--pose-one-way]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
@@ -309,6 +311,69 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             s.delta[0],
             d.coverage,
         );
+    }
+    if args.iter().any(|a| a == "--per-frame") {
+        println!(
+            "| frame | sources | abs_rel per iteration | mean ZNCC at its depth per iteration |"
+        );
+        println!("|---|---|---|---|");
+        for (i, f) in out.frames.iter().enumerate() {
+            let source_ids = sfm_deepsfm::select_sources(&out.reconstruction, f.view_id, sources);
+            let srcs: Vec<&sfm_deepsfm::Frame> = source_ids
+                .iter()
+                .filter_map(|id| out.frames.iter().find(|g| g.view_id == *id))
+                .collect();
+            let mut errors = Vec::new();
+            let mut scores = Vec::new();
+            for maps in &out.history {
+                let d = &maps[i];
+                errors.push(
+                    sfm::eval::depth_scores(std::slice::from_ref(d), &truths[i..=i], 1.0)
+                        .map_or("-".to_string(), |s| {
+                            format!("{:.4}", s.median_scaled.abs_rel)
+                        }),
+                );
+                let inverse: Vec<f32> = d
+                    .depth
+                    .iter()
+                    .map(|&z| {
+                        if DepthMap::is_valid_value(z) {
+                            1.0 / z
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                let volume = sfm_deepsfm::depth_cost_volume(
+                    f,
+                    &srcs,
+                    None,
+                    sfm_deepsfm::Slices::AroundInverseDepth {
+                        base: &inverse,
+                        offsets: &[0.0],
+                    },
+                    &options.sweep,
+                );
+                let seen: Vec<f64> = volume
+                    .scores
+                    .iter()
+                    .filter(|x| x.is_finite())
+                    .map(|&x| f64::from(x))
+                    .collect();
+                scores.push(format!(
+                    "{:.3}",
+                    seen.iter().sum::<f64>() / seen.len().max(1) as f64
+                ));
+            }
+            let names: Vec<String> = srcs.iter().map(|g| g.name.clone()).collect();
+            println!(
+                "| {} | {} | {} | {} |",
+                f.name,
+                names.join(", "),
+                errors.join(" / "),
+                scores.join(" / ")
+            );
+        }
     }
     if args.iter().any(|a| a == "--edge-split") {
         // Pixels within 2 px of a true depth step of more than 2 % against the rest, at the working
