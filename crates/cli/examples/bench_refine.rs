@@ -22,7 +22,7 @@
 //! 0.25: the peak probability used before 2026-12-21).
 //! `--edge-split` also scores the pixels near true depth edges apart from the rest. `--per-frame` prints,
 //! per frame and iteration, its abs_rel and the mean ZNCC (the sweep's window, photometric only) at its
-//! depth against its sources.
+//! depth against its sources, both taken at the final poses (so like for like only with the poses held).
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE] [--pose-one-way]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
