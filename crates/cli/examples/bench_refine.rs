@@ -22,7 +22,8 @@
 //! 0.25: the peak probability used before 2026-12-21).
 //! `--edge-split` also scores the pixels near true depth edges apart from the rest. `--per-frame` prints,
 //! per frame and iteration, its abs_rel and the mean ZNCC (the sweep's window, photometric only) at its
-//! depth against its sources, both taken at the final poses (so like for like only with the poses held).
+//! depth against the sources the loop used, the ZNCC at the final poses (like for like only with the
+//! poses held).
 //! `cargo run --release -p sfm --example bench_refine -- DATASET [--init sfm|noisy] [--size 320] [--sources 2] [--poses|--classical-poses [--pose-depth-profile STEPS,LOG_RANGE] [--pose-one-way]] [--refiner classical|learned] [--weights FILE] [--iterations 6]`
 
 use std::collections::BTreeMap;
@@ -318,7 +319,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
         println!("|---|---|---|---|");
         for (i, f) in out.frames.iter().enumerate() {
-            let source_ids = sfm_deepsfm::select_sources(&out.reconstruction, f.view_id, sources);
+            let source_ids = sfm_deepsfm::select_sources(&sparse, f.view_id, sources);
             let srcs: Vec<&sfm_deepsfm::Frame> = source_ids
                 .iter()
                 .filter_map(|id| out.frames.iter().find(|g| g.view_id == *id))
