@@ -19,7 +19,8 @@
 //! `--min-confidence C` the confidence below which its output pixels are left out
 //! (`RefineOptions::min_learned_confidence`, default 0.8), `--confidence-window N` the half-width in
 //! hypotheses of the probability mass that confidence is (`learned_confidence_window`, default 2; 0 with
-//! 0.25: the peak probability used before 2026-12-21).
+//! 0.25: the peak probability used before 2026-12-21), `--max-log-change R` the bound on the iterations
+//! after the first (`RefineOptions::learned_max_log_change`, default 0.1; `inf`: none).
 //! `--edge-split` also scores the pixels near true depth edges apart from the rest. `--per-frame` prints,
 //! per frame and iteration, its abs_rel and the mean ZNCC (the sweep's window, photometric only) at its
 //! depth against the sources the loop used, the ZNCC at the final poses (like for like only with the
@@ -138,6 +139,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     if let Some(i) = args.iter().position(|a| a == "--confidence-window") {
         options.learned_confidence_window = args.get(i + 1).map_or("", String::as_str).parse()?;
+    }
+    // `--max-log-change R`: the bound on the learned iterations after the first (`inf`: none).
+    if let Some(i) = args.iter().position(|a| a == "--max-log-change") {
+        options.learned_max_log_change = args.get(i + 1).map_or("", String::as_str).parse()?;
     }
     // `--pose-depth-profile STEPS,LOG_RANGE`: score each pose hypothesis at its best depth scale.
     if let (Some(pose), Some(spec)) = (

@@ -59,6 +59,15 @@ pub struct RefineOptions {
     /// (default 2, about ±1.7 % of depth with the shipped weights' 24 hypotheses over ±10 %; 0: the most
     /// likely hypothesis's probability alone).
     pub learned_confidence_window: usize,
+    /// With [`Aggregator::Learned`] and the poses held (no pose update in the loop): from the second
+    /// iteration on, every pixel's depth stays within ±this, in log depth, of the first iteration's output
+    /// (default 0.1, the shipped weights' hypothesis half-range, so it mostly binds from the third iteration on;
+    /// `f32::INFINITY` leaves the depth free). With poses that are off and held, re-centring the
+    /// hypotheses on the net's own output lets the depth creep away from the truth with no photometric
+    /// sign of it; the bound stops most of that creep at little cost where the poses are right. When the
+    /// loop updates the poses the depth has to follow them, so it is not bounded (`README.md`, "Bounding
+    /// the later iterations").
+    pub learned_max_log_change: f32,
 }
 
 impl Default for RefineOptions {
@@ -76,6 +85,7 @@ impl Default for RefineOptions {
             pose: None,
             min_learned_confidence: 0.8,
             learned_confidence_window: 2,
+            learned_max_log_change: 0.1,
         }
     }
 }
@@ -208,6 +218,8 @@ pub fn refine_with(
     // With the learned aggregator, what the next iteration starts from: every pixel of its last output,
     // confident or not (`None`: the depths).
     let mut start: Option<Vec<DepthMap>> = None;
+    // With the learned aggregator, the first iteration's output (every pixel), which bounds the later ones.
+    let mut first: Option<Vec<DepthMap>> = None;
     for k in 1..=options.iterations {
         let t = std::time::Instant::now();
         let (next, next_start, scores, rot_change, cost_decrease) = match aggregator {
@@ -229,6 +241,7 @@ pub fn refine_with(
                 (next, None, scores, rot, dec)
             }
             Aggregator::Learned { nets, pose } => {
+                let holds_poses = !*pose && options.pose.is_none();
                 let features = learned::frame_features(&frames, nets, *pose)?;
                 let mut next = Vec::with_capacity(frames.len());
                 let mut scores = Vec::with_capacity(frames.len());
@@ -243,6 +256,10 @@ pub fn refine_with(
                         nets,
                         options.learned_confidence_window,
                     )?;
+                    let d = match (&first, holds_poses) {
+                        (Some(a), true) => bounded(d, &a[i], options.learned_max_log_change),
+                        _ => d,
+                    };
                     next.push(d);
                     scores.push(c);
                     tick();
@@ -281,6 +298,9 @@ pub fn refine_with(
                     (false, Some(p)) => update_poses(&mut frames, &next, &sources, p),
                     (false, None) => (0.0, 0.0),
                 };
+                if first.is_none() {
+                    first = Some(all.clone());
+                }
                 (next, Some(all), scores, rot, dec)
             }
         };
@@ -307,6 +327,22 @@ pub fn refine_with(
         iterations: reports,
         history,
     })
+}
+
+/// `depth` with every pixel that `anchor` has held within ±`max_log_change` (log depth) of it; pixels the
+/// anchor lacks are left as they are.
+fn bounded(mut depth: DepthMap, anchor: &DepthMap, max_log_change: f32) -> DepthMap {
+    if !max_log_change.is_finite() {
+        return depth;
+    }
+    let anchor = anchor.resized_nearest(depth.width, depth.height);
+    let (lo, hi) = ((-max_log_change).exp(), max_log_change.exp());
+    for (d, &a) in depth.depth.iter_mut().zip(&anchor.depth) {
+        if *d > 0.0 && a > 0.0 {
+            *d = d.clamp(a * lo, a * hi);
+        }
+    }
+    depth
 }
 
 /// `depth` without the pixels whose confidence is below `min_confidence`.
@@ -768,6 +804,59 @@ pub(crate) mod tests {
         );
         // Measured: mean abs_rel 0.0148 -> 0.0109 (-27 %), coverage 0.618 -> 0.597 (-3 %).
         assert!(confident.0 < 0.85 * all.0, "{all:?} {confident:?}");
+    }
+
+    /// From its second iteration on, the learned refiner keeps every pixel within
+    /// `learned_max_log_change` of its first iteration's output; with poses a degree off and held, the
+    /// unbounded iterations go further.
+    #[test]
+    fn the_learned_iterations_stay_within_their_bound_of_the_first() {
+        let (mut rec, rendered) = scene_with_points(SceneKind::Facade, 4, 40);
+        let images = images_by_view(&rendered);
+        for (k, v) in rec.views.values_mut().enumerate() {
+            let p = v.cam_from_world.as_mut().unwrap();
+            let s = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let turn = nalgebra::UnitQuaternion::from_euler_angles(0.012 * s, -0.012 * s, 0.0);
+            *p = sfm_core::Rigid3::new(turn * p.rotation, p.translation);
+        }
+        let (nets, _) = Networks::embedded(&candle_core::Device::Cpu).unwrap();
+        let aggregator = Aggregator::Learned {
+            nets: &nets,
+            pose: false,
+        };
+        // The largest |log change| from iteration 1 to iteration 3 over the pixels both have (iteration 2's
+        // hypotheses, centred on iteration 1's output, reach only the bound), and the mean over frames of the
+        // median abs_rel after iteration 3.
+        let run = |learned_max_log_change: f32| {
+            let options = RefineOptions {
+                iterations: 3,
+                keep_history: true,
+                learned_max_log_change,
+                ..RefineOptions::default()
+            };
+            let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
+            let mut largest = 0.0f32;
+            for (a, b) in out.history[1].iter().zip(&out.history[3]) {
+                for (x, y) in a.depth.iter().zip(&b.depth) {
+                    if *x > 0.0 && *y > 0.0 {
+                        largest = largest.max((y / x).ln().abs());
+                    }
+                }
+            }
+            let error = out
+                .frames
+                .iter()
+                .zip(&out.depths)
+                .map(|(f, d)| abs_rel(d, &rendered[f.view_id as usize - 1].depth).0)
+                .sum::<f64>()
+                / out.frames.len() as f64;
+            (largest, error)
+        };
+        let bound = RefineOptions::default().learned_max_log_change;
+        let (bounded, free) = (run(bound), run(f32::INFINITY));
+        eprintln!("largest log change, abs_rel: bounded {bounded:?}, free {free:?}");
+        assert!(bounded.0 <= bound + 1e-6, "{bounded:?} > {bound}");
+        assert!(free.0 > 1.5 * bound, "the bound never binds here: {free:?}");
     }
 
     /// Scaling the whole scene by 10 scales the refined depths and camera centres by 10 and leaves the
