@@ -61,8 +61,8 @@ pub struct RefineOptions {
     pub learned_confidence_window: usize,
     /// With [`Aggregator::Learned`] and the poses held (no pose update in the loop): from the second
     /// iteration on, every pixel's depth stays within ±this, in log depth, of the first iteration's output
-    /// (default 0.1, the shipped weights' hypothesis half-range, so it mostly binds from the third iteration on;
-    /// `f32::INFINITY` leaves the depth free). With poses that are off and held, re-centring the
+    /// (default 0.1, the shipped weights' hypothesis half-range, so it mostly binds from the third
+    /// iteration on; `f32::INFINITY` leaves the depth free). With poses that are off and held, re-centring the
     /// hypotheses on the net's own output lets the depth creep away from the truth with no photometric
     /// sign of it; the bound stops most of that creep at little cost where the poses are right. When the
     /// loop updates the poses the depth has to follow them, so it is not bounded (`README.md`, "Bounding
@@ -128,7 +128,8 @@ pub struct RefineOutput {
 /// Refines every registered view of `reconstruction` that has an image in `images` (RGB, any resolution).
 ///
 /// # Errors
-/// [`crate::Error::Invalid`] when a view's camera is missing.
+/// [`crate::Error::Invalid`] when a view's camera is missing or
+/// [`RefineOptions::learned_max_log_change`] is negative or NaN.
 pub fn refine(
     reconstruction: &Reconstruction,
     images: &BTreeMap<ViewId, ImageF32>,
@@ -175,7 +176,8 @@ pub enum Aggregator<'a> {
 /// [`refine_with_progress`] with the given aggregator.
 ///
 /// # Errors
-/// As [`refine`]; [`crate::Error::Invalid`] when the learned networks cannot run on the frames.
+/// As [`refine`]; [`crate::Error::Invalid`] when the learned networks cannot run on the frames, or when
+/// [`RefineOptions::learned_max_log_change`] is negative or NaN.
 pub fn refine_with(
     reconstruction: &Reconstruction,
     images: &BTreeMap<ViewId, ImageF32>,
@@ -183,6 +185,12 @@ pub fn refine_with(
     aggregator: &Aggregator,
     tick: &(dyn Fn() + Sync),
 ) -> Result<RefineOutput> {
+    if options.learned_max_log_change.is_nan() || options.learned_max_log_change < 0.0 {
+        return Err(crate::Error::Invalid(format!(
+            "learned_max_log_change must be at least 0 (or infinite), got {}",
+            options.learned_max_log_change
+        )));
+    }
     let mut frames = frames_from_reconstruction(reconstruction, images, options.max_size)?;
     let index: BTreeMap<ViewId, usize> = frames
         .iter()
@@ -218,7 +226,8 @@ pub fn refine_with(
     // With the learned aggregator, what the next iteration starts from: every pixel of its last output,
     // confident or not (`None`: the depths).
     let mut start: Option<Vec<DepthMap>> = None;
-    // With the learned aggregator, the first iteration's output (every pixel), which bounds the later ones.
+    // With the learned aggregator and the poses held, the first iteration's output (every pixel), which
+    // bounds the later ones (`None`: no bound).
     let mut first: Option<Vec<DepthMap>> = None;
     for k in 1..=options.iterations {
         let t = std::time::Instant::now();
@@ -256,9 +265,9 @@ pub fn refine_with(
                         nets,
                         options.learned_confidence_window,
                     )?;
-                    let d = match (&first, holds_poses) {
-                        (Some(a), true) => bounded(d, &a[i], options.learned_max_log_change),
-                        _ => d,
+                    let d = match &first {
+                        Some(a) => bounded(d, &a[i], options.learned_max_log_change),
+                        None => d,
                     };
                     next.push(d);
                     scores.push(c);
@@ -298,7 +307,7 @@ pub fn refine_with(
                     (false, Some(p)) => update_poses(&mut frames, &next, &sources, p),
                     (false, None) => (0.0, 0.0),
                 };
-                if first.is_none() {
+                if k == 1 && holds_poses && options.learned_max_log_change.is_finite() {
                     first = Some(all.clone());
                 }
                 (next, Some(all), scores, rot, dec)
@@ -329,13 +338,10 @@ pub fn refine_with(
     })
 }
 
-/// `depth` with every pixel that `anchor` has held within ±`max_log_change` (log depth) of it; pixels the
-/// anchor lacks are left as they are.
+/// `depth` with every pixel that `anchor` (same size) has held within ±`max_log_change` (log depth) of it;
+/// pixels the anchor lacks are left as they are.
 fn bounded(mut depth: DepthMap, anchor: &DepthMap, max_log_change: f32) -> DepthMap {
-    if !max_log_change.is_finite() {
-        return depth;
-    }
-    let anchor = anchor.resized_nearest(depth.width, depth.height);
+    debug_assert_eq!((depth.width, depth.height), (anchor.width, anchor.height));
     let (lo, hi) = ((-max_log_change).exp(), max_log_change.exp());
     for (d, &a) in depth.depth.iter_mut().zip(&anchor.depth) {
         if *d > 0.0 && a > 0.0 {
@@ -825,9 +831,8 @@ pub(crate) mod tests {
             pose: false,
         };
         // The largest |log change| from iteration 1 to iteration 3 over the pixels both have (iteration 2's
-        // hypotheses, centred on iteration 1's output, reach only the bound), and the mean over frames of the
-        // median abs_rel after iteration 3.
-        let run = |learned_max_log_change: f32| {
+        // hypotheses, centred on iteration 1's output, reach only the bound).
+        let largest_change = |learned_max_log_change: f32| {
             let options = RefineOptions {
                 iterations: 3,
                 keep_history: true,
@@ -843,20 +848,27 @@ pub(crate) mod tests {
                     }
                 }
             }
-            let error = out
-                .frames
-                .iter()
-                .zip(&out.depths)
-                .map(|(f, d)| abs_rel(d, &rendered[f.view_id as usize - 1].depth).0)
-                .sum::<f64>()
-                / out.frames.len() as f64;
-            (largest, error)
+            largest
         };
         let bound = RefineOptions::default().learned_max_log_change;
-        let (bounded, free) = (run(bound), run(f32::INFINITY));
-        eprintln!("largest log change, abs_rel: bounded {bounded:?}, free {free:?}");
-        assert!(bounded.0 <= bound + 1e-6, "{bounded:?} > {bound}");
-        assert!(free.0 > 1.5 * bound, "the bound never binds here: {free:?}");
+        let (bounded, free) = (largest_change(bound), largest_change(f32::INFINITY));
+        eprintln!("largest log change: bounded {bounded}, free {free}");
+        assert!(bounded <= bound + 1e-6, "{bounded} > {bound}");
+        assert!(free > 1.5 * bound, "the bound never binds here: {free}");
+    }
+
+    #[test]
+    fn a_negative_or_nan_bound_is_an_error() {
+        let (rec, rendered) = scene_with_points(SceneKind::Room, 2, 40);
+        let images = images_by_view(&rendered);
+        for bad in [-0.1, f32::NAN] {
+            let options = RefineOptions {
+                learned_max_log_change: bad,
+                ..RefineOptions::default()
+            };
+            let err = refine(&rec, &images, &options).unwrap_err().to_string();
+            assert!(err.contains("learned_max_log_change"), "{err}");
+        }
     }
 
     /// Scaling the whole scene by 10 scales the refined depths and camera centres by 10 and leaves the
