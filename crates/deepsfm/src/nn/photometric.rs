@@ -232,6 +232,9 @@ fn log_depth_slopes(centre: &[f32], (h, w): (usize, usize), radius: usize) -> Ve
 
 /// The planar windows of [`zncc_volume`] (`slopes` = None: fronto-parallel): per pixel the window's log
 /// depth rises by `slopes[i]` per pixel in x and y about its centre's hypothesis.
+///
+/// Row by row, every window offset is sampled for the whole row at once ([`RowWindows`]), so that the
+/// sums run over contiguous arrays.
 #[allow(clippy::too_many_arguments)]
 fn planar_windows(
     reference: &[f32],
@@ -245,6 +248,10 @@ fn planar_windows(
     radius: usize,
 ) -> Vec<f32> {
     let n = h * w;
+    let mut out = vec![0.0f32; factors.len() * n];
+    if h <= 2 * radius || w <= 2 * radius || h < 2 || w < 2 {
+        return out;
+    }
     let r = Reference::new(reference, (h, w), k, radius);
     // A reference pixel q = (x, y, 1) on the plane z goes to z·M·q + K·t in the source; within a window
     // the projection is taken as affine about its centre (the homography's curvature over a 7x7 window
@@ -253,20 +260,20 @@ fn planar_windows(
     let m = (k * pose.r * kinv).cast::<f32>();
     let kt = (k * pose.t).cast::<f32>();
     let (mx, my) = (m.column(0).into_owned(), m.column(1).into_owned());
-    let side = 2 * radius + 1;
-    let count = (side * side) as f32;
     let rad = radius as f32;
-    let mut out = vec![0.0f32; factors.len() * n];
-    if h <= 2 * radius || w <= 2 * radius || h < 2 || w < 2 {
-        return out;
-    }
+    let count = ((2 * radius + 1) * (2 * radius + 1)) as f32;
     let (umax, vmax) = ((w - 1) as f32, (h - 1) as f32);
+    let x_range = radius..w - radius;
+    let pairs = neighbour_pairs(source);
     out.par_chunks_mut(n)
         .zip(factors.par_iter())
         .for_each(|(slice, &factor)| {
+            let mut row = RowWindows::new(x_range.len());
             for y in radius..h - radius {
-                for x in radius..w - radius {
+                let mut any = false;
+                for (j, x) in x_range.clone().enumerate() {
                     let i = y * w + x;
+                    row.inside[j] = false;
                     let z = centre[i] * factor as f32;
                     if z.is_nan() || z <= 0.0 || r.var[i] < 1e-10 {
                         continue;
@@ -286,24 +293,31 @@ fn planar_windows(
                     if !(u - su >= 0.0 && v - sv >= 0.0 && u + su <= umax && v + sv <= vmax) {
                         continue;
                     }
-                    let (mut sw, mut sww, mut srw) = (0.0f32, 0.0f32, 0.0f32);
-                    for dy in 0..side {
-                        let oy = dy as f32 - rad;
-                        let (mut uu, mut vv) = (u + duy * oy - dux * rad, v + dvy * oy - dvx * rad);
-                        let row = &reference[(y + dy - radius) * w + x - radius..][..side];
-                        for &rv in row {
-                            let val = bilinear_inside(source, w, h, uu, vv);
-                            sw += val;
-                            sww += val * val;
-                            srw += val * rv;
-                            uu += dux;
-                            vv += dvx;
-                        }
+                    row.inside[j] = true;
+                    (row.u[j], row.v[j]) = (u, v);
+                    (row.dux[j], row.duy[j], row.dvx[j], row.dvy[j]) = (dux, duy, dvx, dvy);
+                    any = true;
+                }
+                if !any {
+                    continue;
+                }
+                for sums in [&mut row.sw, &mut row.sww, &mut row.srw] {
+                    sums.iter_mut().for_each(|s| *s = 0.0);
+                }
+                for dy in 0..=2 * radius {
+                    let ref_row = &reference[(y + dy - radius) * w..][..w];
+                    for dx in 0..=2 * radius {
+                        let offset = [dx as f32 - rad, dy as f32 - rad];
+                        row.accumulate(&pairs, (h, w), offset, &ref_row[dx..][..x_range.len()]);
                     }
+                }
+                for (j, x) in x_range.clone().enumerate() {
+                    let i = y * w + x;
+                    let (sw, sww, srw) = (row.sw[j], row.sww[j], row.srw[j]);
                     let mean_w = sw / count;
                     let var_w = (sww / count - mean_w * mean_w).max(0.0);
                     let denom = r.var[i] * var_w;
-                    if denom < 1e-10 {
+                    if !row.inside[j] || denom < 1e-10 {
                         continue;
                     }
                     slice[i] = ((srw / count - r.mean[i] * mean_w) / denom.sqrt()).clamp(-1.0, 1.0);
@@ -313,14 +327,114 @@ fn planar_windows(
     out
 }
 
-/// Bilinear sample at (u, v) known to lie within `[0, w-1] x [0, h-1]` (`w, h >= 2`).
+/// One reference row's planar windows at one hypothesis, per pixel (one array per quantity, so that
+/// the passes over a row vectorise): the window centre (u, v) in the source, the affine map's
+/// derivatives, and the running window sums of the warped source, its square and its product with the
+/// reference.
+struct RowWindows {
+    inside: Vec<bool>,
+    u: Vec<f32>,
+    v: Vec<f32>,
+    dux: Vec<f32>,
+    duy: Vec<f32>,
+    dvx: Vec<f32>,
+    dvy: Vec<f32>,
+    sw: Vec<f32>,
+    sww: Vec<f32>,
+    srw: Vec<f32>,
+    /// One offset's bilinear cells: the top-left source index, the fractions, and the cell's top and
+    /// bottom pairs of source values.
+    cell: Vec<u32>,
+    fx: Vec<f32>,
+    fy: Vec<f32>,
+    top: Vec<[f32; 2]>,
+    bottom: Vec<[f32; 2]>,
+}
+
+impl RowWindows {
+    fn new(len: usize) -> Self {
+        let zeros = || vec![0.0f32; len];
+        Self {
+            inside: vec![false; len],
+            u: zeros(),
+            v: zeros(),
+            dux: zeros(),
+            duy: zeros(),
+            dvx: zeros(),
+            dvy: zeros(),
+            sw: zeros(),
+            sww: zeros(),
+            srw: zeros(),
+            cell: vec![0; len],
+            fx: zeros(),
+            fy: zeros(),
+            top: vec![[0.0; 2]; len],
+            bottom: vec![[0.0; 2]; len],
+        }
+    }
+
+    /// Adds every pixel's window sample at `offset` (pixels from its centre) to its sums (`pairs`: the
+    /// source's pixels with their right neighbours, [`neighbour_pairs`]); `reference`
+    /// holds the reference's values at that offset, pixel by pixel. Pixels whose window is not inside
+    /// the source sample a clamped position and are discarded by the caller.
+    fn accumulate(
+        &mut self,
+        pairs: &[[f32; 2]],
+        (h, w): (usize, usize),
+        [ox, oy]: [f32; 2],
+        reference: &[f32],
+    ) {
+        let n = self.u.len();
+        let (umax, vmax) = ((w - 1) as f32, (h - 1) as f32);
+        let (xmax, ymax) = ((w - 2) as f32, (h - 2) as f32);
+        let (u, v, dux, duy, dvx, dvy) = (
+            &self.u[..n],
+            &self.v[..n],
+            &self.dux[..n],
+            &self.duy[..n],
+            &self.dvx[..n],
+            &self.dvy[..n],
+        );
+        let (cell, fx, fy) = (&mut self.cell[..n], &mut self.fx[..n], &mut self.fy[..n]);
+        // Three passes, so that the first and last vectorise across pixels: cells, loads, sums.
+        for j in 0..n {
+            let uu = (u[j] + dux[j] * ox + duy[j] * oy).clamp(0.0, umax);
+            let vv = (v[j] + dvx[j] * ox + dvy[j] * oy).clamp(0.0, vmax);
+            let (x0, y0) = (uu.floor().min(xmax), vv.floor().min(ymax));
+            cell[j] = small_index(y0) * w as u32 + small_index(x0);
+            fx[j] = uu - x0;
+            fy[j] = vv - y0;
+        }
+        let (top, bottom) = (&mut self.top[..n], &mut self.bottom[..n]);
+        for j in 0..n {
+            let i = cell[j] as usize;
+            (top[j], bottom[j]) = (pairs[i], pairs[i + w]);
+        }
+        let (sw, sww, srw) = (&mut self.sw[..n], &mut self.sww[..n], &mut self.srw[..n]);
+        let reference = &reference[..n];
+        for j in 0..n {
+            let ([a, b], [c, d]) = (top[j], bottom[j]);
+            let val = (a + (b - a) * fx[j]) * (1.0 - fy[j]) + (c + (d - c) * fx[j]) * fy[j];
+            sw[j] += val;
+            sww[j] += val * val;
+            srw[j] += val * reference[j];
+        }
+    }
+}
+
+/// Every value with the next one (the last with itself): a bilinear cell's top or bottom in one load.
+fn neighbour_pairs(data: &[f32]) -> Vec<[f32; 2]> {
+    data.iter()
+        .zip(data.iter().skip(1).chain(data.last()))
+        .map(|(&a, &b)| [a, b])
+        .collect()
+}
+
+/// `x` (a whole number in [0, 2^23)) as an integer: `x + 2^23` holds it in its mantissa. A bit cast,
+/// where `as` would be a saturating conversion that keeps the loop from vectorising.
 #[inline]
-fn bilinear_inside(data: &[f32], w: usize, h: usize, u: f32, v: f32) -> f32 {
-    let (x0, y0) = ((u as usize).min(w - 2), (v as usize).min(h - 2));
-    let (fx, fy) = (u - x0 as f32, v - y0 as f32);
-    let i = y0 * w + x0;
-    let (a, b, c, d) = (data[i], data[i + 1], data[i + w], data[i + w + 1]);
-    (a + (b - a) * fx) * (1.0 - fy) + (c + (d - c) * fx) * fy
+fn small_index(x: f32) -> u32 {
+    (x + 8_388_608.0).to_bits() - 0x4B00_0000
 }
 
 /// ZNCC per pose hypothesis and pixel (`poses.len() x h x w`) of `reference` against `source`, each
@@ -441,6 +555,114 @@ pub(crate) mod tests {
                 inner.iter().sum::<f32>() / inner.len() as f32
             })
             .collect()
+    }
+
+    /// The row-wise planar windows against a direct warp: every window pixel's ray cut with the window's
+    /// surface (log depth with the window's slope, not its linearisation) and projected into the source
+    /// through the pose, sampled bilinearly, and correlated with the reference. Both images are
+    /// unrelated smooth textures, so the scores spread over [−1, 1] and any misplaced sample shows.
+    #[test]
+    fn planar_windows_match_a_direct_warp_of_each_window_pixel() {
+        let (h, w) = (40usize, 56usize);
+        let k = Matrix3::new(50.0, 0.0, 27.5, 0.0, 52.0, 19.5, 0.0, 0.0, 1.0);
+        let pose = RelPose {
+            r: *nalgebra::Rotation3::new(Vector3::new(0.02, -0.05, 0.03)).matrix(),
+            t: Vector3::new(-0.2, 0.05, 0.03),
+        };
+        let texture = |a: f32, b: f32, i: usize| {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            (a * x + 0.3 * y).sin() + (0.2 * x - b * y).cos() * 0.7
+        };
+        let reference: Vec<f32> = (0..h * w).map(|i| texture(0.45, 0.35, i)).collect();
+        let source: Vec<f32> = (0..h * w).map(|i| texture(0.31, 0.52, i)).collect();
+        // A slanted surface (about 0.5 % of log depth per pixel) with a ripple, so slopes vary.
+        let centre: Vec<f32> = (0..h * w)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                2.0 * (0.005 * x - 0.003 * y + 0.01 * (0.3 * x).sin()).exp()
+            })
+            .collect();
+        let radius = 3;
+        let factors = [0.95, 1.0, 1.08];
+        let kinv = k.try_inverse().unwrap_or_else(|| panic!("K"));
+        for window in [ZnccWindow::FrontoParallel, ZnccWindow::Slanted] {
+            let scores = zncc_volume(
+                &reference,
+                &source,
+                (h, w),
+                &centre,
+                &factors,
+                &k,
+                &pose,
+                radius,
+                window,
+            );
+            let slopes = log_depth_slopes(&centre, (h, w), radius);
+            let (mut compared, mut worst) = (0, 0.0f32);
+            for (l, factor) in factors.iter().enumerate() {
+                for i in 0..h * w {
+                    let (x, y) = (i % w, i / w);
+                    if x < radius || y < radius || x + radius >= w || y + radius >= h {
+                        assert_eq!(scores[l * h * w + i], 0.0);
+                        continue;
+                    }
+                    let [gx, gy] = match window {
+                        ZnccWindow::Slanted => slopes[i],
+                        _ => [0.0, 0.0],
+                    };
+                    let z = f64::from(centre[i]) * factor;
+                    let mut pairs = Vec::new();
+                    for oy in -3i32..=3 {
+                        for ox in -3i32..=3 {
+                            let (qx, qy) = (x as i32 + ox, y as i32 + oy);
+                            let depth = z * f64::from(gx * ox as f32 + gy * oy as f32).exp();
+                            let ray = kinv * Vector3::new(f64::from(qx), f64::from(qy), 1.0);
+                            let p = k * (pose.r * (ray * depth) + pose.t);
+                            let (u, v) = (p.x / p.z, p.y / p.z);
+                            let margin = u.min(v).min((w - 1) as f64 - u).min((h - 1) as f64 - v);
+                            pairs.push((reference[qy as usize * w + qx as usize], margin, (u, v)));
+                        }
+                    }
+                    let got = scores[l * h * w + i];
+                    let margin = pairs.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
+                    // The affine window is within a few hundredths of a pixel of the exact one, so
+                    // windows near the source's border may fall either way.
+                    if margin < -0.05 {
+                        assert_eq!(got, 0.0, "{window:?}: the window at {i} leaves the source");
+                    }
+                    if margin < 1.0 {
+                        continue;
+                    }
+                    let warped: Vec<f32> = pairs
+                        .iter()
+                        .filter_map(|&(_, _, (u, v))| sample(&source, w, h, u, v))
+                        .collect();
+                    assert!(got != 0.0, "{window:?}: no score at {i}");
+                    let count = warped.len() as f32;
+                    let (mr, mw) = (
+                        pairs.iter().map(|p| p.0).sum::<f32>() / count,
+                        warped.iter().sum::<f32>() / count,
+                    );
+                    let cov = pairs
+                        .iter()
+                        .zip(&warped)
+                        .map(|(p, s)| (p.0 - mr) * (s - mw));
+                    let (vr, vw) = (
+                        pairs.iter().map(|p| (p.0 - mr).powi(2)).sum::<f32>(),
+                        warped.iter().map(|s| (s - mw).powi(2)).sum::<f32>(),
+                    );
+                    let want = cov.sum::<f32>() / (vr * vw).sqrt();
+                    compared += 1;
+                    worst = worst.max((got - want).abs());
+                }
+            }
+            eprintln!("{window:?}: {compared} scores compared, largest difference {worst}");
+            assert!(
+                compared > 3000,
+                "{window:?}: only {compared} scores compared"
+            );
+            assert!(worst < 0.01, "{window:?}: largest difference {worst}");
+        }
     }
 
     #[test]
