@@ -150,7 +150,7 @@ fn official_psnet_matches_pytorch() {
     let index = |d: &Tensor| (d.recip().unwrap() * 32.0).unwrap();
     assert_close(
         "depth0 (as plane index)",
-        &index(&out.depth0),
+        &index(&nets.depth.coarse_depth(&out).unwrap()),
         &index(&fx["output.depth0"]),
     );
     assert_close(

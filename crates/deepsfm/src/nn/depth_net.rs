@@ -126,12 +126,21 @@ pub struct DepthNetOutput {
     pub cost: Tensor,
     /// After the context network.
     pub cost_refined: Tensor,
-    /// Depth from `cost` at full resolution (`1 x 1 x H x W`), the "depth0" of training.
-    pub depth0: Tensor,
     /// Depth from `cost_refined`, the output.
     pub depth: Tensor,
     /// Softmax of the refined cost over the planes at full resolution (`1 x L x H x W`).
     pub probability: Tensor,
+    /// What the regression of `depth` used besides the cost, for [`DepthNet::coarse_depth`].
+    regression: Regression,
+}
+
+/// The regression's inputs besides the cost ([`DepthNet::regress`]).
+struct Regression {
+    size: (usize, usize),
+    centre: Option<Tensor>,
+    offsets: Vec<f64>,
+    extra: Option<Tensor>,
+    align: Option<CostAlignment>,
 }
 
 /// The reference's depth with its holes filled, at the output size (`1 x 1 x H x W`) and at the feature
@@ -501,8 +510,6 @@ impl DepthNet {
             x = leaky_relu(&conv.forward(&x)?, 0.1)?;
         }
         let cost_refined = (x.reshape((1, l, h, w))? + &cost)?;
-        let centre_full = centre.as_ref().map(|(full, _)| full);
-        let extra = photometric.as_ref().map(|p| &p.full);
         let align = match (&centre, cfg.align_cost, offsets.len()) {
             (Some((full, small)), true, 2..) => {
                 let step = offsets[1] - offsets[0];
@@ -510,50 +517,46 @@ impl DepthNet {
             }
             _ => None,
         };
-        let (depth0, _) =
-            self.regress(&cost, size, centre_full, &offsets, extra, align.as_ref())?;
-        let (depth, probability) = self.regress(
-            &cost_refined,
+        let regression = Regression {
             size,
-            centre_full,
-            &offsets,
-            extra,
-            align.as_ref(),
-        )?;
+            centre: centre.map(|(full, _)| full),
+            offsets,
+            extra: photometric.map(|p| p.full),
+            align,
+        };
+        let (depth, probability) = self.regress(&cost_refined, &regression)?;
         Ok(DepthNetOutput {
             cost,
             cost_refined,
-            depth0,
             depth,
             probability,
+            regression,
         })
     }
 
-    /// Upsamples a `1 x L x h x w` cost to `size` and regresses depth = min_depth·L / (Σ p_i·i + 1e-16), or
-    /// with a `centre` (`1 x 1 x H x W`) depth = centre·exp(Σ p_i·o_i); `extra` (`1 x L x H x W`) is added to
-    /// the upsampled cost (after `align`, when given, re-indexes it to the centre).
-    fn regress(
-        &self,
-        cost: &Tensor,
-        size: (usize, usize),
-        centre: Option<&Tensor>,
-        offsets: &[f64],
-        extra: Option<&Tensor>,
-        align: Option<&CostAlignment>,
-    ) -> Result<(Tensor, Tensor)> {
+    /// Depth from `out.cost` (before the context network) at full resolution (`1 x 1 x H x W`): the
+    /// "depth0" of the training loss, computed only when asked for (inference does not need it).
+    pub fn coarse_depth(&self, out: &DepthNetOutput) -> Result<Tensor> {
+        Ok(self.regress(&out.cost, &out.regression)?.0)
+    }
+
+    /// Upsamples a `1 x L x h x w` cost to `r.size` and regresses depth = min_depth·L / (Σ p_i·i + 1e-16),
+    /// or with a centre (`1 x 1 x H x W`) depth = centre·exp(Σ p_i·o_i); the extra cost (`1 x L x H x W`)
+    /// is added to the upsampled cost (after the alignment, when given, re-indexes it to the centre).
+    fn regress(&self, cost: &Tensor, r: &Regression) -> Result<(Tensor, Tensor)> {
         let l = self.config.planes;
-        let up = resize_bilinear(cost, size.0, size.1)?;
-        let up = match align {
+        let up = resize_bilinear(cost, r.size.0, r.size.1)?;
+        let up = match &r.align {
             Some(a) => a.apply(&up)?,
             None => up,
         };
-        let up = match extra {
+        let up = match &r.extra {
             Some(e) => (up + e)?,
             None => up,
         };
         let p = softmax(&up, 1)?;
-        if let Some(centre) = centre {
-            let o: Vec<f32> = offsets.iter().map(|&x| x as f32).collect();
+        if let Some(centre) = &r.centre {
+            let o: Vec<f32> = r.offsets.iter().map(|&x| x as f32).collect();
             let o = Tensor::from_vec(o, (1, l, 1, 1), up.device())?;
             let expected = p.broadcast_mul(&o)?.sum_keepdim(1)?;
             return Ok(((expected.exp()? * centre)?, p));
@@ -598,9 +601,16 @@ mod tests {
             &dev,
         )
         .unwrap_or_else(|e| panic!("{e}"));
+        let regression = Regression {
+            size: (8, 8),
+            centre: Some(centre.clone()),
+            offsets: offsets.clone(),
+            extra: None,
+            align: None,
+        };
         let ratio = |cost: &Tensor| {
             let (d, _) = net
-                .regress(cost, (8, 8), Some(&centre), &offsets, None, None)
+                .regress(cost, &regression)
                 .unwrap_or_else(|e| panic!("{e}"));
             (d / &centre)
                 .and_then(|r| r.flatten_all()?.to_vec1::<f32>())
@@ -636,9 +646,16 @@ mod tests {
         let cost = Tensor::from_vec(v, (1, l, 2, 2), &dev).unwrap_or_else(|e| panic!("{e}"));
         let align =
             CostAlignment::new(&full, &small, (2, 2), step, l).unwrap_or_else(|e| panic!("{e}"));
-        let depth = |a: Option<&CostAlignment>| {
+        let depth = |align: Option<CostAlignment>| {
+            let regression = Regression {
+                size: (8, 8),
+                centre: Some(full.clone()),
+                offsets: offsets.clone(),
+                extra: None,
+                align,
+            };
             let (d, _) = net
-                .regress(&cost, (8, 8), Some(&full), &offsets, None, a)
+                .regress(&cost, &regression)
                 .unwrap_or_else(|e| panic!("{e}"));
             d.flatten_all()
                 .and_then(|t| t.to_vec1::<f32>())
@@ -646,7 +663,7 @@ mod tests {
         };
         let want = 2.0 * offsets[12].exp() as f32;
         // Re-indexed, every pixel gets that depth; read against its own centre, each pixel keeps its noise.
-        assert!(depth(Some(&align))
+        assert!(depth(Some(align))
             .iter()
             .all(|d| (d / want - 1.0).abs() < 1e-4));
         let off = (2.0 * step).exp() as f32;

@@ -359,7 +359,7 @@ impl Trainer {
         let out = pass(&ref_depth)?;
         let mask = depth_mask(&s.gt_depths[0], &self.options.config)?;
         let beta = self.options.huber_beta;
-        (huber_masked(&out.depth0, &s.gt_depths[0], &mask, beta)? * 0.7)?
+        (huber_masked(&net.coarse_depth(&out)?, &s.gt_depths[0], &mask, beta)? * 0.7)?
             + huber_masked(&out.depth, &s.gt_depths[0], &mask, beta)?
     }
 
