@@ -187,6 +187,9 @@ pub fn conv_unfold_chunked(
     if ci != c {
         candle_core::bail!("convolution: input has {c} channels, the kernel expects {ci}");
     }
+    if kd == 0 {
+        candle_core::bail!("convolution: empty kernel");
+    }
     if !x.device().is_cpu() {
         // The custom op is CPU-only; on a GPU candle's own convolutions run (3-D as depth taps).
         return super::ops::conv3d_general(x, weight, padding, stride, dilation);
@@ -198,31 +201,45 @@ pub fn conv_unfold_chunked(
         x
     };
     let dp = d + 2 * padding.0;
+    // The depth taps are not unfolded: the columns hold the (kh, kw) taps of every input slice, and
+    // depth tap `a` of output slice z reads the columns of input slice z + a, so each depth tap is one
+    // product with a view of the same columns (kd times less column memory to write and read).
     let geometry = |depth: usize| Unfold {
-        kernel: (kd, kh, kw),
+        kernel: (1, kh, kw),
         padding: (0, padding.1, padding.2),
         stride,
         dilation,
         input: (b, c, depth, h, w),
     };
-    let (od, oh, ow) = geometry(dp).out_dims().ok_or_else(|| {
-        candle_core::Error::Msg("convolution: kernel larger than the input".into())
-    })?;
-    let wmat = weight.reshape((o, c * kd * kh * kw))?;
-    let per_slice = b * c * kd * kh * kw * oh * ow;
-    let chunk = (max_cols / per_slice.max(1)).clamp(1, od);
+    let (od, oh, ow) = Unfold {
+        kernel: (kd, kh, kw),
+        ..geometry(dp)
+    }
+    .out_dims()
+    .ok_or_else(|| candle_core::Error::Msg("convolution: kernel larger than the input".into()))?;
+    let weights = (0..kd)
+        .map(|a| weight.narrow(2, a, 1)?.reshape((o, c * kh * kw)))
+        .collect::<Result<Vec<_>>>()?;
+    let slice = oh * ow;
+    let per_slice = b * c * kh * kw * slice;
+    let chunk = (max_cols / per_slice.max(1))
+        .saturating_sub(kd - 1)
+        .clamp(1, od);
     let mut outs = Vec::new();
     let mut start = 0;
     while start < od {
         let n = chunk.min(od - start);
         // Output slices start..start+n read padded input slices start..start+n+kd-1.
-        let part = if n == od {
+        let part = if n + kd - 1 == dp {
             x.clone()
         } else {
             x.narrow(2, start, n + kd - 1)?.contiguous()?
         };
-        let cols = part.apply_op1(geometry(n + kd - 1))?;
-        let y = wmat.broadcast_matmul(&cols)?; // B x O x P
+        let cols = part.apply_op1(geometry(n + kd - 1))?; // B x C·kh·kw x (n+kd-1)·slice
+        let mut y = weights[0].broadcast_matmul(&cols.narrow(2, 0, n * slice)?)?;
+        for (a, wa) in weights.iter().enumerate().skip(1) {
+            y = (y + wa.broadcast_matmul(&cols.narrow(2, a * slice, n * slice)?)?)?;
+        }
         outs.push(y.reshape((b, o, n, oh, ow))?);
         start += n;
     }
@@ -299,5 +316,47 @@ mod tests {
             .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
             .unwrap_or_else(|e| panic!("{e}"));
         assert!(diff < 1e-4, "{diff}");
+    }
+
+    #[test]
+    fn chunked_3d_matches_the_reference_and_its_gradients() {
+        let dev = Device::Cpu;
+        let var = |shape: (usize, usize, usize, usize, usize)| {
+            Var::from_tensor(
+                &Tensor::randn(0f32, 1.0, shape, &dev).unwrap_or_else(|e| panic!("{e}")),
+            )
+            .unwrap_or_else(|e| panic!("{e}"))
+        };
+        // Odd sizes: candle's own conv2d gradient at stride 2 needs them.
+        let (x, wt) = (var((2, 3, 6, 7, 9)), var((4, 3, 3, 3, 3)));
+        // Chunks of two output slices at stride 1 (4 slices of columns), and no chunking.
+        for max_cols in [4 * 2 * 27 * 63, 1 << 20] {
+            for (pad, stride) in [((1, 1, 1), 1), ((0, 1, 1), 2)] {
+                let run = |f: &dyn Fn() -> Result<Tensor>| {
+                    let y = f().unwrap_or_else(|e| panic!("{e}"));
+                    let g = y
+                        .sqr()
+                        .and_then(|s| s.sum_all())
+                        .and_then(|s| s.backward())
+                        .unwrap_or_else(|e| panic!("{e}"));
+                    let grad = |v: &Var| g.get(v).unwrap_or_else(|| panic!("no grad")).clone();
+                    (y, grad(&x), grad(&wt))
+                };
+                let reference = run(&|| {
+                    super::super::ops::conv3d_general(x.as_tensor(), wt.as_tensor(), pad, stride, 1)
+                });
+                let ours = run(&|| {
+                    conv_unfold_chunked(x.as_tensor(), wt.as_tensor(), pad, stride, 1, max_cols)
+                });
+                let diff = |a: &Tensor, b: &Tensor| {
+                    (a - b)
+                        .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
+                        .unwrap_or_else(|e| panic!("{e}"))
+                };
+                assert!(diff(&reference.0, &ours.0) < 1e-4, "forward");
+                assert!(diff(&reference.1, &ours.1) < 1e-3, "input gradient");
+                assert!(diff(&reference.2, &ours.2) < 1e-2, "weight gradient");
+            }
+        }
     }
 }
