@@ -201,30 +201,35 @@ pub fn conv_unfold_chunked(
         x
     };
     let dp = d + 2 * padding.0;
-    // The depth taps are not unfolded: the columns hold the (kh, kw) taps of every input slice, and
-    // depth tap `a` of output slice z reads the columns of input slice z + a, so each depth tap is one
-    // product with a view of the same columns (kd times less column memory to write and read).
-    let geometry = |depth: usize| Unfold {
-        kernel: (1, kh, kw),
+    let geometry = |kernel_depth: usize, depth: usize| Unfold {
+        kernel: (kernel_depth, kh, kw),
         padding: (0, padding.1, padding.2),
         stride,
         dilation,
         input: (b, c, depth, h, w),
     };
-    let (od, oh, ow) = Unfold {
-        kernel: (kd, kh, kw),
-        ..geometry(dp)
-    }
-    .out_dims()
-    .ok_or_else(|| candle_core::Error::Msg("convolution: kernel larger than the input".into()))?;
-    let weights = (0..kd)
-        .map(|a| weight.narrow(2, a, 1)?.reshape((o, c * kh * kw)))
-        .collect::<Result<Vec<_>>>()?;
+    let (od, oh, ow) = geometry(kd, dp).out_dims().ok_or_else(|| {
+        candle_core::Error::Msg("convolution: kernel larger than the input".into())
+    })?;
     let slice = oh * ow;
-    let per_slice = b * c * kh * kw * slice;
-    let chunk = (max_cols / per_slice.max(1))
-        .saturating_sub(kd - 1)
-        .clamp(1, od);
+    let per_slice = b * c * kh * kw * slice; // column floats of one input slice's (kh, kw) taps
+                                             // With room for at least two output slices per chunk, the depth taps are not unfolded: the columns
+                                             // hold the (kh, kw) taps of every input slice, and depth tap `a` of output slice z reads those of
+                                             // input slice z + a, so each depth tap is one product with a view of the same columns (n + kd - 1
+                                             // instead of kd·n slices of columns to write, zero and read for n output slices). Otherwise every
+                                             // tap is unfolded and one product does the chunk (one output slice: the same columns, one product
+                                             // instead of kd smaller ones).
+    let split = kd > 1 && max_cols / per_slice.max(1) > kd;
+    let (chunk, weights) = if split {
+        let weights = (0..kd)
+            .map(|a| weight.narrow(2, a, 1)?.reshape((o, c * kh * kw)))
+            .collect::<Result<Vec<_>>>()?;
+        (max_cols / per_slice.max(1) - (kd - 1), weights)
+    } else {
+        let weights = vec![weight.reshape((o, c * kd * kh * kw))?];
+        (max_cols / (kd * per_slice).max(1), weights)
+    };
+    let chunk = chunk.clamp(1, od);
     let mut outs = Vec::new();
     let mut start = 0;
     while start < od {
@@ -235,11 +240,17 @@ pub fn conv_unfold_chunked(
         } else {
             x.narrow(2, start, n + kd - 1)?.contiguous()?
         };
-        let cols = part.apply_op1(geometry(n + kd - 1))?; // B x C·kh·kw x (n+kd-1)·slice
-        let mut y = weights[0].broadcast_matmul(&cols.narrow(2, 0, n * slice)?)?;
-        for (a, wa) in weights.iter().enumerate().skip(1) {
-            y = (y + wa.broadcast_matmul(&cols.narrow(2, a * slice, n * slice)?)?)?;
-        }
+        let y = if split {
+            let cols = part.apply_op1(geometry(1, n + kd - 1))?; // B x C·kh·kw x (n+kd-1)·slice
+            let mut y = weights[0].broadcast_matmul(&cols.narrow(2, 0, n * slice)?)?;
+            for (a, wa) in weights.iter().enumerate().skip(1) {
+                y = (y + wa.broadcast_matmul(&cols.narrow(2, a * slice, n * slice)?)?)?;
+            }
+            y
+        } else {
+            weights[0].broadcast_matmul(&part.apply_op1(geometry(kd, n + kd - 1))?)?
+            // B x O x n·slice
+        };
         outs.push(y.reshape((b, o, n, oh, ow))?);
         start += n;
     }
@@ -329,8 +340,9 @@ mod tests {
         };
         // Odd sizes: candle's own conv2d gradient at stride 2 needs them.
         let (x, wt) = (var((2, 3, 6, 7, 9)), var((4, 3, 3, 3, 3)));
-        // Chunks of two output slices at stride 1 (4 slices of columns), and no chunking.
-        for max_cols in [4 * 2 * 27 * 63, 1 << 20] {
+        // Every tap unfolded, one output slice per chunk (room for 3 input slices' (kh, kw) columns at
+        // stride 1); depth taps as views, two output slices per chunk (4); and no chunking.
+        for max_cols in [3 * 2 * 27 * 63, 4 * 2 * 27 * 63, 1 << 20] {
             for (pad, stride) in [((1, 1, 1), 1), ((0, 1, 1), 2)] {
                 let run = |f: &dyn Fn() -> Result<Tensor>| {
                     let y = f().unwrap_or_else(|e| panic!("{e}"));
