@@ -30,7 +30,12 @@ fn main() {
         .split_once('x')
         .and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
         .expect("--size WxH");
-    let repeat: usize = get("--repeat").map_or(3, |r| r.parse().expect("--repeat N"));
+    let repeat: usize = get("--repeat").map_or(3, |r| {
+        r.parse()
+            .ok()
+            .filter(|&n| n > 0)
+            .expect("--repeat N (at least 1)")
+    });
     // A smooth random texture (a sum of sinusoids) on a slanted plane seen by two cameras.
     let mut rng = Rng::new(3);
     let waves: Vec<[f64; 4]> = (0..12)
@@ -77,7 +82,8 @@ fn main() {
             centre[y * w + x] = (z * (1.0 + 0.02 * rng.range(-1.0, 1.0))) as f32;
         }
     }
-    // The source: the reference image warped by the plane (a good-enough render for timing).
+    // The source: the reference shifted by 7 pixels along its rows, with a gain and an offset (enough for
+    // timing: the scores need not find the plane).
     let source: Vec<f32> = (0..w * h)
         .map(|i| reference[(i + 7) % (w * h)] * 0.9 + 0.05)
         .collect();

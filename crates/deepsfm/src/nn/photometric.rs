@@ -612,8 +612,9 @@ pub(crate) mod tests {
                     };
                     let z = f64::from(centre[i]) * factor;
                     let mut pairs = Vec::new();
-                    for oy in -3i32..=3 {
-                        for ox in -3i32..=3 {
+                    let r = radius as i32;
+                    for oy in -r..=r {
+                        for ox in -r..=r {
                             let (qx, qy) = (x as i32 + ox, y as i32 + oy);
                             let depth = z * f64::from(gx * ox as f32 + gy * oy as f32).exp();
                             let ray = kinv * Vector3::new(f64::from(qx), f64::from(qy), 1.0);

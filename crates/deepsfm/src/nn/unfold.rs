@@ -212,22 +212,26 @@ pub fn conv_unfold_chunked(
         candle_core::Error::Msg("convolution: kernel larger than the input".into())
     })?;
     let slice = oh * ow;
-    let per_slice = b * c * kh * kw * slice; // column floats of one input slice's (kh, kw) taps
-                                             // With room for at least two output slices per chunk, the depth taps are not unfolded: the columns
-                                             // hold the (kh, kw) taps of every input slice, and depth tap `a` of output slice z reads those of
-                                             // input slice z + a, so each depth tap is one product with a view of the same columns (n + kd - 1
-                                             // instead of kd·n slices of columns to write, zero and read for n output slices). Otherwise every
-                                             // tap is unfolded and one product does the chunk (one output slice: the same columns, one product
-                                             // instead of kd smaller ones).
-    let split = kd > 1 && max_cols / per_slice.max(1) > kd;
+    // Column floats of one input slice's (kh, kw) taps, and how many such slices a chunk holds.
+    let per_slice = b * c * kh * kw * slice;
+    let slices_fit = max_cols / per_slice.max(1);
+    // With room for at least two output slices per chunk, the depth taps are not unfolded: the columns
+    // hold the (kh, kw) taps of every input slice, and depth tap `a` of output slice z reads those of
+    // input slice z + a, so each depth tap is one product with a view of the same columns (n + kd - 1
+    // instead of kd·n slices of columns to write, zero and read for n output slices). Otherwise every
+    // tap is unfolded and one product does the chunk (one output slice: the same columns, one product
+    // instead of kd smaller ones).
+    let split = kd > 1 && slices_fit > kd;
     let (chunk, weights) = if split {
         let weights = (0..kd)
             .map(|a| weight.narrow(2, a, 1)?.reshape((o, c * kh * kw)))
             .collect::<Result<Vec<_>>>()?;
-        (max_cols / per_slice.max(1) - (kd - 1), weights)
+        (slices_fit - (kd - 1), weights)
     } else {
-        let weights = vec![weight.reshape((o, c * kd * kh * kw))?];
-        (max_cols / (kd * per_slice).max(1), weights)
+        (
+            slices_fit / kd,
+            vec![weight.reshape((o, c * kd * kh * kw))?],
+        )
     };
     let chunk = chunk.clamp(1, od);
     let mut outs = Vec::new();
@@ -248,8 +252,8 @@ pub fn conv_unfold_chunked(
             }
             y
         } else {
-            weights[0].broadcast_matmul(&part.apply_op1(geometry(kd, n + kd - 1))?)?
-            // B x O x n·slice
+            let cols = part.apply_op1(geometry(kd, n + kd - 1))?; // B x C·kd·kh·kw x n·slice
+            weights[0].broadcast_matmul(&cols)?
         };
         outs.push(y.reshape((b, o, n, oh, ow))?);
         start += n;
