@@ -161,6 +161,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if let Some(pose) = options.pose.as_mut() {
         pose.both_directions = !args.iter().any(|a| a == "--pose-one-way");
         pose.orbit_axes = !args.iter().any(|a| a == "--pose-no-orbit");
+        // `--pose-grid HYPOTHESES,ROUNDS,RANGE_DEG`: the search's grid per axis.
+        let grid = arg(&args, "--pose-grid", String::new());
+        let parts: Vec<&str> = grid.split(',').collect();
+        if let [h, r, d] = parts[..] {
+            pose.hypotheses = h.parse()?;
+            pose.rounds = r.parse()?;
+            pose.rotation_range_deg = d.parse()?;
+        }
     }
     // Ablations of the classical iteration: its geometric weight, and its readout.
     options.sweep.geometric_weight = arg(&args, "--geo-weight", options.sweep.geometric_weight);

@@ -202,6 +202,18 @@ fn round_even(x: f32) -> f32 {
 /// holds `N x P` normalised (x, y) pairs (as `[N][P][2]` values), output `N x C x P`. Normalised −1 and +1
 /// are the centres of the corner pixels. Differentiable with respect to `input` (not the grid).
 pub fn grid_sample(input: &Tensor, grid: &[Vec<[f32; 2]>], mode: SampleMode) -> Result<Tensor> {
+    let gather = input.device().is_cpu() && input.dtype() == candle_core::DType::F32;
+    grid_sample_with(input, grid, mode, gather)
+}
+
+/// [`grid_sample`] with the CPU gather op (`gather`) or candle's own operations (other devices, and the
+/// reference the op is tested against).
+fn grid_sample_with(
+    input: &Tensor,
+    grid: &[Vec<[f32; 2]>],
+    mode: SampleMode,
+    gather: bool,
+) -> Result<Tensor> {
     let (n, c, h, w) = input.dims4()?;
     if grid.len() != n {
         candle_core::bail!("grid_sample: {} grids for a batch of {n}", grid.len());
@@ -250,6 +262,16 @@ pub fn grid_sample(input: &Tensor, grid: &[Vec<[f32; 2]>], mode: SampleMode) -> 
             }
         }
         let flat = input.get(bi)?.reshape((c, h * w))?;
+        if gather {
+            let op = Gather {
+                index,
+                weight,
+                taps,
+                pixels: h * w,
+            };
+            outputs.push(flat.contiguous()?.apply_op1(op)?);
+            continue;
+        }
         let index = Tensor::from_vec(index, taps * p, input.device())?;
         let weight =
             Tensor::from_vec(weight, (1, taps, p), input.device())?.to_dtype(input.dtype())?;
@@ -257,6 +279,110 @@ pub fn grid_sample(input: &Tensor, grid: &[Vec<[f32; 2]>], mode: SampleMode) -> 
         outputs.push(picked.broadcast_mul(&weight)?.sum(1)?);
     }
     Tensor::stack(&outputs, 0)
+}
+
+/// The weighted gather of [`grid_sample`] on the CPU: `C x HW` in, `C x P` out, each output point the sum
+/// of `taps` weighted input pixels (index `t·P + k` for tap t of point k; a zero weight marks a tap outside
+/// the image). One pass over the points per channel instead of candle's index_select, broadcast product
+/// and sum over the taps; the gradient is the adjoint scatter.
+struct Gather {
+    index: Vec<u32>,
+    weight: Vec<f32>,
+    taps: usize,
+    pixels: usize,
+}
+
+impl Gather {
+    fn points(&self) -> usize {
+        self.index.len() / self.taps.max(1)
+    }
+
+    fn channels(&self, layout: &candle_core::Layout) -> Result<usize> {
+        match layout.dims() {
+            [c, n] if *n == self.pixels => Ok(*c),
+            dims => candle_core::bail!("grid_sample: expected C x {}, got {dims:?}", self.pixels),
+        }
+    }
+}
+
+fn f32_slice<'a>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+) -> Result<&'a [f32]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&storage.as_slice::<f32>()?[start..end]),
+        None => candle_core::bail!("grid_sample: input must be contiguous"),
+    }
+}
+
+impl candle_core::CustomOp1 for Gather {
+    fn name(&self) -> &'static str {
+        "grid_sample_gather"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let c = self.channels(layout)?;
+        let x = f32_slice(storage, layout)?;
+        let p = self.points();
+        let mut out = vec![0f32; c * p];
+        if self.pixels == 0 {
+            return Ok((
+                candle_core::CpuStorage::F32(out),
+                candle_core::Shape::from((c, p)),
+            ));
+        }
+        out.par_chunks_mut(p.max(1))
+            .enumerate()
+            .for_each(|(ci, dst)| {
+                let src = &x[ci * self.pixels..(ci + 1) * self.pixels];
+                for t in 0..self.taps {
+                    let (index, weight) = (
+                        &self.index[t * p..(t + 1) * p],
+                        &self.weight[t * p..(t + 1) * p],
+                    );
+                    for ((d, &i), &w) in dst.iter_mut().zip(index).zip(weight) {
+                        *d += w * src[i as usize];
+                    }
+                }
+            });
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            candle_core::Shape::from((c, p)),
+        ))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let (c, p) = grad_res.dims2()?;
+        let g = grad_res.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let mut grad = vec![0f32; c * self.pixels];
+        if self.pixels > 0 && p > 0 {
+            use rayon::prelude::*;
+            grad.par_chunks_mut(self.pixels.max(1))
+                .enumerate()
+                .for_each(|(ci, dst)| {
+                    let src = &g[ci * p..(ci + 1) * p];
+                    for t in 0..self.taps {
+                        let (index, weight) = (
+                            &self.index[t * p..(t + 1) * p],
+                            &self.weight[t * p..(t + 1) * p],
+                        );
+                        for ((&s, &i), &w) in src.iter().zip(index).zip(weight) {
+                            dst[i as usize] += w * s;
+                        }
+                    }
+                });
+        }
+        Ok(Some(Tensor::from_vec(
+            grad,
+            (c, self.pixels),
+            grad_res.device(),
+        )?))
+    }
 }
 
 /// GroupNorm over `B x C x ...` (any rank ≥ 3) with `groups` groups, eps, and per-channel affine.
@@ -372,6 +498,50 @@ mod tests {
         let even =
             vals(&grid_sample(&x, &tie, SampleMode::NearestEven).unwrap_or_else(|e| panic!("{e}")));
         assert_eq!((away[0], even[0]), (2.0, 1.0));
+    }
+
+    #[test]
+    fn the_gather_op_matches_candle_s_operations_and_their_gradient() {
+        use candle_core::Var;
+        // A 3-channel 5x7 input, points inside, across the border and outside, in every mode.
+        let data: Vec<f32> = (0..105)
+            .map(|v| ((v * 37) % 23) as f32 * 0.1 - 1.0)
+            .collect();
+        let x = Var::from_tensor(&t(&data, &[1, 3, 5, 7])).unwrap_or_else(|e| panic!("{e}"));
+        let points: Vec<[f32; 2]> = (0..60)
+            .map(|k| {
+                let k = k as f32;
+                [(k * 0.137).sin() * 1.3, (k * 0.291).cos() * 1.2]
+            })
+            .collect();
+        let grid = vec![points];
+        // A weighting of the outputs, so that every point's gradient differs.
+        let weights: Vec<f32> = (0..180).map(|v| 1.0 + (v % 7) as f32).collect();
+        let weights = t(&weights, &[1, 3, 60]);
+        for mode in [
+            SampleMode::Bilinear,
+            SampleMode::NearestAway,
+            SampleMode::NearestEven,
+        ] {
+            let run = |gather: bool| {
+                let y = grid_sample_with(x.as_tensor(), &grid, mode, gather)
+                    .unwrap_or_else(|e| panic!("{e}"));
+                let loss = (&y * &weights)
+                    .and_then(|v| v.sum_all())
+                    .unwrap_or_else(|e| panic!("{e}"));
+                let grads = loss.backward().unwrap_or_else(|e| panic!("{e}"));
+                let g = grads.get(x.as_tensor()).map(vals).unwrap_or_default();
+                (vals(&y), g)
+            };
+            let (y_op, g_op) = run(true);
+            let (y_ref, g_ref) = run(false);
+            assert_eq!(y_op.len(), 180);
+            assert_eq!(g_op.len(), 105);
+            for (a, b) in y_op.iter().zip(&y_ref).chain(g_op.iter().zip(&g_ref)) {
+                assert!((a - b).abs() < 1e-5, "{mode:?}: {a} vs {b}");
+            }
+            assert!(g_op.iter().any(|v| v.abs() > 0.5), "{mode:?}: no gradient");
+        }
     }
 
     #[test]
