@@ -6,7 +6,8 @@
 //!
 //! Volumes are `B x C x D x H x W`, as in PyTorch.
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 /// `Conv3d` with stride 1 and dilation 1: `weight` is `[out, in, kd, kh, kw]`, `padding` is (pd, ph, pw).
 /// Runs as unfold + matrix product ([`super::unfold::conv_unfold`]).
@@ -202,7 +203,7 @@ fn round_even(x: f32) -> f32 {
 /// holds `N x P` normalised (x, y) pairs (as `[N][P][2]` values), output `N x C x P`. Normalised −1 and +1
 /// are the centres of the corner pixels. Differentiable with respect to `input` (not the grid).
 pub fn grid_sample(input: &Tensor, grid: &[Vec<[f32; 2]>], mode: SampleMode) -> Result<Tensor> {
-    let gather = input.device().is_cpu() && input.dtype() == candle_core::DType::F32;
+    let gather = input.device().is_cpu() && input.dtype() == DType::F32;
     grid_sample_with(input, grid, mode, gather)
 }
 
@@ -297,7 +298,7 @@ impl Gather {
         self.index.len() / self.taps.max(1)
     }
 
-    fn channels(&self, layout: &candle_core::Layout) -> Result<usize> {
+    fn channels(&self, layout: &Layout) -> Result<usize> {
         match layout.dims() {
             [c, n] if *n == self.pixels => Ok(*c),
             dims => candle_core::bail!("grid_sample: expected C x {}, got {dims:?}", self.pixels),
@@ -305,36 +306,25 @@ impl Gather {
     }
 }
 
-fn f32_slice<'a>(
-    storage: &'a candle_core::CpuStorage,
-    layout: &candle_core::Layout,
-) -> Result<&'a [f32]> {
+fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&storage.as_slice::<f32>()?[start..end]),
         None => candle_core::bail!("grid_sample: input must be contiguous"),
     }
 }
 
-impl candle_core::CustomOp1 for Gather {
+impl CustomOp1 for Gather {
     fn name(&self) -> &'static str {
         "grid_sample_gather"
     }
 
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let c = self.channels(layout)?;
         let x = f32_slice(storage, layout)?;
         let p = self.points();
         let mut out = vec![0f32; c * p];
         if self.pixels == 0 {
-            return Ok((
-                candle_core::CpuStorage::F32(out),
-                candle_core::Shape::from((c, p)),
-            ));
+            return Ok((CpuStorage::F32(out), Shape::from((c, p))));
         }
         out.par_chunks_mut(p.max(1))
             .enumerate()
@@ -350,10 +340,7 @@ impl candle_core::CustomOp1 for Gather {
                     }
                 }
             });
-        Ok((
-            candle_core::CpuStorage::F32(out),
-            candle_core::Shape::from((c, p)),
-        ))
+        Ok((CpuStorage::F32(out), Shape::from((c, p))))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
@@ -361,7 +348,6 @@ impl candle_core::CustomOp1 for Gather {
         let g = grad_res.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let mut grad = vec![0f32; c * self.pixels];
         if self.pixels > 0 && p > 0 {
-            use rayon::prelude::*;
             grad.par_chunks_mut(self.pixels.max(1))
                 .enumerate()
                 .for_each(|(ci, dst)| {
