@@ -55,10 +55,13 @@ pub fn run(cli: Cli) -> Result<()> {
                     out.workspace.display()
                 );
                 if !r.skipped.is_empty() || !r.unregistered.is_empty() {
+                    let count = |n: usize, what: &str| {
+                        format!("{n} {what}{}", if n == 1 { "" } else { "s" })
+                    };
                     eprintln!(
-                        "  {} files skipped, {} images not registered (warnings above; report.json lists them)",
-                        r.skipped.len(),
-                        r.unregistered.len()
+                        "  {} skipped, {} not registered (warnings above; report.json lists them)",
+                        count(r.skipped.len(), "file"),
+                        count(r.unregistered.len(), "image")
                     );
                 }
                 for w in &out.written {
