@@ -164,10 +164,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         // `--pose-grid HYPOTHESES,ROUNDS,RANGE_DEG`: the search's grid per axis.
         let grid = arg(&args, "--pose-grid", String::new());
         let parts: Vec<&str> = grid.split(',').collect();
-        if let [h, r, d] = parts[..] {
-            pose.hypotheses = h.parse()?;
-            pose.rounds = r.parse()?;
-            pose.rotation_range_deg = d.parse()?;
+        match parts[..] {
+            [""] => {}
+            [h, r, d] => {
+                pose.hypotheses = h.parse()?;
+                pose.rounds = r.parse()?;
+                pose.rotation_range_deg = d.parse()?;
+            }
+            _ => {
+                return Err(
+                    format!("--pose-grid {grid}: expected HYPOTHESES,ROUNDS,RANGE_DEG").into(),
+                )
+            }
         }
     }
     // Ablations of the classical iteration: its geometric weight, and its readout.

@@ -306,13 +306,6 @@ impl Gather {
     }
 }
 
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&storage.as_slice::<f32>()?[start..end]),
-        None => candle_core::bail!("grid_sample: input must be contiguous"),
-    }
-}
-
 impl CustomOp1 for Gather {
     fn name(&self) -> &'static str {
         "grid_sample_gather"
@@ -320,7 +313,7 @@ impl CustomOp1 for Gather {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let c = self.channels(layout)?;
-        let x = f32_slice(storage, layout)?;
+        let x = super::unfold::contiguous_f32(storage, layout, "grid_sample")?;
         let p = self.points();
         let mut out = vec![0f32; c * p];
         if self.pixels == 0 {

@@ -89,11 +89,16 @@ impl Unfold {
     }
 }
 
-fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
+/// The f32 values of a contiguous CPU tensor (custom op `op`'s input).
+pub(super) fn contiguous_f32<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> Result<&'a [f32]> {
     let data = storage.as_slice::<f32>()?;
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("unfold: input must be contiguous"),
+        None => candle_core::bail!("{op}: input must be contiguous"),
     }
 }
 
@@ -103,7 +108,7 @@ impl CustomOp1 for Unfold {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(storage, layout)?;
+        let x = contiguous_f32(storage, layout, "unfold")?;
         let (b, c, d, h, w) = self.input;
         let (od, oh, ow) = self
             .out_dims()
@@ -134,7 +139,7 @@ impl CustomOp1 for Fold {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let cols = contiguous_f32(storage, layout)?;
+        let cols = contiguous_f32(storage, layout, "fold")?;
         let u = self.0;
         let (b, c, d, h, w) = u.input;
         let (od, oh, ow) = u
