@@ -15,6 +15,7 @@
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
 //! `--local-hypotheses N`. `--zncc-window follows|fronto|slanted` and `--align-cost on|off` override how the
 //! learned depth net warps its photometric windows and whether it re-indexes its cost (`DepthNetConfig`);
+//! `--pose-rounds N` the pose subnet's passes per iteration (`PoseNetConfig::rounds`);
 //! `--log-range R` sets its hypotheses to within ±R in log depth of the current depth, and
 //! `--min-confidence C` the confidence below which its output pixels are left out
 //! (`RefineOptions::min_learned_confidence`, default 0.8), `--confidence-window N` the half-width in
@@ -226,6 +227,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     {
         let log_range: f64 = args.get(w + 1).map_or("", String::as_str).parse()?;
         n.set_depth_hypotheses(sfm_deepsfm::nn::DepthHypotheses::AroundCurrent { log_range });
+    }
+    // `--pose-rounds N`: the pose subnet's passes per iteration (`PoseNetConfig::rounds`).
+    if let (Some((n, _, _)), Some(w)) = (
+        nets.as_mut(),
+        args.iter().position(|a| a == "--pose-rounds"),
+    ) {
+        let rounds: usize = args.get(w + 1).map_or("", String::as_str).parse()?;
+        n.config.pose.rounds = rounds.max(1);
     }
     let aggregator = match &nets {
         Some((n, _, pose_trained)) => Aggregator::Learned {

@@ -4,7 +4,7 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
+//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -123,6 +123,7 @@ const OPTIONS: &[&str] = &[
     "--net",
     "--out",
     "--pose-noise",
+    "--pose-rounds",
     "--pose-zncc-radius",
     "--precise",
     "--repeat-sample",
@@ -219,6 +220,13 @@ fn main() {
     }
     if let Some(s) = get("--pose-zncc-radius") {
         options.config.pose.zncc_radius = s.parse().expect("--pose-zncc-radius R");
+    }
+    if let Some(s) = get("--pose-rounds") {
+        // The pose net's passes per loop iteration, each on grids a third of the last; samples drawn
+        // for every pass.
+        let n: usize = s.parse().expect("--pose-rounds N");
+        options.config.pose.rounds = n.max(1);
+        options.data.noise.pose_rounds = n.max(1);
     }
     if let Some(s) = get("--size") {
         let (w, h) = s.split_once('x').expect("--size WxH");

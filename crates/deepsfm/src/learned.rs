@@ -10,7 +10,7 @@ use sfm_core::{DepthMap, Rigid3};
 
 use crate::error::{Error, Result};
 use crate::frame::Frame;
-use crate::nn::pose_net::euler_sxyz;
+use crate::nn::pose_net::{euler_sxyz, PoseNetConfig};
 use crate::nn::{DepthHypotheses, Networks, RelPose};
 use crate::train::data::{depth_tensor, image_tensor, relative_pose};
 
@@ -202,7 +202,8 @@ pub fn peak_mass(probability: &[f32], n: usize, radius: usize) -> Vec<f32> {
         .collect()
 }
 
-/// The pose of frame `i` corrected by the pose subnet from its current depth and its sources'.
+/// The pose of frame `i` corrected by the pose subnet from its current depth and its sources' (in
+/// [`PoseNetConfig::rounds`] passes).
 ///
 /// # Errors
 /// [`Error::Invalid`] when an op fails.
@@ -227,13 +228,6 @@ pub fn learned_pose(
         .iter()
         .map(|&j| depth_tensor(&resized(&depths[j]), scale, &dev))
         .collect::<Result<Vec<_>>>()?;
-    let poses: Vec<RelPose> = sources
-        .iter()
-        .map(|&j| relative_pose(&frames[j].cam_from_world, &f.cam_from_world, scale))
-        .collect();
-    if poses[0].t.norm() < 1e-9 {
-        return Ok(f.cam_from_world);
-    }
     let images = features.images.get(i).map(|r| {
         let s: Vec<Tensor> = sources
             .iter()
@@ -241,24 +235,37 @@ pub fn learned_pose(
             .collect();
         (r, s)
     });
-    let out = nets
-        .pose
-        .forward_features(
-            &features.pose[i],
-            &ref_depth,
-            &src_feats,
-            &src_depths,
-            &net_intrinsics(f),
-            &poses,
-            images.as_ref().map(|(r, s)| (*r, s.as_slice())),
-        )
-        .map_err(cerr)?;
-    let c = out.correction;
-    let delta = Rigid3::new(
-        UnitQuaternion::from_matrix(&euler_sxyz(&c.angles)),
-        c.translation * scale,
-    );
-    Ok(delta * f.cam_from_world)
+    // Pass r scores the grids scaled by 3^-r around the previous pass's pose.
+    let mut cam_from_world = f.cam_from_world;
+    for round in 0..nets.config.pose.rounds.max(1) {
+        let poses: Vec<RelPose> = sources
+            .iter()
+            .map(|&j| relative_pose(&frames[j].cam_from_world, &cam_from_world, scale))
+            .collect();
+        if poses[0].t.norm() < 1e-9 {
+            break;
+        }
+        let out = nets
+            .pose
+            .forward_features_at(
+                &features.pose[i],
+                &ref_depth,
+                &src_feats,
+                &src_depths,
+                &net_intrinsics(f),
+                &poses,
+                images.as_ref().map(|(r, s)| (*r, s.as_slice())),
+                PoseNetConfig::round_scale(round),
+            )
+            .map_err(cerr)?;
+        let c = out.correction;
+        let delta = Rigid3::new(
+            UnitQuaternion::from_matrix(&euler_sxyz(&c.angles)),
+            c.translation * scale,
+        );
+        cam_from_world = delta * cam_from_world;
+    }
+    Ok(cam_from_world)
 }
 
 #[cfg(test)]

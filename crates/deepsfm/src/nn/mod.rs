@@ -108,6 +108,7 @@ impl NetConfig {
                 groups: 4,
                 depth_sample: SampleMode::Bilinear,
                 zncc_radius: 0,
+                rounds: 1,
             },
             near_depth: 1.1,
         }

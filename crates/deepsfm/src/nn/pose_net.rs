@@ -44,6 +44,15 @@ pub struct PoseNetConfig {
     /// learned `zncc_gain` (initialised to 30), is added to the hypotheses' logits.
     #[serde(default)]
     pub zncc_radius: usize,
+    /// Passes per loop iteration (ours; default 1, the official net and files from before this option):
+    /// pass r scores the grids scaled by 3⁻ʳ around the pose the previous pass gave, as the classical
+    /// search shrinks its ranges round by round ([`Self::round_scale`]).
+    #[serde(default = "one")]
+    pub rounds: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl PoseNetConfig {
@@ -60,7 +69,13 @@ impl PoseNetConfig {
             groups: 8,
             depth_sample: SampleMode::Bilinear,
             zncc_radius: 0,
+            rounds: 1,
         }
+    }
+
+    /// The grid scale of pass `round` (from 0): 3⁻ʳᵒᵘⁿᵈ.
+    pub fn round_scale(round: usize) -> f64 {
+        3f64.powi(-(round.min(30) as i32))
     }
 
     /// The per-axis grid values for spread `std`.
@@ -365,6 +380,32 @@ impl PoseNet {
         poses: &[RelPose],
         images: Option<(&Tensor, &[Tensor])>,
     ) -> Result<PoseNetOutput> {
+        self.forward_features_at(
+            ref_feat,
+            ref_depth,
+            source_feats,
+            source_depths,
+            k,
+            poses,
+            images,
+            1.0,
+        )
+    }
+
+    /// [`Self::forward_features`] with both hypothesis grids scaled by `grid_scale` (a later pass,
+    /// [`PoseNetConfig::round_scale`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_features_at(
+        &self,
+        ref_feat: &Tensor,
+        ref_depth: &Tensor,
+        source_feats: &[Tensor],
+        source_depths: &[Tensor],
+        k: &Matrix3<f64>,
+        poses: &[RelPose],
+        images: Option<(&Tensor, &[Tensor])>,
+        grid_scale: f64,
+    ) -> Result<PoseNetOutput> {
         let cfg = &self.config;
         if source_feats.is_empty()
             || source_feats.len() != source_depths.len()
@@ -375,9 +416,9 @@ impl PoseNet {
             );
         }
         let tau = poses[0].t.norm().max(1e-9);
-        let angles = cfg.hypotheses(cfg.std_rot);
+        let angles = cfg.hypotheses(cfg.std_rot * grid_scale);
         let trans: Vec<Vector3<f64>> = cfg
-            .hypotheses(cfg.std_tr)
+            .hypotheses(cfg.std_tr * grid_scale)
             .into_iter()
             .map(|t| t * tau)
             .collect();
@@ -553,13 +594,14 @@ mod tests {
         // The reference is off by one grid step about y: T_init = T_gt·ΔT.
         let step = config.grid_values(config.std_rot)[2];
         let angles = Vector3::new(0.0, step, 0.0);
-        let init = RelPose {
-            r: gt.r * euler_sxyz(&angles),
+        let off_by = |angles: &Vector3<f64>| RelPose {
+            r: gt.r * euler_sxyz(angles),
             t: gt.t,
         };
+        let init = off_by(&angles);
         let depth =
             Tensor::full(2.0f32, (1, 1, size.0, size.1), &dev).unwrap_or_else(|e| panic!("{e}"));
-        let run = |gain: f32| {
+        let run_at = |gain: f32, init: RelPose, grid_scale: f64| {
             let varmap = VarMap::new();
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
             let net = PoseNet::new(vb, &config).unwrap_or_else(|e| panic!("{e}"));
@@ -570,7 +612,7 @@ mod tests {
                 .map(|i| net.features(i).unwrap_or_else(|e| panic!("{e}")))
                 .collect();
             let images = std::slice::from_ref(&src_image);
-            net.forward_features(
+            net.forward_features_at(
                 &feats[0],
                 &depth,
                 &feats[1..],
@@ -578,16 +620,26 @@ mod tests {
                 &k,
                 &[init],
                 Some((&ref_image, images)),
+                grid_scale,
             )
             .unwrap_or_else(|e| panic!("{e}"))
             .correction
         };
+        let run = |gain: f32| run_at(gain, init, 1.0);
         // Flat logits: the grid's mean, no correction; with the photometric term: the true one.
         assert!(run(0.0).angles.norm() < 1e-6);
         let found = run(500.0).angles;
         assert!(
             (found - angles).norm() < 0.1 * step,
             "{found:?} vs {angles:?}"
+        );
+        // A second pass's grid, a third as wide, finds a third of the error; the full grid's pass
+        // would see it between its hypotheses.
+        let third = angles * PoseNetConfig::round_scale(1);
+        let fine = run_at(500.0, off_by(&third), PoseNetConfig::round_scale(1)).angles;
+        assert!(
+            (fine - third).norm() < 0.1 * third.norm(),
+            "{fine:?} vs {third:?}"
         );
         // Without the images the channel is an error, not a silent zero.
         let varmap = VarMap::new();

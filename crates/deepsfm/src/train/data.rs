@@ -59,6 +59,15 @@ pub struct InitNoise {
     /// See `precise_fraction` (default 0.01).
     #[serde(default = "default_precise_sigma")]
     pub precise_sigma: f64,
+    /// Pose-net passes to train for (default 1): each sample is drawn for a pass r uniform in
+    /// 0..`pose_rounds`, with the pose errors and the net's grids scaled by 3⁻ʳ
+    /// ([`crate::nn::PoseNetConfig::round_scale`]).
+    #[serde(default = "default_pose_rounds")]
+    pub pose_rounds: usize,
+}
+
+fn default_pose_rounds() -> usize {
+    1
 }
 
 fn default_precise_sigma() -> f64 {
@@ -90,6 +99,7 @@ impl Default for InitNoise {
             sweep_at_init_pose: false,
             precise_fraction: 0.0,
             precise_sigma: default_precise_sigma(),
+            pose_rounds: default_pose_rounds(),
         }
     }
 }
@@ -157,6 +167,8 @@ pub struct Sample {
     pub correction: PoseCorrection,
     /// Scene units per network unit.
     pub scale: f64,
+    /// The pose net's grid scale for this sample's pass ([`InitNoise::pose_rounds`]; 1 for the first).
+    pub grid_scale: f64,
     /// The scene seed.
     pub seed: u64,
 }
@@ -280,6 +292,8 @@ fn scaled_by_error(
 
 /// Seed stream of [`InitNoise::precise_fraction`], apart from the sample's.
 const PRECISE_STREAM: u64 = 0x0070_7265_6369_7365;
+/// The random stream of [`InitNoise::pose_rounds`] ("round").
+const ROUND_STREAM: u64 = 0x0072_6f75_6e64;
 
 /// `swept`'s valid pixels set to `truth` times a smooth error of standard deviation `sigma`; its holes,
 /// and pixels without a true depth, are holes.
@@ -436,9 +450,17 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
         .map(|v| relative_pose(&v.cam_from_world, &rendered[0].cam_from_world, scale))
         .collect();
     let tau = gt_poses[0].t.norm();
+    // The pass this sample trains; its own stream, so that samples without it are unchanged.
+    let grid_scale = if noise.pose_rounds > 1 {
+        let mut pass = Rng::derive(seed, ROUND_STREAM);
+        let r = ((pass.uniform() * noise.pose_rounds as f64) as usize).min(noise.pose_rounds - 1);
+        crate::nn::PoseNetConfig::round_scale(r)
+    } else {
+        1.0
+    };
     let correction = PoseCorrection {
-        angles: unif(&mut rng, noise.reference_rotation),
-        translation: unif(&mut rng, noise.reference_translation) * tau,
+        angles: unif(&mut rng, noise.reference_rotation * grid_scale),
+        translation: unif(&mut rng, noise.reference_translation * grid_scale) * tau,
     };
     // T_init = T_gt·ΔT, so that T_init·ΔT⁻¹ = T_gt; plus independent source noise.
     let source_rotation = match noise.source_rotation_max {
@@ -446,7 +468,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
             (noise.source_rotation.ln() + rng.uniform() * (hi / noise.source_rotation).ln()).exp()
         }
         _ => noise.source_rotation,
-    };
+    } * grid_scale;
     let init_poses = gt_poses
         .iter()
         .map(|p| {
@@ -504,6 +526,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
         init_poses,
         correction,
         scale,
+        grid_scale,
         seed,
     })
 }
@@ -542,6 +565,40 @@ mod tests {
             .fold((f64::INFINITY, 0.0f64), |(l, h), &e| (l.min(e), h.max(e)));
         // Within the widest bound (per axis, so up to √3 of it), and spread over orders of magnitude.
         assert!(hi < 0.03 * 3f64.sqrt() && hi > 20.0 * lo, "{errors:?}");
+    }
+
+    #[test]
+    fn a_later_pass_s_sample_has_its_errors_scaled_with_its_grid() {
+        let with = |pose_rounds| DataOptions {
+            noise: InitNoise {
+                pose_rounds,
+                ..InitNoise::default()
+            },
+            ..DataOptions::default()
+        };
+        let sample = |options: &DataOptions, i| {
+            make_sample(training_seed(9, i), options, &Device::Cpu)
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let (one, three) = (with(1), with(3));
+        let mut scales = Vec::new();
+        for i in 0..12 {
+            let (a, b) = (sample(&one, i), sample(&three, i));
+            assert_eq!(a.grid_scale, 1.0);
+            // The same scene and the same draws, the pose errors scaled by the pass's grid.
+            let s = b.grid_scale;
+            assert!((a.correction.angles * s - b.correction.angles).norm() < 1e-12);
+            assert!((a.correction.translation * s - b.correction.translation).norm() < 1e-12);
+            assert!(a.correction.angles.amax() <= 0.02);
+            scales.push((s.log(3.0).round() as i32, s));
+        }
+        // Every pass 0, 1, 2 (grids 1, 1/3, 1/9) drawn, nothing else.
+        for r in 0..3 {
+            assert!(scales.iter().any(|&(k, _)| k == -r), "{scales:?}");
+        }
+        assert!(scales
+            .iter()
+            .all(|&(k, s)| (-2..=0).contains(&k) && (s - 3f64.powi(k)).abs() < 1e-12));
     }
 
     #[test]

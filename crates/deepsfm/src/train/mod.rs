@@ -377,7 +377,8 @@ impl Trainer {
         let t_gt = Tensor::new(&[[t.x as f32, t.y as f32, t.z as f32]], dev)?;
         let la = (out.angles - a_gt)?.abs()?.mean_all()?;
         let lt = ((out.translation / tau)? - t_gt)?.abs()?.mean_all()?;
-        (la + lt)? * 50.0
+        // Each pass weighs alike: its errors are scaled by its grid.
+        (la + lt)? * (50.0 / s.grid_scale)
     }
 
     /// One optimiser step on the next training sample.
@@ -583,7 +584,7 @@ fn pose_forward(nets: &Networks, s: &Sample) -> candle_core::Result<crate::nn::P
         .iter()
         .map(|i| net.features(i))
         .collect::<candle_core::Result<_>>()?;
-    net.forward_features(
+    net.forward_features_at(
         &feats[0],
         &s.init_depths[0],
         &feats[1..],
@@ -591,6 +592,7 @@ fn pose_forward(nets: &Networks, s: &Sample) -> candle_core::Result<crate::nn::P
         &s.k,
         &s.init_poses,
         Some((&s.images[0], &s.images[1..])),
+        s.grid_scale,
     )
 }
 
