@@ -4,7 +4,7 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
+//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -123,6 +123,7 @@ const OPTIONS: &[&str] = &[
     "--net",
     "--out",
     "--pose-noise",
+    "--pose-depth-from",
     "--pose-rounds",
     "--pose-zncc-radius",
     "--precise",
@@ -297,6 +298,17 @@ fn main() {
         }
         t
     };
+    if let Some(spec) = get("--pose-depth-from") {
+        // The pose steps' reference depth from this file's depth subnet, PASSES passes at each sample's
+        // perturbed poses.
+        let (file, passes) = spec.split_once(',').unwrap_or((spec.as_str(), "1"));
+        let (net, _) = sfm_deepsfm::nn::Networks::load(Path::new(file), &candle_core::Device::Cpu)
+            .unwrap_or_else(|e| panic!("{e}"));
+        trainer.set_pose_depth_net(
+            net,
+            passes.parse().expect("--pose-depth-from FILE[,PASSES]"),
+        );
+    }
     // The CSV keeps the rows up to the checkpoint's step (later ones are redone).
     let mut rows: Vec<(usize, f64, f64)> = Vec::new();
     let mut vals: Vec<(usize, Validation)> = Vec::new();

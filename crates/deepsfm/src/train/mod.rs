@@ -221,6 +221,47 @@ pub struct Trainer {
     /// Options.
     pub options: TrainOptions,
     device: Device,
+    /// With it, the pose steps' reference depth is this depth subnet's output after the given number of
+    /// passes at the sample's initial (perturbed) poses, as the loop gives the pose subnet depths made at
+    /// the poses it corrects ([`Trainer::set_pose_depth_net`]).
+    pose_depth_net: Option<(Networks, usize)>,
+}
+
+/// `s` with its reference depth replaced by `net`'s depth subnet after `passes` passes at the sample's
+/// initial poses (each from the previous pass's output; the first from the initial depth).
+///
+/// # Errors
+/// A failing tensor op.
+pub fn with_depth_at_initial_poses(
+    net: &Networks,
+    passes: usize,
+    mut s: Sample,
+) -> candle_core::Result<Sample> {
+    let depth = &net.depth;
+    let feats: Vec<Tensor> = s
+        .images
+        .iter()
+        .map(|i| Ok(depth.features(i)?.detach()))
+        .collect::<candle_core::Result<_>>()?;
+    let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
+    let mut ref_depth = s.init_depths[0].clone();
+    for _ in 0..passes {
+        ref_depth = depth
+            .forward_features(
+                &feats[0],
+                Some(&ref_depth),
+                &feats[1..],
+                &s.init_depths[1..],
+                &s.k,
+                &s.init_poses,
+                (h, w),
+                Some((&s.images[0], &s.images[1..])),
+            )?
+            .depth
+            .detach();
+    }
+    s.init_depths[0] = ref_depth;
+    Ok(s)
 }
 
 /// Depth mask: valid truth inside the planes' range.
@@ -309,6 +350,7 @@ impl Trainer {
             step: 0,
             options,
             device,
+            pose_depth_net: None,
         })
     }
 
@@ -412,7 +454,13 @@ impl Trainer {
             sample.ok_or_else(|| Error::Invalid(format!("step {t}: no renderable sample")))?;
         let (loss, depth_step) = match which {
             TrainNet::Depth => (self.depth_loss(&sample, self.unrolled_passes(t)), true),
-            _ => (self.pose_loss(&sample), false),
+            _ => match &self.pose_depth_net {
+                Some((net, passes)) => match with_depth_at_initial_poses(net, *passes, sample) {
+                    Ok(s) => (self.pose_loss(&s), false),
+                    Err(e) => (Err(e), false),
+                },
+                None => (self.pose_loss(&sample), false),
+            },
         };
         let loss = loss.map_err(cerr)?;
         let value = f64::from(loss.to_scalar::<f32>().map_err(cerr)?);
@@ -449,11 +497,22 @@ impl Trainer {
     /// # Errors
     /// [`Error::Invalid`] when a tensor op fails.
     pub fn validate(&self) -> Result<Validation> {
-        validate_networks(
+        let prepare = |s: Sample| match &self.pose_depth_net {
+            Some((net, passes)) => with_depth_at_initial_poses(net, *passes, s),
+            None => Ok(s),
+        };
+        validate_networks_with(
             &self.nets,
             &self.options.data,
             self.options.validation_samples,
+            &prepare,
         )
+    }
+
+    /// Trains the pose subnet on reference depths from `net`'s depth subnet after `passes` passes at
+    /// each sample's initial poses (validation too); `passes` 0 turns it off.
+    pub fn set_pose_depth_net(&mut self, net: Networks, passes: usize) {
+        self.pose_depth_net = (passes > 0).then_some((net, passes));
     }
 
     /// The current weights by name.
@@ -605,12 +664,26 @@ pub fn validate_networks(
     data: &DataOptions,
     samples: usize,
 ) -> Result<Validation> {
+    validate_networks_with(nets, data, samples, &Ok)
+}
+
+/// [`validate_networks`] on each sample as `prepare` returns it.
+///
+/// # Errors
+/// [`Error::Invalid`] when a tensor op fails.
+pub fn validate_networks_with(
+    nets: &Networks,
+    data: &DataOptions,
+    samples: usize,
+    prepare: &dyn Fn(Sample) -> candle_core::Result<Sample>,
+) -> Result<Validation> {
     let mut v = Validation::default();
     let mut n = 0.0;
     for i in 0..samples as u64 {
         let Ok(s) = make_sample(validation_seed(i), data, &nets.device) else {
             continue;
         };
+        let s = prepare(s).map_err(cerr)?;
         let m = validate_sample(nets, &s).map_err(cerr)?;
         v.init_abs_rel += m.init_abs_rel;
         v.abs_rel += m.abs_rel;
@@ -712,6 +785,67 @@ mod tests {
         o.data.width = 128;
         o.data.height = 128;
         o
+    }
+
+    #[test]
+    fn the_pose_steps_depth_is_the_depth_subnet_s_output_at_the_initial_poses() {
+        let t = Trainer::new(small()).unwrap_or_else(|e| panic!("{e}"));
+        let nets = t.networks();
+        let sample = || {
+            make_sample(training_seed(3, 1), &t.options.data, &Device::Cpu)
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let flat = |x: &Tensor| {
+            x.flatten_all()
+                .and_then(|x| x.to_vec1::<f32>())
+                .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let max_diff = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max)
+        };
+        let s = sample();
+        let prepared = |passes| {
+            with_depth_at_initial_poses(nets, passes, sample()).unwrap_or_else(|e| panic!("{e}"))
+        };
+        // No passes: the sample as it was.
+        let none = prepared(0);
+        assert_eq!(
+            max_diff(&flat(&none.init_depths[0]), &flat(&s.init_depths[0])),
+            0.0
+        );
+        // One pass: the depth subnet at the perturbed poses, not at the true ones; sources unchanged.
+        let one = prepared(1);
+        let got = flat(&one.init_depths[0]);
+        let feats: Vec<Tensor> = s
+            .images
+            .iter()
+            .map(|i| nets.depth.features(i).unwrap_or_else(|e| panic!("{e}")))
+            .collect();
+        let (_, _, h, w) = s.images[0].dims4().unwrap_or_else(|e| panic!("{e}"));
+        let at_init = nets
+            .depth
+            .forward_features(
+                &feats[0],
+                Some(&s.init_depths[0]),
+                &feats[1..],
+                &s.init_depths[1..],
+                &s.k,
+                &s.init_poses,
+                (h, w),
+                Some((&s.images[0], &s.images[1..])),
+            )
+            .unwrap_or_else(|e| panic!("{e}"));
+        let at_truth = depth_forward(&nets.depth, &s, &feats, &s.init_depths[0])
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert!(max_diff(&got, &flat(&at_init.depth)) < 1e-6);
+        assert!(max_diff(&got, &flat(&at_truth.depth)) > 1e-5);
+        assert_eq!(
+            max_diff(&flat(&one.init_depths[1]), &flat(&s.init_depths[1])),
+            0.0
+        );
     }
 
     #[test]
