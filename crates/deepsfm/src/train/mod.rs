@@ -20,7 +20,7 @@ use crate::error::{Error, Result};
 use crate::nn::fill::fill_holes;
 use crate::nn::pose_net::euler_sxyz;
 use crate::nn::weights::{read_state_dict, save_weights, varmap_tensors};
-use crate::nn::{DepthNet, DepthNetOutput, NetConfig, Networks};
+use crate::nn::{DepthNet, DepthNetOutput, NetConfig, Networks, RelPose};
 use data::{make_sample, training_seed, validation_seed, DataOptions, Sample};
 
 /// Which subnet(s) a run trains (the official code trains them separately).
@@ -237,26 +237,10 @@ pub fn with_depth_at_initial_poses(
     passes: usize,
     mut s: Sample,
 ) -> candle_core::Result<Sample> {
-    let depth = &net.depth;
-    let feats: Vec<Tensor> = s
-        .images
-        .iter()
-        .map(|i| Ok(depth.features(i)?.detach()))
-        .collect::<candle_core::Result<_>>()?;
-    let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
+    let feats = detached_features(&net.depth, &s)?;
     let mut ref_depth = s.init_depths[0].clone();
     for _ in 0..passes {
-        ref_depth = depth
-            .forward_features(
-                &feats[0],
-                Some(&ref_depth),
-                &feats[1..],
-                &s.init_depths[1..],
-                &s.k,
-                &s.init_poses,
-                (h, w),
-                Some((&s.images[0], &s.images[1..])),
-            )?
+        ref_depth = depth_forward_at(&net.depth, &s, &feats, &ref_depth, &s.init_poses)?
             .depth
             .detach();
     }
@@ -622,6 +606,17 @@ fn depth_forward(
     ref_depth: &Tensor,
 ) -> candle_core::Result<DepthNetOutput> {
     let poses: Vec<_> = s.init_poses.iter().map(|p| s.correction.apply(p)).collect();
+    depth_forward_at(net, s, feats, ref_depth, &poses)
+}
+
+/// [`depth_forward`] with the sources at `poses` (`source_from_reference`).
+fn depth_forward_at(
+    net: &DepthNet,
+    s: &Sample,
+    feats: &[Tensor],
+    ref_depth: &Tensor,
+    poses: &[RelPose],
+) -> candle_core::Result<DepthNetOutput> {
     let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
     net.forward_features(
         &feats[0],
@@ -629,10 +624,18 @@ fn depth_forward(
         &feats[1..],
         &s.init_depths[1..],
         &s.k,
-        &poses,
+        poses,
         (h, w),
         Some((&s.images[0], &s.images[1..])),
     )
+}
+
+/// The depth subnet's features of a sample's images, detached from the graph.
+fn detached_features(net: &DepthNet, s: &Sample) -> candle_core::Result<Vec<Tensor>> {
+    s.images
+        .iter()
+        .map(|i| Ok(net.features(i)?.detach()))
+        .collect()
 }
 
 /// The pose subnet on a sample's initial state.
@@ -722,11 +725,7 @@ pub fn validate_networks_with(
 /// A failing tensor op.
 pub fn validate_sample(nets: &Networks, s: &Sample) -> candle_core::Result<Validation> {
     let net = &nets.depth;
-    let feats: Vec<Tensor> = s
-        .images
-        .iter()
-        .map(|i| Ok(net.features(i)?.detach()))
-        .collect::<candle_core::Result<_>>()?;
+    let feats = detached_features(net, s)?;
     let out = depth_forward(net, s, &feats, &s.init_depths[0])?;
     let (h, w) = (s.images[0].dim(2)?, s.images[0].dim(3)?);
     let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
