@@ -302,12 +302,10 @@ fn main() {
         // The pose steps' reference depth from this file's depth subnet, PASSES passes at each sample's
         // perturbed poses.
         let (file, passes) = spec.split_once(',').unwrap_or((spec.as_str(), "1"));
-        let (net, _) = sfm_deepsfm::nn::Networks::load(Path::new(file), &candle_core::Device::Cpu)
+        let passes = passes.parse().expect("--pose-depth-from FILE[,PASSES]");
+        trainer
+            .set_pose_depth_net(Path::new(file), passes)
             .unwrap_or_else(|e| panic!("{e}"));
-        trainer.set_pose_depth_net(
-            net,
-            passes.parse().expect("--pose-depth-from FILE[,PASSES]"),
-        );
     }
     // The CSV keeps the rows up to the checkpoint's step (later ones are redone).
     let mut rows: Vec<(usize, f64, f64)> = Vec::new();

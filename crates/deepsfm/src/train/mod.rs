@@ -438,13 +438,10 @@ impl Trainer {
             sample.ok_or_else(|| Error::Invalid(format!("step {t}: no renderable sample")))?;
         let (loss, depth_step) = match which {
             TrainNet::Depth => (self.depth_loss(&sample, self.unrolled_passes(t)), true),
-            _ => match &self.pose_depth_net {
-                Some((net, passes)) => match with_depth_at_initial_poses(net, *passes, sample) {
-                    Ok(s) => (self.pose_loss(&s), false),
-                    Err(e) => (Err(e), false),
-                },
-                None => (self.pose_loss(&sample), false),
-            },
+            _ => (
+                self.pose_sample(sample).and_then(|s| self.pose_loss(&s)),
+                false,
+            ),
         };
         let loss = loss.map_err(cerr)?;
         let value = f64::from(loss.to_scalar::<f32>().map_err(cerr)?);
@@ -481,22 +478,35 @@ impl Trainer {
     /// # Errors
     /// [`Error::Invalid`] when a tensor op fails.
     pub fn validate(&self) -> Result<Validation> {
-        let prepare = |s: Sample| match &self.pose_depth_net {
-            Some((net, passes)) => with_depth_at_initial_poses(net, *passes, s),
-            None => Ok(s),
-        };
         validate_networks_with(
             &self.nets,
             &self.options.data,
             self.options.validation_samples,
-            &prepare,
+            &|s| self.pose_sample(s),
         )
     }
 
-    /// Trains the pose subnet on reference depths from `net`'s depth subnet after `passes` passes at
-    /// each sample's initial poses (validation too); `passes` 0 turns it off.
-    pub fn set_pose_depth_net(&mut self, net: Networks, passes: usize) {
-        self.pose_depth_net = (passes > 0).then_some((net, passes));
+    /// Trains the pose subnet on reference depths from the depth subnet of the weights file at `path`
+    /// after `passes` passes at each sample's initial poses (validation too); `passes` 0 turns it off.
+    ///
+    /// # Errors
+    /// [`Error::Weights`] when the file does not load.
+    pub fn set_pose_depth_net(&mut self, path: &Path, passes: usize) -> Result<()> {
+        self.pose_depth_net = if passes > 0 {
+            Some((Networks::load(path, &self.device)?.0, passes))
+        } else {
+            None
+        };
+        Ok(())
+    }
+
+    /// `s` as the pose steps see it: with [`Trainer::set_pose_depth_net`], its reference depth from
+    /// that depth subnet ([`with_depth_at_initial_poses`]).
+    fn pose_sample(&self, s: Sample) -> candle_core::Result<Sample> {
+        match &self.pose_depth_net {
+            Some((net, passes)) => with_depth_at_initial_poses(net, *passes, s),
+            None => Ok(s),
+        }
     }
 
     /// The current weights by name.
@@ -791,7 +801,7 @@ mod tests {
         let t = Trainer::new(small()).unwrap_or_else(|e| panic!("{e}"));
         let nets = t.networks();
         let sample = || {
-            make_sample(training_seed(3, 1), &t.options.data, &Device::Cpu)
+            make_sample(training_seed(3, 1), &t.options.data, &t.device)
                 .unwrap_or_else(|e| panic!("{e}"))
         };
         let flat = |x: &Tensor| {
