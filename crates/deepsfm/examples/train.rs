@@ -4,7 +4,7 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
+//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose [--sources-at-init-pose]] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
 //! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
@@ -132,6 +132,7 @@ const OPTIONS: &[&str] = &[
     "--seed",
     "--size",
     "--source-rotation",
+    "--sources-at-init-pose",
     "--steps",
     "--sweep-at-init-pose",
     "--unroll",
@@ -218,6 +219,14 @@ fn main() {
     if args.iter().any(|a| a == "--sweep-at-init-pose") {
         // The initial sweep with the reference at its perturbed pose, as the loop's depths are.
         options.data.noise.sweep_at_init_pose = true;
+    }
+    if args.iter().any(|a| a == "--sources-at-init-pose") {
+        // ... and the sources at theirs: every view off by its own error, as in the loop.
+        assert!(
+            options.data.noise.sweep_at_init_pose,
+            "--sources-at-init-pose needs --sweep-at-init-pose"
+        );
+        options.data.noise.sources_at_init_pose = true;
     }
     if let Some(s) = get("--pose-zncc-radius") {
         options.config.pose.zncc_radius = s.parse().expect("--pose-zncc-radius R");

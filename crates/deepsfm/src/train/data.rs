@@ -50,6 +50,11 @@ pub struct InitNoise {
     /// this trains the pose net on that.
     #[serde(default)]
     pub sweep_at_init_pose: bool,
+    /// With `sweep_at_init_pose`, sweep the sources at their perturbed poses too (default false: at their
+    /// true poses). In the loop every view is off by its own error, so each view's depth is made
+    /// against sources that are off as well.
+    #[serde(default)]
+    pub sources_at_init_pose: bool,
     /// With [`InitDepth::PlaneSweep`], the fraction of samples (default 0) whose swept pixels are set to
     /// the truth with a smooth multiplicative error of standard deviation uniform in 0–`precise_sigma`,
     /// the sweep's holes kept: inputs as precise as the loop gives on finely textured scenes (the facade's
@@ -97,6 +102,7 @@ impl Default for InitNoise {
             reference_translation: 0.1,
             depth_source: InitDepth::Perturbed,
             sweep_at_init_pose: false,
+            sources_at_init_pose: false,
             precise_fraction: 0.0,
             precise_sigma: default_precise_sigma(),
             pose_rounds: default_pose_rounds(),
@@ -376,6 +382,14 @@ fn reference_at_init_pose(reference: &Rigid3, correction: &PoseCorrection, scale
     delta.inverse() * *reference
 }
 
+/// A source's cam_from_world with its own error `e` (rotating the camera about its centre), at which
+/// its source_from_reference from the reference at [`reference_at_init_pose`] is the initial pose
+/// E·T_gt·ΔT.
+fn source_at_init_pose(source: &Rigid3, e: &Matrix3<f64>) -> Rigid3 {
+    let e = Rigid3::new(UnitQuaternion::from_matrix(e), Vector3::zeros());
+    e * *source
+}
+
 /// The 2nd percentile of the valid depths ×0.8 (the frames' near depth, as `frame::depth_range`).
 fn near_depth(depth: &DepthMap) -> Option<f64> {
     let mut v: Vec<f32> = depth
@@ -469,6 +483,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
         }
         _ => noise.source_rotation,
     } * grid_scale;
+    let mut source_errors = Vec::new();
     let init_poses = gt_poses
         .iter()
         .map(|p| {
@@ -478,6 +493,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
                 t: p.r * correction.translation + p.t,
             };
             let e = euler_sxyz(&unif(&mut rng, source_rotation));
+            source_errors.push(e);
             RelPose {
                 r: e * with_ref.r,
                 t: e * with_ref.t,
@@ -493,6 +509,11 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
             let mut poses: Vec<Rigid3> = rendered.iter().map(|v| v.cam_from_world).collect();
             if noise.sweep_at_init_pose {
                 poses[0] = reference_at_init_pose(&poses[0], &correction, scale);
+                if noise.sources_at_init_pose {
+                    for (pose, e) in poses[1..].iter_mut().zip(&source_errors) {
+                        *pose = source_at_init_pose(pose, e);
+                    }
+                }
             }
             let swept = swept_depths(&rendered, &poses, &cam, seed)?;
             // Its own stream, so that samples without it are unchanged.
@@ -635,6 +656,10 @@ mod tests {
             t: gt.r * a.correction.translation + gt.t,
         };
         assert!((init.r - want.r).norm() < 1e-9 && (init.t - want.t).norm() < 1e-9);
+        // ... and a source moved by its own error E sees it at E·T_gt·ΔT.
+        let e = euler_sxyz(&Vector3::new(0.01, -0.02, 0.015));
+        let both = relative_pose(&source_at_init_pose(&source, &e), &moved, a.scale);
+        assert!((both.r - e * want.r).norm() < 1e-9 && (both.t - e * want.t).norm() < 1e-9);
         // Normalised: the reference's near depth is at 1.1 network units.
         let d = a.gt_depths[0]
             .flatten_all()
