@@ -589,6 +589,51 @@ mod tests {
     }
 
     #[test]
+    fn sources_swept_at_their_perturbed_poses_fit_the_truth_less() {
+        let with = |sources_at_init_pose| DataOptions {
+            noise: InitNoise {
+                depth_source: InitDepth::PlaneSweep,
+                source_rotation: 0.0173,
+                sweep_at_init_pose: true,
+                sources_at_init_pose,
+                ..InitNoise::default()
+            },
+            ..DataOptions::default()
+        };
+        // Per sample, the fraction of a source's swept pixels within 2 % of the truth.
+        let fit = |options: &DataOptions, i| {
+            let s = make_sample(training_seed(11, i), options, &Device::Cpu)
+                .unwrap_or_else(|e| panic!("{e}"));
+            let values = |t: &Tensor| {
+                t.flatten_all()
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .unwrap_or_else(|e| panic!("{e}"))
+            };
+            let (d, g) = (values(&s.init_depths[1]), values(&s.gt_depths[1]));
+            let both: Vec<(f32, f32)> = d
+                .into_iter()
+                .zip(g)
+                .filter(|(d, g)| *d > 0.0 && *g > 0.0)
+                .collect();
+            let close = both
+                .iter()
+                .filter(|(d, g)| ((d - g) / g).abs() < 0.02)
+                .count();
+            close as f64 / both.len().max(1) as f64
+        };
+        let (at_truth, off) = (with(false), with(true));
+        let pairs: Vec<(f64, f64)> = (0..4).map(|i| (fit(&at_truth, i), fit(&off, i))).collect();
+        let mean =
+            |f: fn(&(f64, f64)) -> f64| pairs.iter().map(f).sum::<f64>() / pairs.len() as f64;
+        let (a, b) = (mean(|p| p.0), mean(|p| p.1));
+        // Measured: 0.52 at the true poses, 0.15 at the perturbed ones (4 samples).
+        assert!(
+            b < 0.6 * a,
+            "at the true poses {a}, at the perturbed ones {b}"
+        );
+    }
+
+    #[test]
     fn a_later_pass_s_sample_has_its_errors_scaled_with_its_grid() {
         let with = |pose_rounds| DataOptions {
             noise: InitNoise {
