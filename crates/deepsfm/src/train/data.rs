@@ -556,6 +556,13 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
 mod tests {
     use super::*;
 
+    /// A tensor's values, flattened.
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .unwrap_or_else(|e| panic!("{e}"))
+    }
+
     #[test]
     fn a_source_rotation_range_draws_a_bound_per_sample() {
         let options = DataOptions {
@@ -604,11 +611,6 @@ mod tests {
         let fit = |options: &DataOptions, i| {
             let s = make_sample(training_seed(11, i), options, &Device::Cpu)
                 .unwrap_or_else(|e| panic!("{e}"));
-            let values = |t: &Tensor| {
-                t.flatten_all()
-                    .and_then(|t| t.to_vec1::<f32>())
-                    .unwrap_or_else(|e| panic!("{e}"))
-            };
             let (d, g) = (values(&s.init_depths[1]), values(&s.gt_depths[1]));
             let both: Vec<(f32, f32)> = d
                 .into_iter()
@@ -747,11 +749,6 @@ mod tests {
         };
         let s = make_sample(validation_seed(0), &options, &Device::Cpu)
             .unwrap_or_else(|e| panic!("{e}"));
-        let values = |t: &Tensor| {
-            t.flatten_all()
-                .and_then(|t| t.to_vec1::<f32>())
-                .unwrap_or_else(|e| panic!("{e}"))
-        };
         let (init, gt) = (values(&s.init_depths[0]), values(&s.gt_depths[0]));
         let pairs: Vec<(f32, f32)> = init
             .iter()
