@@ -483,17 +483,19 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
         }
         _ => noise.source_rotation,
     } * grid_scale;
-    let mut source_errors = Vec::new();
+    let source_errors: Vec<Matrix3<f64>> = gt_poses
+        .iter()
+        .map(|_| euler_sxyz(&unif(&mut rng, source_rotation)))
+        .collect();
     let init_poses = gt_poses
         .iter()
-        .map(|p| {
+        .zip(&source_errors)
+        .map(|(p, e)| {
             let d = euler_sxyz(&correction.angles);
             let with_ref = RelPose {
                 r: p.r * d,
                 t: p.r * correction.translation + p.t,
             };
-            let e = euler_sxyz(&unif(&mut rng, source_rotation));
-            source_errors.push(e);
             RelPose {
                 r: e * with_ref.r,
                 t: e * with_ref.t,
