@@ -10,7 +10,9 @@
 //! `--classical-poses` runs the classical pose search on the net's depths instead). `--poses` with the
 //! classical refiner runs its pose search; `--pose-depth-profile STEPS,LOG_RANGE` sets the search's depth
 //! scales (`1,0`: the current depth only), `--pose-one-way` scores only the reference's patches,
-//! `--pose-no-orbit` leaves out its rotations about the scene point (`PoseSearchOptions::orbit_axes`).
+//! `--pose-no-orbit` leaves out its rotations about the scene point (`PoseSearchOptions::orbit_axes`);
+//! `--pose-averaging [PRIOR]` searches each frame against each source alone and averages the pairs over the
+//! view graph (`RefineOptions::pose_averaging`, with the prior weight given).
 //! Ablations of the classical iteration: `--geo-weight W` (0 = photometric only), `--readout soft` (the
 //! soft-argmax readout used before 2026-12-15), `--no-local` (no finer search), `--local-half-range PLANES`,
 //! `--local-hypotheses N`. `--zncc-window follows|fronto|slanted` and `--align-cost on|off` override how the
@@ -134,6 +136,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .then(sfm_deepsfm::PoseSearchOptions::default),
         ..Default::default()
     };
+    // `--pose-averaging [PRIOR]`: each pose search against one source, averaged over the pairs.
+    if let Some(i) = args.iter().position(|a| a == "--pose-averaging") {
+        let mut a = sfm_deepsfm::PoseAveragingOptions::default();
+        if let Some(w) = args.get(i + 1).and_then(|v| v.parse::<f64>().ok()) {
+            a.prior_weight = w;
+        }
+        options.pose_averaging = Some(a);
+    }
     // `--min-confidence C`, `--confidence-window N`: the learned output's confidence (RefineOptions).
     if let Some(i) = args.iter().position(|a| a == "--min-confidence") {
         options.min_learned_confidence = args.get(i + 1).map_or("", String::as_str).parse()?;

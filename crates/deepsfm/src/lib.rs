@@ -12,6 +12,7 @@ pub mod error;
 pub mod frame;
 pub mod learned;
 pub mod nn;
+pub mod pose_graph;
 pub mod pose_volume;
 pub mod refine;
 pub mod train;
@@ -23,6 +24,7 @@ pub use cost_volume::{
 };
 pub use error::{Error, Result};
 pub use frame::{depth_range, frames_from_reconstruction, select_sources, undistort_resize, Frame};
+pub use pose_graph::{average_pair_poses, PairPose, PoseAveragingOptions};
 pub use pose_volume::{refine_pose, DepthProfile, PoseSearchOptions, PoseUpdate};
 pub use refine::{
     refine, refine_with, refine_with_progress, Aggregator, IterationReport, RefineOptions,

@@ -21,6 +21,7 @@ use crate::error::Result;
 use crate::frame::{frames_from_reconstruction, select_sources, Frame};
 use crate::learned;
 use crate::nn::Networks;
+use crate::pose_graph::{average_pair_poses, PairPose, PoseAveragingOptions};
 use crate::pose_volume::{refine_pose, PoseSearchOptions, PoseUpdate};
 
 /// Refinement options.
@@ -50,6 +51,11 @@ pub struct RefineOptions {
     /// fixed features; with [`Aggregator::Learned`] only when its pose subnet is not used); `None` keeps
     /// the input poses (default).
     pub pose: Option<PoseSearchOptions>,
+    /// With a pose update (classical or learned): search every frame's pose against each of its sources
+    /// alone, as a measurement of the pair's relative pose, and replace the poses by the ones that agree
+    /// best with all pairs (`pose_graph`); `None` corrects each frame against all its sources at once
+    /// (default).
+    pub pose_averaging: Option<PoseAveragingOptions>,
     /// With [`Aggregator::Learned`]: pixels with a lower confidence (the probability mass the depth net
     /// puts within [`Self::learned_confidence_window`] hypotheses of its most likely one) are left out of
     /// each iteration's depth maps and of the pose update; the next iteration still starts from every
@@ -83,6 +89,7 @@ impl Default for RefineOptions {
             consistency: Some(ConsistencyOptions::default()),
             keep_history: false,
             pose: None,
+            pose_averaging: None,
             min_learned_confidence: 0.8,
             learned_confidence_window: 2,
             learned_max_log_change: 0.1,
@@ -244,7 +251,9 @@ pub fn refine_with(
                 );
                 let next = filter_all(&frames, &next, &sources, options);
                 let (rot, dec) = match &options.pose {
-                    Some(p) => update_poses(&mut frames, &next, &sources, p),
+                    Some(p) => {
+                        update_poses(&mut frames, &next, &sources, p, &options.pose_averaging)
+                    }
                     None => (0.0, 0.0),
                 };
                 (next, None, scores, rot, dec)
@@ -280,6 +289,15 @@ pub fn refine_with(
                     .map(|(d, c)| confident(d, c, options.min_learned_confidence))
                     .collect();
                 let (rot, dec) = match (*pose, &options.pose) {
+                    (true, _) if options.pose_averaging.is_some() => {
+                        let measure = |i: usize, j: usize| {
+                            learned::learned_pose(&frames, &features, &next, i, &[j], nets)
+                                .map(Some)
+                        };
+                        let pairs = measure_pairs(&frames, &sources, &measure, false)?;
+                        let averaging = options.pose_averaging.unwrap_or_default();
+                        (apply_averaged(&mut frames, &pairs, &averaging), 0.0)
+                    }
                     (true, _) => {
                         let updated = (0..frames.len())
                             .map(|i| {
@@ -304,7 +322,9 @@ pub fn refine_with(
                         (sfm_core::alignment::median(&changes), 0.0)
                     }
                     // The pose subnet is not used: the classical pose search on the net's depths.
-                    (false, Some(p)) => update_poses(&mut frames, &next, &sources, p),
+                    (false, Some(p)) => {
+                        update_poses(&mut frames, &next, &sources, p, &options.pose_averaging)
+                    }
                     (false, None) => (0.0, 0.0),
                 };
                 if k == 1 && holds_poses && options.learned_max_log_change.is_finite() {
@@ -362,23 +382,42 @@ fn confident(depth: &DepthMap, confidence: &[f32], min_confidence: f32) -> Depth
     out
 }
 
-/// Pose update of every frame against its sources, all from the same (previous) poses; returns the median
-/// rotation change (degrees) and the mean relative cost decrease.
+/// Pose update of every frame against its sources, all from the same (previous) poses (with `averaging`,
+/// against each source alone, then averaged over the pairs); returns the median rotation change (degrees)
+/// and the mean relative cost decrease.
 fn update_poses(
     frames: &mut [Frame],
     depths: &[DepthMap],
     sources: &[Vec<usize>],
     options: &PoseSearchOptions,
+    averaging: &Option<PoseAveragingOptions>,
 ) -> (f64, f64) {
+    let search = |i: usize, src: &[usize]| {
+        let src: Vec<(&Frame, &DepthMap)> = src.iter().map(|&j| (&frames[j], &depths[j])).collect();
+        refine_pose(&frames[i], &depths[i], &src, options)
+    };
+    if let Some(averaging) = averaging {
+        let decrease = std::sync::Mutex::new(Vec::new());
+        let measure = |i: usize, j: usize| -> Result<Option<sfm_core::Rigid3>> {
+            let u = search(i, &[j]);
+            if u.cost_before > 0.0 && u.cost_before.is_finite() {
+                if let Ok(mut d) = decrease.lock() {
+                    d.push((u.cost_before - u.cost_after) / u.cost_before);
+                }
+            }
+            // A search that did not lower the cost measured nothing.
+            Ok((u.cost_after < u.cost_before).then_some(u.cam_from_world))
+        };
+        let Ok(pairs) = measure_pairs(frames, sources, &measure, true) else {
+            return (0.0, 0.0);
+        };
+        let rot = apply_averaged(frames, &pairs, averaging);
+        let d = decrease.into_inner().unwrap_or_default();
+        return (rot, d.iter().sum::<f64>() / d.len().max(1) as f64);
+    }
     let updates: Vec<PoseUpdate> = (0..frames.len())
         .into_par_iter()
-        .map(|i| {
-            let src: Vec<(&Frame, &DepthMap)> = sources[i]
-                .iter()
-                .map(|&j| (&frames[j], &depths[j]))
-                .collect();
-            refine_pose(&frames[i], &depths[i], &src, options)
-        })
+        .map(|i| search(i, &sources[i]))
         .collect();
     let mut changes = Vec::new();
     let mut decrease = 0.0;
@@ -393,6 +432,51 @@ fn update_poses(
         sfm_core::alignment::median(&changes),
         decrease / frames.len().max(1) as f64,
     )
+}
+
+/// The pose of every frame measured against each of its sources alone (`measure(i, j)`, `None`: no
+/// measurement), in parallel over the pairs when `parallel`.
+fn measure_pairs(
+    frames: &[Frame],
+    sources: &[Vec<usize>],
+    measure: &(dyn Fn(usize, usize) -> Result<Option<sfm_core::Rigid3>> + Sync),
+    parallel: bool,
+) -> Result<Vec<PairPose>> {
+    let edges: Vec<(usize, usize)> = sources
+        .iter()
+        .enumerate()
+        .flat_map(|(i, s)| s.iter().map(move |&j| (i, j)))
+        .collect();
+    let pair = |&(i, j): &(usize, usize)| -> Result<Option<PairPose>> {
+        Ok(measure(i, j)?.map(|pose| PairPose {
+            frame: i,
+            source: j,
+            frame_cam_from_world: pose,
+            source_cam_from_world: frames[j].cam_from_world,
+        }))
+    };
+    let measured: Vec<Option<PairPose>> = if parallel {
+        edges.par_iter().map(pair).collect::<Result<_>>()?
+    } else {
+        edges.iter().map(pair).collect::<Result<_>>()?
+    };
+    Ok(measured.into_iter().flatten().collect())
+}
+
+/// Replaces the frames' poses by the ones averaged over `pairs`; returns the median rotation change
+/// (degrees).
+fn apply_averaged(frames: &mut [Frame], pairs: &[PairPose], options: &PoseAveragingOptions) -> f64 {
+    let poses: Vec<sfm_core::Rigid3> = frames.iter().map(|f| f.cam_from_world).collect();
+    let averaged = average_pair_poses(&poses, pairs, options);
+    let changes: Vec<f64> = poses
+        .iter()
+        .zip(&averaged)
+        .map(|(a, b)| a.rotation_angle_deg_to(b))
+        .collect();
+    for (f, p) in frames.iter_mut().zip(averaged) {
+        f.cam_from_world = p;
+    }
+    sfm_core::alignment::median(&changes)
 }
 
 fn filter_all(
