@@ -848,6 +848,45 @@ pub(crate) mod tests {
         assert!(refined < 0.7 * before, "{before} -> {refined} deg");
     }
 
+    /// With every view off by its own error, correcting each frame against its sources moves it to the
+    /// mean of their errors; averaging the pair searches over the view graph goes further.
+    #[test]
+    fn averaging_the_pair_searches_corrects_views_that_are_all_off() {
+        let (mut rec, rendered) = scene_with_points(SceneKind::Room, 6, 40);
+        let images = images_by_view(&rendered);
+        let truth = rec.clone();
+        let mut rng = sfm_core::rng::Rng::new(11);
+        for v in rec.views.values_mut() {
+            let p = v.cam_from_world.as_mut().unwrap();
+            let w = nalgebra::Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.006;
+            *p = sfm_core::Rigid3::new(
+                nalgebra::UnitQuaternion::from_scaled_axis(w) * p.rotation,
+                p.translation,
+            );
+        }
+        let error = |pose_averaging: Option<PoseAveragingOptions>| {
+            let options = RefineOptions {
+                iterations: 2,
+                pose: Some(PoseSearchOptions::default()),
+                pose_averaging,
+                ..RefineOptions::default()
+            };
+            let out = refine(&rec, &images, &options).unwrap();
+            sfm_core::alignment::median(
+                &sfm_core::alignment::pose_errors(&out.reconstruction, &truth).pair_rotation_deg,
+            )
+        };
+        let before = sfm_core::alignment::median(
+            &sfm_core::alignment::pose_errors(&rec, &truth).pair_rotation_deg,
+        );
+        let (per_frame, averaged) = (error(None), error(Some(PoseAveragingOptions::default())));
+        // Measured: pair rotation median 0.733 -> 0.628 deg per frame, 0.429 averaged.
+        assert!(
+            averaged < 0.8 * per_frame,
+            "{before} -> per frame {per_frame}, averaged {averaged}"
+        );
+    }
+
     /// The learned output leaves out the pixels where the depth net is unsure, and those are its worst:
     /// the mean abs_rel falls faster than the coverage.
     #[test]
