@@ -4,6 +4,9 @@
 //! source held fixed measures the relative pose of the pair; the poses that agree best with every pair at
 //! once, in least squares, replace the frames' poses. Correcting each frame against its sources instead
 //! moves it to the mean of their errors, and the errors spread over the graph only an edge per iteration.
+//! A pair's search pins the slide along the rotation-translation valley less than a search against two
+//! sources does; on an orbit around a compact object that costs more than the averaging gains (README,
+//! "Pose averaging").
 
 use nalgebra::{DMatrix, UnitQuaternion, Vector3};
 use sfm_core::Rigid3;

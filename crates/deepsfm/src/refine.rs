@@ -54,7 +54,8 @@ pub struct RefineOptions {
     /// With a pose update (classical or learned): search every frame's pose against each of its sources
     /// alone, as a measurement of the pair's relative pose, and replace the poses by the ones that agree
     /// best with all pairs (`pose_graph`); `None` corrects each frame against all its sources at once
-    /// (default).
+    /// (default). From poses a degree off it helps walks along a scene (room, facade) and not an orbit
+    /// around an object (README, "Pose averaging"), and it searches twice per frame with two sources.
     pub pose_averaging: Option<PoseAveragingOptions>,
     /// With [`Aggregator::Learned`]: pixels with a lower confidence (the probability mass the depth net
     /// puts within [`Self::learned_confidence_window`] hypotheses of its most likely one) are left out of
