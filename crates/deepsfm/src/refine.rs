@@ -252,9 +252,13 @@ pub fn refine_with(
                 );
                 let next = filter_all(&frames, &next, &sources, options);
                 let (rot, dec) = match &options.pose {
-                    Some(p) => {
-                        update_poses(&mut frames, &next, &sources, p, &options.pose_averaging)
-                    }
+                    Some(p) => update_poses(
+                        &mut frames,
+                        &next,
+                        &sources,
+                        p,
+                        options.pose_averaging.as_ref(),
+                    ),
                     None => (0.0, 0.0),
                 };
                 (next, None, scores, rot, dec)
@@ -289,17 +293,18 @@ pub fn refine_with(
                     .zip(&scores)
                     .map(|(d, c)| confident(d, c, options.min_learned_confidence))
                     .collect();
-                let (rot, dec) = match (*pose, &options.pose) {
-                    (true, _) if options.pose_averaging.is_some() => {
-                        let measure = |i: usize, j: usize| {
-                            learned::learned_pose(&frames, &features, &next, i, &[j], nets)
-                                .map(Some)
-                        };
-                        let pairs = measure_pairs(&frames, &sources, &measure, false)?;
-                        let averaging = options.pose_averaging.unwrap_or_default();
-                        (apply_averaged(&mut frames, &pairs, &averaging), 0.0)
+                let (rot, dec) = match (*pose, &options.pose, &options.pose_averaging) {
+                    (true, _, Some(averaging)) => {
+                        let pairs = pair_edges(&sources)
+                            .into_iter()
+                            .map(|(i, j)| {
+                                learned::learned_pose(&frames, &features, &next, i, &[j], nets)
+                                    .map(|pose| pair_pose(&frames, i, j, pose))
+                            })
+                            .collect::<Result<Vec<_>>>()?;
+                        (apply_averaged(&mut frames, &pairs, averaging), 0.0)
                     }
-                    (true, _) => {
+                    (true, _, None) => {
                         let updated = (0..frames.len())
                             .map(|i| {
                                 learned::learned_pose(
@@ -323,10 +328,10 @@ pub fn refine_with(
                         (sfm_core::alignment::median(&changes), 0.0)
                     }
                     // The pose subnet is not used: the classical pose search on the net's depths.
-                    (false, Some(p)) => {
-                        update_poses(&mut frames, &next, &sources, p, &options.pose_averaging)
+                    (false, Some(p), averaging) => {
+                        update_poses(&mut frames, &next, &sources, p, averaging.as_ref())
                     }
-                    (false, None) => (0.0, 0.0),
+                    (false, None, _) => (0.0, 0.0),
                 };
                 if k == 1 && holds_poses && options.learned_max_log_change.is_finite() {
                     first = Some(all.clone());
@@ -391,30 +396,32 @@ fn update_poses(
     depths: &[DepthMap],
     sources: &[Vec<usize>],
     options: &PoseSearchOptions,
-    averaging: &Option<PoseAveragingOptions>,
+    averaging: Option<&PoseAveragingOptions>,
 ) -> (f64, f64) {
     let search = |i: usize, src: &[usize]| {
         let src: Vec<(&Frame, &DepthMap)> = src.iter().map(|&j| (&frames[j], &depths[j])).collect();
         refine_pose(&frames[i], &depths[i], &src, options)
     };
     if let Some(averaging) = averaging {
-        let decrease = std::sync::Mutex::new(Vec::new());
-        let measure = |i: usize, j: usize| -> Result<Option<sfm_core::Rigid3>> {
-            let u = search(i, &[j]);
-            if u.cost_before > 0.0 && u.cost_before.is_finite() {
-                if let Ok(mut d) = decrease.lock() {
-                    d.push((u.cost_before - u.cost_after) / u.cost_before);
-                }
-            }
-            // A search that did not lower the cost measured nothing.
-            Ok((u.cost_after < u.cost_before).then_some(u.cam_from_world))
-        };
-        let Ok(pairs) = measure_pairs(frames, sources, &measure, true) else {
-            return (0.0, 0.0);
-        };
+        let updates: Vec<((usize, usize), PoseUpdate)> = pair_edges(sources)
+            .into_par_iter()
+            .map(|(i, j)| ((i, j), search(i, &[j])))
+            .collect();
+        let decrease: Vec<f64> = updates
+            .iter()
+            .filter_map(|(_, u)| relative_decrease(u))
+            .collect();
+        // A search that did not lower the cost measured nothing.
+        let pairs: Vec<PairPose> = updates
+            .iter()
+            .filter(|(_, u)| u.cost_after < u.cost_before)
+            .map(|&((i, j), u)| pair_pose(frames, i, j, u.cam_from_world))
+            .collect();
         let rot = apply_averaged(frames, &pairs, averaging);
-        let d = decrease.into_inner().unwrap_or_default();
-        return (rot, d.iter().sum::<f64>() / d.len().max(1) as f64);
+        return (
+            rot,
+            decrease.iter().sum::<f64>() / decrease.len().max(1) as f64,
+        );
     }
     let updates: Vec<PoseUpdate> = (0..frames.len())
         .into_par_iter()
@@ -424,9 +431,7 @@ fn update_poses(
     let mut decrease = 0.0;
     for (f, u) in frames.iter_mut().zip(&updates) {
         changes.push(f.cam_from_world.rotation_angle_deg_to(&u.cam_from_world));
-        if u.cost_before > 0.0 && u.cost_before.is_finite() {
-            decrease += (u.cost_before - u.cost_after) / u.cost_before;
-        }
+        decrease += relative_decrease(u).unwrap_or(0.0);
         f.cam_from_world = u.cam_from_world;
     }
     (
@@ -435,33 +440,29 @@ fn update_poses(
     )
 }
 
-/// The pose of every frame measured against each of its sources alone (`measure(i, j)`, `None`: no
-/// measurement), in parallel over the pairs when `parallel`.
-fn measure_pairs(
-    frames: &[Frame],
-    sources: &[Vec<usize>],
-    measure: &(dyn Fn(usize, usize) -> Result<Option<sfm_core::Rigid3>> + Sync),
-    parallel: bool,
-) -> Result<Vec<PairPose>> {
-    let edges: Vec<(usize, usize)> = sources
+/// The relative cost decrease of a pose update (`None` when the cost before is not positive and finite).
+fn relative_decrease(u: &PoseUpdate) -> Option<f64> {
+    (u.cost_before > 0.0 && u.cost_before.is_finite())
+        .then(|| (u.cost_before - u.cost_after) / u.cost_before)
+}
+
+/// Every (frame, source) pair of the view graph.
+fn pair_edges(sources: &[Vec<usize>]) -> Vec<(usize, usize)> {
+    sources
         .iter()
         .enumerate()
         .flat_map(|(i, s)| s.iter().map(move |&j| (i, j)))
-        .collect();
-    let pair = |&(i, j): &(usize, usize)| -> Result<Option<PairPose>> {
-        Ok(measure(i, j)?.map(|pose| PairPose {
-            frame: i,
-            source: j,
-            frame_cam_from_world: pose,
-            source_cam_from_world: frames[j].cam_from_world,
-        }))
-    };
-    let measured: Vec<Option<PairPose>> = if parallel {
-        edges.par_iter().map(pair).collect::<Result<_>>()?
-    } else {
-        edges.iter().map(pair).collect::<Result<_>>()?
-    };
-    Ok(measured.into_iter().flatten().collect())
+        .collect()
+}
+
+/// Frame `i`'s pose `pose`, found against source `j` at its current pose.
+fn pair_pose(frames: &[Frame], i: usize, j: usize, pose: sfm_core::Rigid3) -> PairPose {
+    PairPose {
+        frame: i,
+        source: j,
+        frame_cam_from_world: pose,
+        source_cam_from_world: frames[j].cam_from_world,
+    }
 }
 
 /// Replaces the frames' poses by the ones averaged over `pairs`; returns the median rotation change
