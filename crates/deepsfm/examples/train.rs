@@ -4,9 +4,10 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose [--sources-at-init-pose]] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
+//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose [--sources-at-init-pose]] [--pose-pair] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
-//! `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
+//! `--pose-pair` trains the pose steps on one reference–source pair with the correction relative to that
+//! source's initial pose (`DataOptions::pose_pair`). `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
 //! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid). `--init sweep` takes the
 //! initial depths from the refinement's plane sweep instead of the perturbed truth; `--huber-beta` sets the
@@ -123,6 +124,7 @@ const OPTIONS: &[&str] = &[
     "--net",
     "--out",
     "--pose-noise",
+    "--pose-pair",
     "--pose-depth-from",
     "--pose-rounds",
     "--pose-zncc-radius",
@@ -227,6 +229,11 @@ fn main() {
             "--sources-at-init-pose needs --sweep-at-init-pose"
         );
         options.data.noise.sources_at_init_pose = true;
+    }
+    if args.iter().any(|a| a == "--pose-pair") {
+        // Pose steps on one reference-source pair, the correction relative to that source (what pose
+        // averaging asks of each pair search).
+        options.data.pose_pair = true;
     }
     if let Some(s) = get("--pose-zncc-radius") {
         options.config.pose.zncc_radius = s.parse().expect("--pose-zncc-radius R");

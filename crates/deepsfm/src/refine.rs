@@ -266,7 +266,7 @@ pub fn refine_with(
             Aggregator::Learned { nets, pose } => {
                 let holds_poses = !*pose && options.pose.is_none();
                 let features = learned::frame_features(&frames, nets, *pose)?;
-                let mut next = Vec::with_capacity(frames.len());
+                let mut raw = Vec::with_capacity(frames.len());
                 let mut scores = Vec::with_capacity(frames.len());
                 let previous = start.as_deref().unwrap_or(&depths);
                 for (i, src) in sources.iter().enumerate() {
@@ -283,22 +283,25 @@ pub fn refine_with(
                         Some(a) => bounded(d, &a[i], options.learned_max_log_change),
                         None => d,
                     };
-                    next.push(d);
+                    raw.push(d);
                     scores.push(c);
                     tick();
                 }
-                let all = filter_all(&frames, &next, &sources, options);
+                let all = filter_all(&frames, &raw, &sources, options);
                 let next: Vec<DepthMap> = all
                     .iter()
                     .zip(&scores)
                     .map(|(d, c)| confident(d, c, options.min_learned_confidence))
                     .collect();
+                // The pose subnet gets the depth net's whole output, as in training: cut to the
+                // consistent, confident pixels (a fifth of the frame at 1°-off poses) it did not
+                // move the room walk's rotation (0.940° → 0.934°, 2026-12-23).
                 let (rot, dec) = match (*pose, &options.pose, &options.pose_averaging) {
                     (true, _, Some(averaging)) => {
                         let pairs = pair_edges(&sources)
                             .into_iter()
                             .map(|(i, j)| {
-                                learned::learned_pose(&frames, &features, &next, i, &[j], nets)
+                                learned::learned_pose(&frames, &features, &raw, i, &[j], nets)
                                     .map(|pose| pair_pose(&frames, i, j, pose))
                             })
                             .collect::<Result<Vec<_>>>()?;
@@ -310,7 +313,7 @@ pub fn refine_with(
                                 learned::learned_pose(
                                     &frames,
                                     &features,
-                                    &next,
+                                    &raw,
                                     i,
                                     &sources[i],
                                     nets,

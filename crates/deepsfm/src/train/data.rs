@@ -19,7 +19,7 @@ use crate::cost_volume::{
 };
 use crate::error::{Error, Result};
 use crate::frame::{widened_percentile_range, Frame};
-use crate::nn::pose_net::euler_sxyz;
+use crate::nn::pose_net::{euler_sxyz, matrix_to_sxyz};
 use crate::nn::{PoseCorrection, RelPose};
 
 /// How the initial state is perturbed.
@@ -125,6 +125,11 @@ pub struct DataOptions {
     /// the width renders what a centred crop of the larger image shows, at its pixel scale.
     #[serde(default = "default_focal_widths")]
     pub focal_widths: (f64, f64),
+    /// The pose steps see each sample as one reference–source pair ([`Sample::into_pair`]), its target
+    /// the correction relative to that source's initial pose: what pose averaging asks of each pair
+    /// search (default false: both sources, the reference's own correction).
+    #[serde(default)]
+    pub pose_pair: bool,
 }
 
 fn default_focal_widths() -> (f64, f64) {
@@ -139,6 +144,7 @@ impl Default for DataOptions {
             noise: InitNoise::default(),
             near_depth: 1.1,
             focal_widths: default_focal_widths(),
+            pose_pair: false,
         }
     }
 }
@@ -177,6 +183,27 @@ pub struct Sample {
     pub grid_scale: f64,
     /// The scene seed.
     pub seed: u64,
+}
+
+impl Sample {
+    /// The sample as the pair of the reference and its first source, the correction the one at which
+    /// that source's initial pose becomes the true relative pose: ΔT' = T_gt⁻¹·T_init, so that
+    /// T_init·ΔT'⁻¹ = T_gt whatever the source's own error.
+    #[must_use]
+    pub fn into_pair(mut self) -> Self {
+        for v in [&mut self.images, &mut self.gt_depths, &mut self.init_depths] {
+            v.truncate(2);
+        }
+        self.gt_poses.truncate(1);
+        self.init_poses.truncate(1);
+        if let (Some(gt), Some(init)) = (self.gt_poses.first(), self.init_poses.first()) {
+            self.correction = PoseCorrection {
+                angles: matrix_to_sxyz(&(gt.r.transpose() * init.r)),
+                translation: gt.r.transpose() * (init.t - gt.t),
+            };
+        }
+        self
+    }
 }
 
 /// The seed of training sample `index` of run `seed` (always ≥ 2³²).
@@ -718,6 +745,45 @@ mod tests {
         v.sort_by(f32::total_cmp);
         let near = f64::from(v[v.len() / 50]) * 0.8;
         assert!((near - 1.1).abs() < 1e-3, "{near}");
+    }
+
+    #[test]
+    fn a_pair_s_correction_recovers_the_true_pose_to_its_source_whatever_the_source_s_error() {
+        let options = DataOptions {
+            noise: InitNoise {
+                source_rotation: 0.02,
+                ..InitNoise::default()
+            },
+            ..DataOptions::default()
+        };
+        let s = make_sample(training_seed(7, 3), &options, &Device::Cpu)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let reference_only = s.correction;
+        // The reference's own correction leaves the source's error in the relative pose.
+        let left = reference_only.apply(&s.init_poses[0]);
+        assert!((left.r - s.gt_poses[0].r).norm() > 1e-3);
+        let pair = s.into_pair();
+        assert_eq!((pair.images.len(), pair.init_depths.len()), (2, 2));
+        assert_eq!((pair.gt_poses.len(), pair.init_poses.len()), (1, 1));
+        let fixed = pair.correction.apply(&pair.init_poses[0]);
+        assert!((fixed.r - pair.gt_poses[0].r).norm() < 1e-9);
+        assert!((fixed.t - pair.gt_poses[0].t).norm() < 1e-9);
+        // Without a source error the pair's correction is the reference's.
+        let exact = make_sample(
+            training_seed(7, 3),
+            &DataOptions {
+                noise: InitNoise {
+                    source_rotation: 0.0,
+                    ..options.noise
+                },
+                ..options
+            },
+            &Device::Cpu,
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let (a, b) = (exact.correction, exact.into_pair().correction);
+        assert!((a.angles - b.angles).norm() < 1e-9);
+        assert!((a.translation - b.translation).norm() < 1e-9);
     }
 
     #[test]

@@ -501,12 +501,17 @@ impl Trainer {
     }
 
     /// `s` as the pose steps see it: with [`Trainer::set_pose_depth_net`], its reference depth from
-    /// that depth subnet ([`with_depth_at_initial_poses`]).
+    /// that depth subnet ([`with_depth_at_initial_poses`]); with [`DataOptions::pose_pair`], as one pair.
     fn pose_sample(&self, s: Sample) -> candle_core::Result<Sample> {
-        match &self.pose_depth_net {
-            Some((net, passes)) => with_depth_at_initial_poses(net, *passes, s),
-            None => Ok(s),
-        }
+        let s = match &self.pose_depth_net {
+            Some((net, passes)) => with_depth_at_initial_poses(net, *passes, s)?,
+            None => s,
+        };
+        Ok(if self.options.data.pose_pair {
+            s.into_pair()
+        } else {
+            s
+        })
     }
 
     /// The current weights by name.
