@@ -1,5 +1,7 @@
 //! Combines the depth subnet of one weights file with the pose subnet of another (each subnet trained on
-//! its own), keeping each part's configuration and the first file's metadata.
+//! its own), keeping each part's configuration and the first file's metadata; `trained` names the subnets
+//! their own files say were trained, and the pose file's `validation`, `validation_data`, `steps` and
+//! `train_seed` are kept as `pose_validation` etc.
 //!
 //!     cargo run --release -p sfm-deepsfm --example merge_weights -- DEPTH.safetensors POSE.safetensors OUT.safetensors
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
@@ -18,7 +20,8 @@ fn main() {
     let device = candle_core::Device::Cpu;
     let (depth_nets, depth_info) =
         Networks::load(Path::new(depth), &device).unwrap_or_else(|e| panic!("{e}"));
-    let (pose_nets, _) = Networks::load(Path::new(pose), &device).unwrap_or_else(|e| panic!("{e}"));
+    let (pose_nets, pose_info) =
+        Networks::load(Path::new(pose), &device).unwrap_or_else(|e| panic!("{e}"));
     let mut config = depth_nets.config.clone();
     config.pose = pose_nets.config.pose.clone();
     let mut tensors = BTreeMap::new();
@@ -31,6 +34,23 @@ fn main() {
     }
     let mut meta: BTreeMap<String, String> = depth_info.metadata.into_iter().collect();
     meta.insert("merged_from".into(), format!("depth {depth} + pose {pose}"));
+    // What each subnet's file says of it: trained or not, and the pose file's own figures.
+    let trained = |m: &BTreeMap<String, String>, net: &str| {
+        m.get("trained")
+            .is_some_and(|t| t.split(',').any(|x| x == net))
+    };
+    let pose_meta: BTreeMap<String, String> = pose_info.metadata.into_iter().collect();
+    let nets: Vec<&str> = [("depth", &meta), ("pose", &pose_meta)]
+        .into_iter()
+        .filter(|(net, m)| trained(m, net))
+        .map(|(net, _)| net)
+        .collect();
+    meta.insert("trained".into(), nets.join(","));
+    for key in ["validation", "validation_data", "steps", "train_seed"] {
+        if let Some(v) = pose_meta.get(key) {
+            meta.insert(format!("pose_{key}"), v.clone());
+        }
+    }
     save_weights(Path::new(out), &tensors, &config, &meta).unwrap_or_else(|e| panic!("{e}"));
     // The merged file must load as one network.
     Networks::load(Path::new(out), &device).unwrap_or_else(|e| panic!("{e}"));

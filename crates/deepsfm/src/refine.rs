@@ -892,6 +892,47 @@ pub(crate) mod tests {
         );
     }
 
+    /// The pose subnet trained per pair (`weights/lite-pair-pose.safetensors`, `train --pose-pair`),
+    /// run on each pair and averaged over the view graph, corrects views that are all off.
+    #[test]
+    fn the_pair_trained_pose_subnet_averaged_corrects_views_that_are_all_off() {
+        let (mut rec, rendered) = scene_with_points(SceneKind::Room, 6, 40);
+        let images = images_by_view(&rendered);
+        let truth = rec.clone();
+        let mut rng = sfm_core::rng::Rng::new(11);
+        for v in rec.views.values_mut() {
+            let p = v.cam_from_world.as_mut().unwrap();
+            let w = nalgebra::Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.006;
+            *p = sfm_core::Rigid3::new(
+                nalgebra::UnitQuaternion::from_scaled_axis(w) * p.rotation,
+                p.translation,
+            );
+        }
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("weights")
+            .join("lite-pair-pose.safetensors");
+        let (nets, _) = Networks::load(&path, &candle_core::Device::Cpu).unwrap();
+        let aggregator = Aggregator::Learned {
+            nets: &nets,
+            pose: true,
+        };
+        let options = RefineOptions {
+            iterations: 2,
+            pose_averaging: Some(PoseAveragingOptions::default()),
+            ..RefineOptions::default()
+        };
+        let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
+        let pair_rotation = |r: &Reconstruction| {
+            sfm_core::alignment::median(
+                &sfm_core::alignment::pose_errors(r, &truth).pair_rotation_deg,
+            )
+        };
+        let (before, after) = (pair_rotation(&rec), pair_rotation(&out.reconstruction));
+        eprintln!("pair rotation {before} -> {after}");
+        // Measured 0.733 -> 0.575 deg; the untrained subnet of lite.safetensors: 0.733 -> 0.747.
+        assert!(after < 0.88 * before, "pair rotation {before} -> {after} deg");
+    }
+
     /// The learned output leaves out the pixels where the depth net is unsure, and those are its worst:
     /// the mean abs_rel falls faster than the coverage.
     #[test]
