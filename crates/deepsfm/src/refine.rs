@@ -853,10 +853,9 @@ pub(crate) mod tests {
         assert!(refined < 0.7 * before, "{before} -> {refined} deg");
     }
 
-    /// With every view off by its own error, correcting each frame against its sources moves it to the
-    /// mean of their errors; averaging the pair searches over the view graph goes further.
-    #[test]
-    fn averaging_the_pair_searches_corrects_views_that_are_all_off() {
+    /// A rendered room of 6 views, each turned by its own error of about 0.6°: the turned model, the
+    /// truth and the images.
+    fn room_with_every_view_off() -> (Reconstruction, Reconstruction, BTreeMap<ViewId, ImageF32>) {
         let (mut rec, rendered) = scene_with_points(SceneKind::Room, 6, 40);
         let images = images_by_view(&rendered);
         let truth = rec.clone();
@@ -869,6 +868,14 @@ pub(crate) mod tests {
                 p.translation,
             );
         }
+        (rec, truth, images)
+    }
+
+    /// With every view off by its own error, correcting each frame against its sources moves it to the
+    /// mean of their errors; averaging the pair searches over the view graph goes further.
+    #[test]
+    fn averaging_the_pair_searches_corrects_views_that_are_all_off() {
+        let (rec, truth, images) = room_with_every_view_off();
         let error = |pose_averaging: Option<PoseAveragingOptions>| {
             let options = RefineOptions {
                 iterations: 2,
@@ -896,18 +903,7 @@ pub(crate) mod tests {
     /// run on each pair and averaged over the view graph, corrects views that are all off.
     #[test]
     fn the_pair_trained_pose_subnet_averaged_corrects_views_that_are_all_off() {
-        let (mut rec, rendered) = scene_with_points(SceneKind::Room, 6, 40);
-        let images = images_by_view(&rendered);
-        let truth = rec.clone();
-        let mut rng = sfm_core::rng::Rng::new(11);
-        for v in rec.views.values_mut() {
-            let p = v.cam_from_world.as_mut().unwrap();
-            let w = nalgebra::Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.006;
-            *p = sfm_core::Rigid3::new(
-                nalgebra::UnitQuaternion::from_scaled_axis(w) * p.rotation,
-                p.translation,
-            );
-        }
+        let (rec, truth, images) = room_with_every_view_off();
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("weights")
             .join("lite-pair-pose.safetensors");
@@ -930,7 +926,10 @@ pub(crate) mod tests {
         let (before, after) = (pair_rotation(&rec), pair_rotation(&out.reconstruction));
         eprintln!("pair rotation {before} -> {after}");
         // Measured 0.733 -> 0.575 deg; the untrained subnet of lite.safetensors: 0.733 -> 0.747.
-        assert!(after < 0.88 * before, "pair rotation {before} -> {after} deg");
+        assert!(
+            after < 0.88 * before,
+            "pair rotation {before} -> {after} deg"
+        );
     }
 
     /// The learned output leaves out the pixels where the depth net is unsure, and those are its worst:
