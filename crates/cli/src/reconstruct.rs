@@ -342,10 +342,7 @@ pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String, bool)> {
     };
     let hash = sfm_core::hash::hash_hex(&bytes);
     let (nets, info) = Networks::from_safetensors_bytes(&bytes, &label, &device)?;
-    let pose_trained = info
-        .metadata
-        .get("trained")
-        .is_none_or(|t| t.contains("pose"));
+    let pose_trained = info.trained("pose");
     tracing::info!(
         "refiner weights {} ({} config, {} + {} parameters)",
         label.display(),

@@ -32,22 +32,17 @@ fn main() {
             }
         }
     }
-    let mut meta: BTreeMap<String, String> = depth_info.metadata.into_iter().collect();
-    meta.insert("merged_from".into(), format!("depth {depth} + pose {pose}"));
-    // What each subnet's file says of it: trained or not, and the pose file's own figures.
-    let trained = |m: &BTreeMap<String, String>, net: &str| {
-        m.get("trained")
-            .is_some_and(|t| t.split(',').any(|x| x == net))
-    };
-    let pose_meta: BTreeMap<String, String> = pose_info.metadata.into_iter().collect();
-    let nets: Vec<&str> = [("depth", &meta), ("pose", &pose_meta)]
+    // What each subnet's own file says of it, and the pose file's own figures.
+    let trained: Vec<&str> = [("depth", &depth_info), ("pose", &pose_info)]
         .into_iter()
-        .filter(|(net, m)| trained(m, net))
+        .filter(|(net, info)| info.trained(net))
         .map(|(net, _)| net)
         .collect();
-    meta.insert("trained".into(), nets.join(","));
+    let mut meta: BTreeMap<String, String> = depth_info.metadata.into_iter().collect();
+    meta.insert("merged_from".into(), format!("depth {depth} + pose {pose}"));
+    meta.insert("trained".into(), trained.join(","));
     for key in ["validation", "validation_data", "steps", "train_seed"] {
-        if let Some(v) = pose_meta.get(key) {
+        if let Some(v) = pose_info.metadata.get(key) {
             meta.insert(format!("pose_{key}"), v.clone());
         }
     }

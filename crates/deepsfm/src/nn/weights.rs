@@ -44,6 +44,16 @@ pub struct WeightsInfo {
     pub metadata: BTreeMap<String, String>,
 }
 
+impl WeightsInfo {
+    /// Whether the file says its `subnet` ("depth" or "pose") was trained: its `trained` metadata
+    /// names it; files without the entry, such as converted official weights, count as trained.
+    pub fn trained(&self, subnet: &str) -> bool {
+        self.metadata
+            .get("trained")
+            .is_none_or(|t| t.split(',').any(|x| x.trim() == subnet))
+    }
+}
+
 fn weights_error(path: &Path, reason: impl Into<String>) -> Error {
     Error::Weights {
         path: path.to_path_buf(),
@@ -397,6 +407,22 @@ pub fn varmap_tensors(varmap: &VarMap) -> Result<BTreeMap<String, Tensor>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_subnet_counts_as_trained_when_named_or_when_the_file_does_not_say() {
+        let info = |trained: Option<&str>| WeightsInfo {
+            config: "lite".into(),
+            tensors: 0,
+            depth_parameters: 0,
+            pose_parameters: 0,
+            metadata: trained
+                .map(|t| BTreeMap::from([("trained".to_string(), t.to_string())]))
+                .unwrap_or_default(),
+        };
+        assert!(info(Some("depth")).trained("depth") && !info(Some("depth")).trained("pose"));
+        assert!(info(Some("depth,pose")).trained("pose"));
+        assert!(info(None).trained("depth") && info(None).trained("pose"));
+    }
 
     /// The official key lists (from `architecture.md`'s companion .tsv files), without the optional
     /// `num_batches_tracked` rows.
