@@ -3,7 +3,10 @@
 //! hypotheses within ±10 % and a 7x7 window:
 //!
 //!     cargo run --release -p sfm-deepsfm --example bench_zncc -- [--size 320x240] [--repeat 3]
-//!         [--window follows|fronto|slanted]
+//!         [--window follows|fronto|slanted|pose]
+//!
+//! `--window pose` times the pose subnet's channel ([`sfm_deepsfm::nn::photometric::zncc_pose_volume`])
+//! instead, on the lite P-CV's 27 rotation hypotheses (±0.02 rad per axis).
 //!
 //! Prints seconds per source and a checksum of the volume (so that a faster version can be checked
 //! against the previous one).
@@ -14,7 +17,7 @@ use std::time::Instant;
 
 use nalgebra::{Matrix3, Vector3};
 use sfm_core::rng::Rng;
-use sfm_deepsfm::nn::photometric::{zncc_volume, ZnccWindow};
+use sfm_deepsfm::nn::photometric::{zncc_pose_volume, zncc_volume, ZnccWindow};
 use sfm_deepsfm::nn::volume::RelPose;
 
 fn main() {
@@ -90,6 +93,33 @@ fn main() {
     let factors: Vec<f64> = (0..24)
         .map(|i| (0.1 * (2.0 * i as f64 / 23.0 - 1.0)).exp())
         .collect();
+    if get("--window").as_deref() == Some("pose") {
+        let steps = [-0.02, 0.0, 0.02];
+        let mut poses = Vec::new();
+        for a in steps {
+            for b in steps {
+                for c in steps {
+                    poses.push(RelPose {
+                        r: nalgebra::Rotation3::new(Vector3::new(a, b, c)).matrix() * pose.r,
+                        t: pose.t,
+                    });
+                }
+            }
+        }
+        let mut times = Vec::new();
+        let mut sum = 0.0f64;
+        for _ in 0..repeat {
+            let t = Instant::now();
+            let v = zncc_pose_volume(&reference, &source, (h, w), &centre, &poses, &k, 3);
+            times.push(t.elapsed().as_secs_f64());
+            sum = v.iter().map(|x| f64::from(*x)).sum();
+        }
+        let best = times.iter().cloned().fold(f64::INFINITY, f64::min);
+        println!(
+            "pose at {w}x{h}, 27 hypotheses, 7x7: best {best:.3} s per source (of {repeat}); checksum {sum:.6}"
+        );
+        return;
+    }
     let windows = match get("--window") {
         Some(wn) => vec![wn
             .parse::<ZnccWindow>()

@@ -62,23 +62,10 @@ pub fn gray_of(image: &Tensor) -> Result<Vec<f32>> {
     image.mean_keepdim(1)?.flatten_all()?.to_vec1::<f32>()
 }
 
-/// Bilinear sample of a `w` x `h` plane at (u, v) with pixel centres at integers; `None` outside.
-fn sample(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> Option<f32> {
-    if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
-        return None;
-    }
-    let (x0, y0) = (u.floor() as usize, v.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-    let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
-    let top = data[y0 * w + x0] * (1.0 - fx) + data[y0 * w + x1] * fx;
-    let bottom = data[y1 * w + x0] * (1.0 - fx) + data[y1 * w + x1] * fx;
-    Some(top * (1.0 - fy) + bottom * fy)
-}
-
-/// The reference's rays and window statistics, shared by every hypothesis.
+/// The reference's window statistics and inverse intrinsics, shared by every hypothesis.
 struct Reference<'a> {
     gray: &'a [f32],
-    rays: Vec<Vector3<f64>>,
+    kinv: Matrix3<f64>,
     mean: Vec<f32>,
     var: Vec<f32>,
     size: (usize, usize),
@@ -89,9 +76,6 @@ impl<'a> Reference<'a> {
     fn new(gray: &'a [f32], (h, w): (usize, usize), k: &Matrix3<f64>, radius: usize) -> Self {
         let n = h * w;
         let kinv = k.try_inverse().unwrap_or_else(Matrix3::identity);
-        let rays = (0..n)
-            .map(|i| kinv * Vector3::new((i % w) as f64, (i / w) as f64, 1.0))
-            .collect();
         let mut scratch = vec![0.0f32; n];
         let mut mean = gray.to_vec();
         box_mean(&mut mean, w, h, radius, &mut scratch);
@@ -102,7 +86,7 @@ impl<'a> Reference<'a> {
         }
         Self {
             gray,
-            rays,
+            kinv,
             mean,
             var,
             size: (h, w),
@@ -117,24 +101,39 @@ impl<'a> Reference<'a> {
         source: &[f32],
         k: &Matrix3<f64>,
         pose: &RelPose,
-        depth: impl Fn(usize) -> f64,
+        depth: impl Fn(usize) -> f32,
         slice: &mut [f32],
     ) {
         let (h, w) = self.size;
         let n = h * w;
-        let (kr, kt) = (k * pose.r, k * pose.t);
+        // Pixel (x, y) at depth z lands at z·(M·(x, y, 1)) + K·t, M = K·R·K⁻¹ (in f32: a thousandth of
+        // a pixel at most, far below the bilinear sample's resolution).
+        let m = (k * pose.r * self.kinv).cast::<f32>();
+        let kt = (k * pose.t).cast::<f32>();
+        let (wmax, hmax) = ((w - 1) as f32, (h - 1) as f32);
         let mut warped = vec![0.0f32; n];
         let mut valid = vec![0.0f32; n];
-        for i in 0..n {
-            let z = depth(i);
-            let p = kr * (self.rays[i] * z) + kt;
-            let s = if z > 0.0 && p.z > 1e-9 {
-                sample(source, w, h, p.x / p.z, p.y / p.z)
-            } else {
-                None
-            };
-            if let Some(v) = s {
-                warped[i] = v;
+        for y in 0..h {
+            let row = m * Vector3::new(0.0, y as f32, 1.0);
+            for x in 0..w {
+                let i = y * w + x;
+                let z = depth(i);
+                let xf = x as f32;
+                let pz = z * (row.z + m[(2, 0)] * xf) + kt.z;
+                if !(z > 0.0 && pz > 1e-9) {
+                    continue;
+                }
+                let u = (z * (row.x + m[(0, 0)] * xf) + kt.x) / pz;
+                let v = (z * (row.y + m[(1, 0)] * xf) + kt.y) / pz;
+                if !(u >= 0.0 && v >= 0.0 && u <= wmax && v <= hmax) {
+                    continue;
+                }
+                let (x0, y0) = (u as usize, v as usize);
+                let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+                let (fx, fy) = (u - x0 as f32, v - y0 as f32);
+                let top = source[y0 * w + x0] * (1.0 - fx) + source[y0 * w + x1] * fx;
+                let bottom = source[y1 * w + x0] * (1.0 - fx) + source[y1 * w + x1] * fx;
+                warped[i] = top * (1.0 - fy) + bottom * fy;
                 valid[i] = 1.0;
             }
         }
@@ -203,7 +202,7 @@ pub fn zncc_volume(
     out.par_chunks_mut(n)
         .zip(factors.par_iter())
         .for_each(|(slice, &factor)| {
-            r.score(source, k, pose, |i| f64::from(centre[i]) * factor, slice);
+            r.score(source, k, pose, |i| centre[i] * factor as f32, slice);
         });
     out
 }
@@ -455,7 +454,7 @@ pub fn zncc_pose_volume(
     out.par_chunks_mut(n)
         .zip(poses.par_iter())
         .for_each(|(slice, pose)| {
-            r.score(source, k, pose, |i| f64::from(depth[i]), slice);
+            r.score(source, k, pose, |i| depth[i], slice);
         });
     out
 }
@@ -489,6 +488,19 @@ pub fn pool_volume(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+
+    /// Bilinear sample of a `w` x `h` plane at (u, v) with pixel centres at integers; `None` outside.
+    fn sample(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> Option<f32> {
+        if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
+            return None;
+        }
+        let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+        let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
+        let top = data[y0 * w + x0] * (1.0 - fx) + data[y0 * w + x1] * fx;
+        let bottom = data[y1 * w + x0] * (1.0 - fx) + data[y1 * w + x1] * fx;
+        Some(top * (1.0 - fy) + bottom * fy)
+    }
 
     /// A textured plane at depth 2 seen by a reference and a source 0.2 units to its right (focal length
     /// 60 px, pixel centres at integers): the grey images (`h x w`), K and source_from_reference.
@@ -557,6 +569,83 @@ pub(crate) mod tests {
             .collect()
     }
 
+    /// The ZNCC of two equally long lists of samples.
+    fn direct_zncc(a: &[f32], b: &[f32]) -> f32 {
+        let count = a.len() as f32;
+        let (ma, mb) = (a.iter().sum::<f32>() / count, b.iter().sum::<f32>() / count);
+        let cov: f32 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+        let va: f32 = a.iter().map(|x| (x - ma).powi(2)).sum();
+        let vb: f32 = b.iter().map(|y| (y - mb).powi(2)).sum();
+        cov / (va * vb).sqrt()
+    }
+
+    /// Two unrelated smooth textures (`h x w`), so that scores spread over [−1, 1], and a slanted
+    /// surface (about 0.5 % of log depth per pixel) with a ripple, so that slopes vary.
+    fn unrelated_textures_on_a_rippled_slant((h, w): (usize, usize)) -> [Vec<f32>; 3] {
+        let texture = |a: f32, b: f32, i: usize| {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            (a * x + 0.3 * y).sin() + (0.2 * x - b * y).cos() * 0.7
+        };
+        let reference: Vec<f32> = (0..h * w).map(|i| texture(0.45, 0.35, i)).collect();
+        let source: Vec<f32> = (0..h * w).map(|i| texture(0.31, 0.52, i)).collect();
+        let centre: Vec<f32> = (0..h * w)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                2.0 * (0.005 * x - 0.003 * y + 0.01 * (0.3 * x).sin()).exp()
+            })
+            .collect();
+        [reference, source, centre]
+    }
+
+    /// Windows that follow the depth (the pose channel's, and `ZnccWindow::FollowsDepth`'s) against a
+    /// direct warp: each window pixel at its own depth, projected through the pose in f64, sampled
+    /// bilinearly and correlated with the reference.
+    #[test]
+    fn windows_that_follow_the_depth_match_a_direct_warp() {
+        let (h, w) = (40usize, 56usize);
+        let k = Matrix3::new(50.0, 0.0, 27.5, 0.0, 52.0, 19.5, 0.0, 0.0, 1.0);
+        let pose = RelPose {
+            r: *nalgebra::Rotation3::new(Vector3::new(0.02, -0.05, 0.03)).matrix(),
+            t: Vector3::new(-0.2, 0.05, 0.03),
+        };
+        let [reference, source, depth] = unrelated_textures_on_a_rippled_slant((h, w));
+        let radius = 3;
+        let scores = zncc_pose_volume(&reference, &source, (h, w), &depth, &[pose], &k, radius);
+        let kinv = k.try_inverse().unwrap_or_else(|| panic!("K"));
+        let project = |j: usize| {
+            let ray = kinv * Vector3::new((j % w) as f64, (j / w) as f64, 1.0);
+            let p = k * (pose.r * (ray * f64::from(depth[j])) + pose.t);
+            (p.x / p.z, p.y / p.z)
+        };
+        let (mut compared, mut worst) = (0, 0.0f32);
+        for i in 0..h * w {
+            let (x, y) = (i % w, i / w);
+            if x < radius || y < radius || x + radius >= w || y + radius >= h {
+                continue;
+            }
+            let window: Vec<usize> = (y - radius..=y + radius)
+                .flat_map(|qy| (x - radius..=x + radius).map(move |qx| qy * w + qx))
+                .collect();
+            let warped: Vec<Option<f32>> = window
+                .iter()
+                .map(|&j| {
+                    let (u, v) = project(j);
+                    sample(&source, w, h, u, v)
+                })
+                .collect();
+            let got = scores[i];
+            let Some(warped) = warped.into_iter().collect::<Option<Vec<f32>>>() else {
+                // f32 may keep a sample a hair inside where f64 puts it outside.
+                continue;
+            };
+            let own: Vec<f32> = window.iter().map(|&j| reference[j]).collect();
+            compared += 1;
+            worst = worst.max((got - direct_zncc(&own, &warped)).abs());
+        }
+        assert!(compared > 800, "only {compared} scores compared");
+        assert!(worst < 1e-3, "largest difference {worst}");
+    }
+
     /// The row-wise planar windows against a direct warp: every window pixel's ray cut with the window's
     /// surface (log depth with the window's slope, not its linearisation) and projected into the source
     /// through the pose, sampled bilinearly, and correlated with the reference. Both images are
@@ -569,19 +658,7 @@ pub(crate) mod tests {
             r: *nalgebra::Rotation3::new(Vector3::new(0.02, -0.05, 0.03)).matrix(),
             t: Vector3::new(-0.2, 0.05, 0.03),
         };
-        let texture = |a: f32, b: f32, i: usize| {
-            let (x, y) = ((i % w) as f32, (i / w) as f32);
-            (a * x + 0.3 * y).sin() + (0.2 * x - b * y).cos() * 0.7
-        };
-        let reference: Vec<f32> = (0..h * w).map(|i| texture(0.45, 0.35, i)).collect();
-        let source: Vec<f32> = (0..h * w).map(|i| texture(0.31, 0.52, i)).collect();
-        // A slanted surface (about 0.5 % of log depth per pixel) with a ripple, so slopes vary.
-        let centre: Vec<f32> = (0..h * w)
-            .map(|i| {
-                let (x, y) = ((i % w) as f32, (i / w) as f32);
-                2.0 * (0.005 * x - 0.003 * y + 0.01 * (0.3 * x).sin()).exp()
-            })
-            .collect();
+        let [reference, source, centre] = unrelated_textures_on_a_rippled_slant((h, w));
         let radius = 3;
         let factors = [0.95, 1.0, 1.08];
         let kinv = k.try_inverse().unwrap_or_else(|| panic!("K"));
@@ -639,20 +716,8 @@ pub(crate) mod tests {
                         .filter_map(|&(_, _, (u, v))| sample(&source, w, h, u, v))
                         .collect();
                     assert!(got != 0.0, "{window:?}: no score at {i}");
-                    let count = warped.len() as f32;
-                    let (mr, mw) = (
-                        pairs.iter().map(|p| p.0).sum::<f32>() / count,
-                        warped.iter().sum::<f32>() / count,
-                    );
-                    let cov = pairs
-                        .iter()
-                        .zip(&warped)
-                        .map(|(p, s)| (p.0 - mr) * (s - mw));
-                    let (vr, vw) = (
-                        pairs.iter().map(|p| (p.0 - mr).powi(2)).sum::<f32>(),
-                        warped.iter().map(|s| (s - mw).powi(2)).sum::<f32>(),
-                    );
-                    let want = cov.sum::<f32>() / (vr * vw).sqrt();
+                    let own: Vec<f32> = pairs.iter().map(|p| p.0).collect();
+                    let want = direct_zncc(&own, &warped);
                     compared += 1;
                     worst = worst.max((got - want).abs());
                 }
