@@ -4,10 +4,12 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose [--sources-at-init-pose]] [--pose-pair] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
+//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose [--sources-at-init-pose]] [--pose-pair] [--pose-pivot] [--pivot-noise F] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
 //! `--pose-pair` trains the pose steps on one reference–source pair with the correction relative to that
-//! source's initial pose (`DataOptions::pose_pair`). `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
+//! source's initial pose (`DataOptions::pose_pair`). `--pose-pivot` turns the rotation hypotheses about the
+//! point at the reference's median depth (`PoseNetConfig::pivot`); `--pivot-noise F` turns that fraction of
+//! the samples' reference errors about that point (`InitNoise::pivot_fraction`). `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
 //! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid). `--init sweep` takes the
 //! initial depths from the refinement's plane sweep instead of the perturbed truth; `--huber-beta` sets the
@@ -123,8 +125,10 @@ const OPTIONS: &[&str] = &[
     "--lr",
     "--net",
     "--out",
+    "--pivot-noise",
     "--pose-noise",
     "--pose-pair",
+    "--pose-pivot",
     "--pose-depth-from",
     "--pose-rounds",
     "--pose-zncc-radius",
@@ -234,6 +238,13 @@ fn main() {
         // Pose steps on one reference-source pair, the correction relative to that source (what pose
         // averaging asks of each pair search).
         options.data.pose_pair = true;
+    }
+    if args.iter().any(|a| a == "--pose-pivot") {
+        // Rotation hypotheses about the point at the reference's median depth (`PoseNetConfig::pivot`).
+        options.config.pose.pivot = true;
+    }
+    if let Some(s) = get("--pivot-noise") {
+        options.data.noise.pivot_fraction = s.parse().expect("--pivot-noise F");
     }
     if let Some(s) = get("--pose-zncc-radius") {
         options.config.pose.zncc_radius = s.parse().expect("--pose-zncc-radius R");

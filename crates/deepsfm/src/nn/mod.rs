@@ -109,6 +109,7 @@ impl NetConfig {
                 depth_sample: SampleMode::Bilinear,
                 zncc_radius: 0,
                 rounds: 1,
+                pivot: false,
             },
             near_depth: 1.1,
         }

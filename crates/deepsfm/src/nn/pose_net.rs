@@ -49,6 +49,15 @@ pub struct PoseNetConfig {
     /// search shrinks its ranges round by round ([`Self::round_scale`]).
     #[serde(default = "one")]
     pub rounds: usize,
+    /// Rotation hypotheses about the scene point at the reference's median depth on its optical axis,
+    /// instead of about the camera centre (ours; default false, the official net and files from before
+    /// this option). Around a compact object a rotation about the camera and a sideways translation move
+    /// the image alike; about that point a rotation moves the camera along the orbit, so the two branches
+    /// score directions the images tell apart (the classical search's orbit axes,
+    /// [`crate::pose_volume::PoseSearchOptions::orbit_axes`]). The translation branch then predicts the
+    /// rest: the correction is [R | t + p − R·p], p = (0, 0, median depth).
+    #[serde(default)]
+    pub pivot: bool,
 }
 
 fn one() -> usize {
@@ -70,6 +79,7 @@ impl PoseNetConfig {
             depth_sample: SampleMode::Bilinear,
             zncc_radius: 0,
             rounds: 1,
+            pivot: false,
         }
     }
 
@@ -133,6 +143,15 @@ pub struct PoseCorrection {
 }
 
 impl PoseCorrection {
+    /// The rotation by `angles` about the point `pivot` (reference camera coordinates): the translation
+    /// `pivot − R·pivot` keeps it in place.
+    pub fn about(angles: Vector3<f64>, pivot: &Vector3<f64>) -> Self {
+        Self {
+            angles,
+            translation: pivot - euler_sxyz(&angles) * pivot,
+        }
+    }
+
     /// Applies the correction to a source's relative pose: T⁰·ΔT⁻¹.
     pub fn apply(&self, pose: &RelPose) -> RelPose {
         let rt = euler_sxyz(&self.angles).transpose();
@@ -155,10 +174,30 @@ pub struct PoseNetOutput {
     pub translation_logits: Tensor,
     /// `1 x 3` expected angles (radians).
     pub angles: Tensor,
-    /// `1 x 3` expected translation (network units).
+    /// `1 x 3` expected translation (network units); with [`PoseNetConfig::pivot`] the translation
+    /// branch's part only, without the rotation's `p − R·p`.
     pub translation: Tensor,
-    /// The correction as numbers.
+    /// The rotation hypotheses' centre in the reference camera (network units): zero, or with
+    /// [`PoseNetConfig::pivot`] the point at the reference's median depth on the optical axis.
+    pub pivot: Vector3<f64>,
+    /// The correction as numbers (the pivot's translation included).
     pub correction: PoseCorrection,
+}
+
+/// The median of a tensor's positive values (0 when there are none).
+fn median_positive(t: &Tensor) -> Result<f64> {
+    let mut v: Vec<f32> = t
+        .flatten_all()?
+        .to_vec1::<f32>()?
+        .into_iter()
+        .filter(|x| *x > 0.0)
+        .collect();
+    if v.is_empty() {
+        return Ok(0.0);
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
+    Ok(f64::from(*m))
 }
 
 struct Branch {
@@ -422,6 +461,11 @@ impl PoseNet {
             .into_iter()
             .map(|t| t * tau)
             .collect();
+        let pivot = if cfg.pivot {
+            Vector3::new(0.0, 0.0, median_positive(ref_depth)?)
+        } else {
+            Vector3::zeros()
+        };
         let mut rot_sum: Option<Tensor> = None;
         let mut tr_sum: Option<Tensor> = None;
         let stride = self.features.stride() as f64;
@@ -456,13 +500,7 @@ impl PoseNet {
         {
             let rot_hyp: Vec<RelPose> = angles
                 .iter()
-                .map(|a| {
-                    PoseCorrection {
-                        angles: *a,
-                        translation: Vector3::zeros(),
-                    }
-                    .apply(pose)
-                })
+                .map(|a| PoseCorrection::about(*a, &pivot).apply(pose))
                 .collect();
             let tr_hyp: Vec<RelPose> = trans
                 .iter()
@@ -554,9 +592,11 @@ impl PoseNet {
         let trans_t = softmax(&translation_logits, 1)?.matmul(&table(&trans)?)?;
         let a = angles_t.flatten_all()?.to_vec1::<f32>()?;
         let tr = trans_t.flatten_all()?.to_vec1::<f32>()?;
+        let angles_out = Vector3::new(f64::from(a[0]), f64::from(a[1]), f64::from(a[2]));
         let correction = PoseCorrection {
-            angles: Vector3::new(f64::from(a[0]), f64::from(a[1]), f64::from(a[2])),
-            translation: Vector3::new(f64::from(tr[0]), f64::from(tr[1]), f64::from(tr[2])),
+            angles: angles_out,
+            translation: Vector3::new(f64::from(tr[0]), f64::from(tr[1]), f64::from(tr[2]))
+                + PoseCorrection::about(angles_out, &pivot).translation,
         };
         Ok(PoseNetOutput {
             rotation_features,
@@ -565,6 +605,7 @@ impl PoseNet {
             translation_logits,
             angles: angles_t,
             translation: trans_t,
+            pivot,
             correction,
         })
     }
@@ -582,6 +623,93 @@ mod tests {
     use crate::nn::NetConfig;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+
+    #[test]
+    fn a_rotation_about_the_pivot_keeps_it_in_place() {
+        let pivot = Vector3::new(0.0, 0.0, 2.5);
+        let c = PoseCorrection::about(Vector3::new(0.01, -0.02, 0.005), &pivot);
+        // The corrected camera sees the pivot where the initial one did: R·p + t = p.
+        let moved = euler_sxyz(&c.angles) * pivot + c.translation;
+        assert!((moved - pivot).norm() < 1e-12, "{moved:?}");
+        // To first order the translation is the sideways slide of an orbit: (−a_y·z, a_x·z, 0).
+        assert!((c.translation - Vector3::new(0.05, 0.025, 0.0)).norm() < 1e-3);
+        assert!(PoseCorrection::about(c.angles, &Vector3::zeros()).translation == Vector3::zeros());
+    }
+
+    /// With [`PoseNetConfig::pivot`] the rotation hypotheses turn about the point at the median depth,
+    /// and the correction carries that point's translation: on a plane at depth 2 whose reference is off
+    /// by such a rotation, the photometric channel alone finds the rotation, and the correction carries
+    /// the rotation's translation. (The translation branch, scored at the initial rotation, takes up
+    /// part of the foreshortening's mean shift: measured 0.021 against the true 0.040.)
+    #[test]
+    fn with_the_pivot_the_rotation_hypotheses_turn_about_the_median_depth() {
+        let dev = Device::Cpu;
+        let size = (128usize, 128usize);
+        let (r, s, k, gt) = textured_plane(size);
+        let (ref_image, src_image) = (grey_image(&r, size), grey_image(&s, size));
+        let mut config = NetConfig::lite().pose;
+        config.zncc_radius = 3;
+        config.pivot = true;
+        let step = config.grid_values(config.std_rot)[2];
+        let angles = Vector3::new(step, 0.0, 0.0);
+        // Depth 2 everywhere but a few holes (0) and a far corner, so that the median is 2.
+        let mut d = vec![2.0f32; size.0 * size.1];
+        d[..300].iter_mut().for_each(|x| *x = 0.0);
+        d[300..900].iter_mut().for_each(|x| *x = 9.0);
+        let depth =
+            Tensor::from_vec(d, (1, 1, size.0, size.1), &dev).unwrap_or_else(|e| panic!("{e}"));
+        let truth = PoseCorrection::about(angles, &Vector3::new(0.0, 0.0, 2.0));
+        // T_init = T_gt·ΔT.
+        let init = RelPose {
+            r: gt.r * euler_sxyz(&angles),
+            t: gt.r * truth.translation + gt.t,
+        };
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let net = PoseNet::new(vb, &config).unwrap_or_else(|e| panic!("{e}"));
+        zero_all_but_gain(&varmap, 500.0);
+        let feats: Vec<Tensor> = [&ref_image, &src_image]
+            .iter()
+            .map(|i| net.features(i).unwrap_or_else(|e| panic!("{e}")))
+            .collect();
+        let out = net
+            .forward_features(
+                &feats[0],
+                &depth,
+                &feats[1..],
+                std::slice::from_ref(&depth),
+                &k,
+                &[init],
+                Some((&ref_image, std::slice::from_ref(&src_image))),
+            )
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert!(
+            (out.pivot - Vector3::new(0.0, 0.0, 2.0)).norm() < 1e-6,
+            "{:?}",
+            out.pivot
+        );
+        let c = out.correction;
+        assert!(
+            (c.angles - angles).norm() < 0.1 * step,
+            "{:?} vs {angles:?}",
+            c.angles
+        );
+        // The correction's translation: the branch's part plus the pivot's p − R·p.
+        let branch = out
+            .translation
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .unwrap_or_else(|e| panic!("{e}"));
+        let branch = Vector3::new(branch[0], branch[1], branch[2]).cast::<f64>();
+        let expected = branch + PoseCorrection::about(c.angles, &out.pivot).translation;
+        assert!((c.translation - expected).norm() < 1e-6);
+        assert!(
+            (c.translation - truth.translation).norm() < 0.6 * truth.translation.norm(),
+            "{:?} vs {:?}",
+            c.translation,
+            truth.translation
+        );
+    }
 
     #[test]
     fn with_zeroed_weights_the_photometric_channel_alone_finds_the_rotation() {

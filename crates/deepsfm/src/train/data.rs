@@ -69,6 +69,13 @@ pub struct InitNoise {
     /// ([`crate::nn::PoseNetConfig::round_scale`]).
     #[serde(default = "default_pose_rounds")]
     pub pose_rounds: usize,
+    /// Fraction of samples whose reference rotation error turns about the point at the reference's
+    /// median true depth on its optical axis instead of about the camera centre (default 0): the slide
+    /// along an orbit that a rotation about the camera and a sideways translation nearly cancel in the
+    /// images, the direction in which sfm's poses are least determined, and the error the noisy-truth
+    /// benchmark gives an orbit (each view rotated about the world origin, the object).
+    #[serde(default)]
+    pub pivot_fraction: f64,
 }
 
 fn default_pose_rounds() -> usize {
@@ -106,6 +113,7 @@ impl Default for InitNoise {
             precise_fraction: 0.0,
             precise_sigma: default_precise_sigma(),
             pose_rounds: default_pose_rounds(),
+            pivot_fraction: 0.0,
         }
     }
 }
@@ -327,6 +335,8 @@ fn scaled_by_error(
 const PRECISE_STREAM: u64 = 0x0070_7265_6369_7365;
 /// The random stream of [`InitNoise::pose_rounds`] ("round").
 const ROUND_STREAM: u64 = 0x0072_6f75_6e64;
+/// The random stream of [`InitNoise::pivot_fraction`] ("pivot").
+const PIVOT_STREAM: u64 = 0x0070_6976_6f74;
 
 /// `swept`'s valid pixels set to `truth` times a smooth error of standard deviation `sigma`; its holes,
 /// and pixels without a true depth, are holes.
@@ -432,6 +442,22 @@ fn near_depth(depth: &DepthMap) -> Option<f64> {
     Some(f64::from(v[v.len() / 50]) * 0.8)
 }
 
+/// The median of a depth map's valid depths (0 without any).
+fn median_depth(depth: &DepthMap) -> f64 {
+    let mut v: Vec<f32> = depth
+        .depth
+        .iter()
+        .copied()
+        .filter(|d| *d > 0.0 && d.is_finite())
+        .collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
+    f64::from(*m)
+}
+
 /// Renders sample `seed`.
 ///
 /// # Errors
@@ -499,10 +525,17 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
     } else {
         1.0
     };
-    let correction = PoseCorrection {
+    let mut correction = PoseCorrection {
         angles: unif(&mut rng, noise.reference_rotation * grid_scale),
         translation: unif(&mut rng, noise.reference_translation * grid_scale) * tau,
     };
+    // Its own stream, so that samples without it are unchanged.
+    if noise.pivot_fraction > 0.0
+        && Rng::derive(seed, PIVOT_STREAM).uniform() < noise.pivot_fraction
+    {
+        let pivot = Vector3::new(0.0, 0.0, median_depth(&rendered[0].depth) / scale);
+        correction.translation += PoseCorrection::about(correction.angles, &pivot).translation;
+    }
     // T_init = T_gt·ΔT, so that T_init·ΔT⁻¹ = T_gt; plus independent source noise.
     let source_rotation = match noise.source_rotation_max {
         Some(hi) if hi > noise.source_rotation && noise.source_rotation > 0.0 => {

@@ -18,7 +18,7 @@ use sfm_core::rng::Rng;
 
 use crate::error::{Error, Result};
 use crate::nn::fill::fill_holes;
-use crate::nn::pose_net::euler_sxyz;
+use crate::nn::pose_net::{euler_sxyz, PoseCorrection};
 use crate::nn::weights::{read_state_dict, save_weights, varmap_tensors};
 use crate::nn::{DepthNet, DepthNetOutput, NetConfig, Networks, RelPose};
 use data::{make_sample, training_seed, validation_seed, DataOptions, Sample};
@@ -397,7 +397,8 @@ impl Trainer {
         let out = self.pose_forward(s)?;
         let tau = s.init_poses[0].t.norm().max(1e-9);
         let a = s.correction.angles;
-        let t = s.correction.translation / tau;
+        // The translation branch's part: without the true rotation's about the pivot.
+        let t = (s.correction.translation - PoseCorrection::about(a, &out.pivot).translation) / tau;
         let dev = &self.device;
         let a_gt = Tensor::new(&[[a.x as f32, a.y as f32, a.z as f32]], dev)?;
         let t_gt = Tensor::new(&[[t.x as f32, t.y as f32, t.z as f32]], dev)?;
