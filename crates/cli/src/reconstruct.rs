@@ -351,7 +351,7 @@ pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String, bool)> {
         info.pose_parameters
     );
     if !pose_trained {
-        tracing::info!("the weights' pose subnet is untrained: poses are kept as initialised");
+        tracing::info!("the weights' pose subnet is untrained: known poses are refined by the classical pose search");
     }
     Ok((nets, hash, pose_trained))
 }
@@ -733,9 +733,10 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 .count();
             let task = progress.stage("refine", frames_count * (refine_options.iterations + 1));
             let aggregator = match &nets {
+                // Like the classical search, the pose subnet runs only where poses are refined.
                 Some((n, _, pose)) => Aggregator::Learned {
                     nets: n,
-                    pose: *pose,
+                    pose: *pose && refine_options.pose.is_some(),
                 },
                 None => Aggregator::Classical,
             };

@@ -856,7 +856,15 @@ pub(crate) mod tests {
     /// A rendered room of 6 views, each turned by its own error of about 0.6°: the turned model, the
     /// truth and the images.
     fn room_with_every_view_off() -> (Reconstruction, Reconstruction, BTreeMap<ViewId, ImageF32>) {
-        let (mut rec, rendered) = scene_with_points(SceneKind::Room, 6, 40);
+        scene_with_every_view_off(SceneKind::Room)
+    }
+
+    /// Six views of `kind`, each rotated by its own 0.6° or so about the world origin (the scene's
+    /// centre, as `bench_refine --init noisy` does), with the true reconstruction and the images.
+    fn scene_with_every_view_off(
+        kind: SceneKind,
+    ) -> (Reconstruction, Reconstruction, BTreeMap<ViewId, ImageF32>) {
+        let (mut rec, rendered) = scene_with_points(kind, 6, 40);
         let images = images_by_view(&rendered);
         let truth = rec.clone();
         let mut rng = sfm_core::rng::Rng::new(11);
@@ -928,6 +936,42 @@ pub(crate) mod tests {
         // Measured 0.733 -> 0.575 deg; the untrained subnet of lite.safetensors: 0.733 -> 0.747.
         assert!(
             after < 0.88 * before,
+            "pair rotation {before} -> {after} deg"
+        );
+    }
+
+    /// The pose subnet with its rotation hypotheses about the median depth (`PoseNetConfig::pivot`,
+    /// `weights/lite-pivot-pose.safetensors`) corrects a facade's views, each off by a rotation about the
+    /// scene's centre, per frame.
+    #[test]
+    fn the_pivot_pose_subnet_corrects_views_off_by_a_turn_about_the_scene_per_frame() {
+        let (rec, truth, images) = scene_with_every_view_off(SceneKind::Facade);
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("weights")
+            .join("lite-pivot-pose.safetensors");
+        let (nets, _) = Networks::load(&path, &candle_core::Device::Cpu).unwrap();
+        assert!(nets.config.pose.pivot);
+        let aggregator = Aggregator::Learned {
+            nets: &nets,
+            pose: true,
+        };
+        let options = RefineOptions {
+            iterations: 2,
+            ..RefineOptions::default()
+        };
+        let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
+        let pair_rotation = |r: &Reconstruction| {
+            sfm_core::alignment::median(
+                &sfm_core::alignment::pose_errors(r, &truth).pair_rotation_deg,
+            )
+        };
+        let (before, after) = (pair_rotation(&rec), pair_rotation(&out.reconstruction));
+        eprintln!("pair rotation {before} -> {after}");
+        // Measured 0.740 -> 0.380 deg. Turning about the camera, the pair-trained subnet
+        // (`lite-pair-pose.safetensors`) gives 0.625, and one trained as this one, on the same samples
+        // but without the pivot, 0.687.
+        assert!(
+            after < 0.65 * before,
             "pair rotation {before} -> {after} deg"
         );
     }

@@ -618,7 +618,7 @@ pub(crate) mod tests {
             (p.x / p.z, p.y / p.z)
         };
         let (mut compared, mut worst) = (0, 0.0f32);
-        for i in 0..h * w {
+        for (i, &got) in scores.iter().enumerate() {
             let (x, y) = (i % w, i / w);
             if x < radius || y < radius || x + radius >= w || y + radius >= h {
                 continue;
@@ -633,7 +633,6 @@ pub(crate) mod tests {
                     sample(&source, w, h, u, v)
                 })
                 .collect();
-            let got = scores[i];
             let Some(warped) = warped.into_iter().collect::<Option<Vec<f32>>>() else {
                 // f32 may keep a sample a hair inside where f64 puts it outside.
                 continue;
