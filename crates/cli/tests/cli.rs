@@ -502,4 +502,19 @@ fn the_learned_refiner_runs_with_the_embedded_weights() {
     let o = sfm(&args);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("--min-confidence"), "{}", stderr(&o));
+    // A file with a trained pose subnet: like the classical search, it runs only where poses are
+    // refined (known poses), so our SfM's poses are kept.
+    let pivot = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../deepsfm/weights/lite-pivot-pose.safetensors");
+    args.truncate(args.len() - 2);
+    args.extend(["--weights", pivot.to_str().unwrap()]);
+    let o = sfm(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let trained: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        trained["refinement"][1]["median_rotation_change_deg"].as_f64(),
+        Some(0.0),
+        "{trained}"
+    );
 }
