@@ -855,10 +855,6 @@ pub(crate) mod tests {
 
     /// A rendered room of 6 views, each turned by its own error of about 0.6°: the turned model, the
     /// truth and the images.
-    fn room_with_every_view_off() -> (Reconstruction, Reconstruction, BTreeMap<ViewId, ImageF32>) {
-        scene_with_every_view_off(SceneKind::Room)
-    }
-
     /// Six views of `kind`, each rotated by its own 0.6° or so about the world origin (the scene's
     /// centre, as `bench_refine --init noisy` does), with the true reconstruction and the images.
     fn scene_with_every_view_off(
@@ -883,7 +879,7 @@ pub(crate) mod tests {
     /// mean of their errors; averaging the pair searches over the view graph goes further.
     #[test]
     fn averaging_the_pair_searches_corrects_views_that_are_all_off() {
-        let (rec, truth, images) = room_with_every_view_off();
+        let (rec, truth, images) = scene_with_every_view_off(SceneKind::Room);
         let error = |pose_averaging: Option<PoseAveragingOptions>| {
             let options = RefineOptions {
                 iterations: 2,
@@ -907,22 +903,28 @@ pub(crate) mod tests {
         );
     }
 
-    /// The pose subnet trained per pair (`weights/lite-pair-pose.safetensors`, `train --pose-pair`),
-    /// run on each pair and averaged over the view graph, corrects views that are all off.
-    #[test]
-    fn the_pair_trained_pose_subnet_averaged_corrects_views_that_are_all_off() {
-        let (rec, truth, images) = room_with_every_view_off();
+    /// The median pair rotation (degrees) before and after 2 learned iterations, pose subnet on, with
+    /// the shipped weights file `file` (whose pose subnet turns about the pivot or not, as `pivot`
+    /// says) on six views of `kind` that are all off.
+    fn shipped_pose_subnet_pair_rotation(
+        kind: SceneKind,
+        file: &str,
+        pivot: bool,
+        pose_averaging: Option<PoseAveragingOptions>,
+    ) -> (f64, f64) {
+        let (rec, truth, images) = scene_with_every_view_off(kind);
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("weights")
-            .join("lite-pair-pose.safetensors");
+            .join(file);
         let (nets, _) = Networks::load(&path, &candle_core::Device::Cpu).unwrap();
+        assert_eq!(nets.config.pose.pivot, pivot, "{file}");
         let aggregator = Aggregator::Learned {
             nets: &nets,
             pose: true,
         };
         let options = RefineOptions {
             iterations: 2,
-            pose_averaging: Some(PoseAveragingOptions::default()),
+            pose_averaging,
             ..RefineOptions::default()
         };
         let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
@@ -932,7 +934,20 @@ pub(crate) mod tests {
             )
         };
         let (before, after) = (pair_rotation(&rec), pair_rotation(&out.reconstruction));
-        eprintln!("pair rotation {before} -> {after}");
+        eprintln!("{file}: pair rotation {before} -> {after}");
+        (before, after)
+    }
+
+    /// The pose subnet trained per pair (`weights/lite-pair-pose.safetensors`, `train --pose-pair`),
+    /// run on each pair and averaged over the view graph, corrects views that are all off.
+    #[test]
+    fn the_pair_trained_pose_subnet_averaged_corrects_views_that_are_all_off() {
+        let (before, after) = shipped_pose_subnet_pair_rotation(
+            SceneKind::Room,
+            "lite-pair-pose.safetensors",
+            false,
+            Some(PoseAveragingOptions::default()),
+        );
         // Measured 0.733 -> 0.575 deg; the untrained subnet of lite.safetensors: 0.733 -> 0.747.
         assert!(
             after < 0.88 * before,
@@ -945,28 +960,12 @@ pub(crate) mod tests {
     /// scene's centre, per frame.
     #[test]
     fn the_pivot_pose_subnet_corrects_views_off_by_a_turn_about_the_scene_per_frame() {
-        let (rec, truth, images) = scene_with_every_view_off(SceneKind::Facade);
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("weights")
-            .join("lite-pivot-pose.safetensors");
-        let (nets, _) = Networks::load(&path, &candle_core::Device::Cpu).unwrap();
-        assert!(nets.config.pose.pivot);
-        let aggregator = Aggregator::Learned {
-            nets: &nets,
-            pose: true,
-        };
-        let options = RefineOptions {
-            iterations: 2,
-            ..RefineOptions::default()
-        };
-        let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
-        let pair_rotation = |r: &Reconstruction| {
-            sfm_core::alignment::median(
-                &sfm_core::alignment::pose_errors(r, &truth).pair_rotation_deg,
-            )
-        };
-        let (before, after) = (pair_rotation(&rec), pair_rotation(&out.reconstruction));
-        eprintln!("pair rotation {before} -> {after}");
+        let (before, after) = shipped_pose_subnet_pair_rotation(
+            SceneKind::Facade,
+            "lite-pivot-pose.safetensors",
+            true,
+            None,
+        );
         // Measured 0.740 -> 0.380 deg. Turning about the camera, the pair-trained subnet
         // (`lite-pair-pose.safetensors`) gives 0.625, and one trained as this one, on the same samples
         // but without the pivot, 0.687.

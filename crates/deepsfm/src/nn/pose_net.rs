@@ -184,20 +184,19 @@ pub struct PoseNetOutput {
     pub correction: PoseCorrection,
 }
 
-/// The median of a tensor's positive values (0 when there are none).
-fn median_positive(t: &Tensor) -> Result<f64> {
-    let mut v: Vec<f32> = t
-        .flatten_all()?
-        .to_vec1::<f32>()?
-        .into_iter()
-        .filter(|x| *x > 0.0)
+/// The (upper) median of the positive, finite values (0 when there are none): the pivot's depth.
+pub(crate) fn median_positive(values: &[f32]) -> f64 {
+    let mut v: Vec<f32> = values
+        .iter()
+        .copied()
+        .filter(|x| *x > 0.0 && x.is_finite())
         .collect();
     if v.is_empty() {
-        return Ok(0.0);
+        return 0.0;
     }
     let mid = v.len() / 2;
     let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
-    Ok(f64::from(*m))
+    f64::from(*m)
 }
 
 struct Branch {
@@ -462,7 +461,11 @@ impl PoseNet {
             .map(|t| t * tau)
             .collect();
         let pivot = if cfg.pivot {
-            Vector3::new(0.0, 0.0, median_positive(ref_depth)?)
+            Vector3::new(
+                0.0,
+                0.0,
+                median_positive(&ref_depth.flatten_all()?.to_vec1::<f32>()?),
+            )
         } else {
             Vector3::zeros()
         };

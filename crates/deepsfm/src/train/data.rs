@@ -19,7 +19,7 @@ use crate::cost_volume::{
 };
 use crate::error::{Error, Result};
 use crate::frame::{widened_percentile_range, Frame};
-use crate::nn::pose_net::{euler_sxyz, matrix_to_sxyz};
+use crate::nn::pose_net::{euler_sxyz, matrix_to_sxyz, median_positive};
 use crate::nn::{PoseCorrection, RelPose};
 
 /// How the initial state is perturbed.
@@ -442,22 +442,6 @@ fn near_depth(depth: &DepthMap) -> Option<f64> {
     Some(f64::from(v[v.len() / 50]) * 0.8)
 }
 
-/// The median of a depth map's valid depths (0 without any).
-fn median_depth(depth: &DepthMap) -> f64 {
-    let mut v: Vec<f32> = depth
-        .depth
-        .iter()
-        .copied()
-        .filter(|d| *d > 0.0 && d.is_finite())
-        .collect();
-    if v.is_empty() {
-        return 0.0;
-    }
-    let mid = v.len() / 2;
-    let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
-    f64::from(*m)
-}
-
 /// Renders sample `seed`.
 ///
 /// # Errors
@@ -533,7 +517,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
     if noise.pivot_fraction > 0.0
         && Rng::derive(seed, PIVOT_STREAM).uniform() < noise.pivot_fraction
     {
-        let pivot = Vector3::new(0.0, 0.0, median_depth(&rendered[0].depth) / scale);
+        let pivot = Vector3::new(0.0, 0.0, median_positive(&rendered[0].depth.depth) / scale);
         correction.translation += PoseCorrection::about(correction.angles, &pivot).translation;
     }
     // T_init = T_gt·ΔT, so that T_init·ΔT⁻¹ = T_gt; plus independent source noise.
