@@ -109,7 +109,8 @@ fn known_poses_a_degree_off_are_refined_unless_held() {
     eprintln!("{before:?}\n{sparse:?}\n{after:?}");
     assert_eq!(after.registration_rate, 1.0);
     // Bundle adjustment on the tracks (sparse/), then the refine stage's pose search (refined/). Measured:
-    // rotation 0.757 -> 0.076 -> 0.074 deg, pair translation direction 1.479 -> 0.496 -> 0.490 deg.
+    // rotation 0.757 -> 0.076 -> 0.063 deg, pair translation direction 1.479 -> 0.496 -> 0.220 deg
+    // (2026-12-24).
     assert!(
         after.rotation_median_deg < 0.15 * before.rotation_median_deg
             && after.pair_translation_median_deg < 0.45 * before.pair_translation_median_deg,
@@ -137,6 +138,9 @@ fn known_poses_a_degree_off_are_refined_unless_held() {
         poses: Some(json),
         fixed_poses: true,
         workspace: Some(out.path().join("held.sfm")),
+        // One iteration: the refine stage runs, and holds the poses whatever the count.
+        iterations: Some(1),
+        outputs: vec![out.path().join("held.ply")],
         ..opts
     };
     let run = reconstruct(&data.join("images"), &held).unwrap();

@@ -839,13 +839,15 @@ pub(crate) mod tests {
                 .unwrap()
                 .rotation_angle_deg_to(&truth)
         };
+        // Held: one iteration shows it.
         let fixed = RefineOptions {
-            iterations: 2,
+            iterations: 1,
             ..RefineOptions::default()
         };
         let before = turned.rotation_angle_deg_to(&truth);
         assert!((error(&fixed) - before).abs() < 1e-9);
         let refined = error(&RefineOptions {
+            iterations: 2,
             pose: Some(PoseSearchOptions::default()),
             ..fixed
         });
@@ -882,7 +884,7 @@ pub(crate) mod tests {
         let (rec, truth, images) = scene_with_every_view_off(SceneKind::Room);
         let error = |pose_averaging: Option<PoseAveragingOptions>| {
             let options = RefineOptions {
-                iterations: 2,
+                iterations: 1,
                 pose: Some(PoseSearchOptions::default()),
                 pose_averaging,
                 ..RefineOptions::default()
@@ -896,7 +898,9 @@ pub(crate) mod tests {
             &sfm_core::alignment::pose_errors(&rec, &truth).pair_rotation_deg,
         );
         let (per_frame, averaged) = (error(None), error(Some(PoseAveragingOptions::default())));
-        // Measured: pair rotation median 0.733 -> 0.628 deg per frame, 0.429 averaged.
+        eprintln!("pair rotation {before} -> per frame {per_frame}, averaged {averaged}");
+        // Measured after one iteration: pair rotation median 0.733 -> 0.711 deg per frame, 0.523 averaged
+        // (after two: 0.628, 0.429).
         assert!(
             averaged < 0.8 * per_frame,
             "{before} -> per frame {per_frame}, averaged {averaged}"
