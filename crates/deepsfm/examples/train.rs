@@ -4,12 +4,13 @@
 //!         [--config lite] [--net both|depth|pose] [--steps 5000] [--lr 1e-3] [--seed 1] \
 //!         [--checkpoint-every 100] [--validate-every 250] [--resume] [--repeat-sample] [--pose-noise R,T]
 //!         [--log-range X] [--depth-sigma X] [--source-rotation RAD] [--init perturbed|sweep] [--huber-beta X]
-//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose [--sources-at-init-pose]] [--pose-pair] [--pose-pivot] [--pivot-noise F] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
+//!         [--zncc-radius R] [--zncc-window follows|fronto|slanted] [--align-cost] [--pose-zncc-radius R] [--pose-rounds N] [--pose-depth-from WEIGHTS[,PASSES]] [--sweep-at-init-pose [--sources-at-init-pose]] [--pose-pair] [--pose-pivot] [--pivot-noise F] [--settled F] [--size WxH] [--focal LO,HI] [--unroll P] [--unroll-passes N] [--precise F[,SIGMA]] [--from WEIGHTS]
 //!
 //! `--pose-pair` trains the pose steps on one reference–source pair with the correction relative to that
 //! source's initial pose (`DataOptions::pose_pair`). `--pose-pivot` turns the rotation hypotheses about the
 //! point at the reference's median depth (`PoseNetConfig::pivot`); `--pivot-noise F` turns that fraction of
-//! the samples' reference errors about that point (`InitNoise::pivot_fraction`). `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
+//! the samples' reference errors about that point (`InitNoise::pivot_fraction`); `--settled F` scales that
+//! fraction's pose errors down by 0.02–0.3, the grid kept (`InitNoise::settled_fraction`). `--repeat-sample` trains on one sample over and over (a check that the net can fit it at all).
 //! `--pose-noise R,T` draws the reference corrections within ±R rad per axis and ±T·‖t‖ and sets the pose
 //! net's hypothesis grid to the same range (default 0.02,0.1 with the lite grid). `--init sweep` takes the
 //! initial depths from the refinement's plane sweep instead of the perturbed truth; `--huber-beta` sets the
@@ -126,6 +127,7 @@ const OPTIONS: &[&str] = &[
     "--net",
     "--out",
     "--pivot-noise",
+    "--settled",
     "--pose-noise",
     "--pose-pair",
     "--pose-pivot",
@@ -245,6 +247,10 @@ fn main() {
     }
     if let Some(s) = get("--pivot-noise") {
         options.data.noise.pivot_fraction = s.parse().expect("--pivot-noise F");
+    }
+    if let Some(s) = get("--settled") {
+        // That fraction of samples with their pose errors scaled down, the grid not (`InitNoise::settled_fraction`).
+        options.data.noise.settled_fraction = s.parse().expect("--settled F");
     }
     if let Some(s) = get("--pose-zncc-radius") {
         options.config.pose.zncc_radius = s.parse().expect("--pose-zncc-radius R");

@@ -76,7 +76,16 @@ pub struct InitNoise {
     /// benchmark gives an orbit (each view rotated about the world origin, the object).
     #[serde(default)]
     pub pivot_fraction: f64,
+    /// Fraction of samples (default 0) whose pose errors, the reference's correction and the sources' own,
+    /// are scaled down by a factor log-uniform in [`SETTLED_SCALES`] while the net's grid keeps its pass's
+    /// scale: poses already nearly right, as bundle-adjusted ones are (our SfM's rotations are 0.01–0.09°
+    /// off), which a pass must leave where they are.
+    #[serde(default)]
+    pub settled_fraction: f64,
 }
+
+/// The range of the error scale of [`InitNoise::settled_fraction`]'s samples.
+pub const SETTLED_SCALES: (f64, f64) = (0.02, 0.3);
 
 fn default_pose_rounds() -> usize {
     1
@@ -114,6 +123,7 @@ impl Default for InitNoise {
             precise_sigma: default_precise_sigma(),
             pose_rounds: default_pose_rounds(),
             pivot_fraction: 0.0,
+            settled_fraction: 0.0,
         }
     }
 }
@@ -337,6 +347,8 @@ const PRECISE_STREAM: u64 = 0x0070_7265_6369_7365;
 const ROUND_STREAM: u64 = 0x0072_6f75_6e64;
 /// The random stream of [`InitNoise::pivot_fraction`] ("pivot").
 const PIVOT_STREAM: u64 = 0x0070_6976_6f74;
+/// The random stream of [`InitNoise::settled_fraction`] ("settle").
+const SETTLED_STREAM: u64 = 0x7365_7474_6c65;
 
 /// `swept`'s valid pixels set to `truth` times a smooth error of standard deviation `sigma`; its holes,
 /// and pixels without a true depth, are holes.
@@ -509,9 +521,17 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
     } else {
         1.0
     };
+    // The errors' scale: the grid's, or less for a settled sample (its own stream, as below).
+    let mut settle = Rng::derive(seed, SETTLED_STREAM);
+    let error_scale = if noise.settled_fraction > 0.0 && settle.uniform() < noise.settled_fraction {
+        let (lo, hi) = SETTLED_SCALES;
+        grid_scale * (lo.ln() + settle.uniform() * (hi / lo).ln()).exp()
+    } else {
+        grid_scale
+    };
     let mut correction = PoseCorrection {
-        angles: unif(&mut rng, noise.reference_rotation * grid_scale),
-        translation: unif(&mut rng, noise.reference_translation * grid_scale) * tau,
+        angles: unif(&mut rng, noise.reference_rotation * error_scale),
+        translation: unif(&mut rng, noise.reference_translation * error_scale) * tau,
     };
     // Its own stream, so that samples without it are unchanged.
     if noise.pivot_fraction > 0.0
@@ -526,7 +546,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
             (noise.source_rotation.ln() + rng.uniform() * (hi / noise.source_rotation).ln()).exp()
         }
         _ => noise.source_rotation,
-    } * grid_scale;
+    } * error_scale;
     let source_errors: Vec<Matrix3<f64>> = gt_poses
         .iter()
         .map(|_| euler_sxyz(&unif(&mut rng, source_rotation)))
@@ -713,6 +733,35 @@ mod tests {
         assert!(scales
             .iter()
             .all(|&(k, s)| (-2..=0).contains(&k) && (s - 3f64.powi(k)).abs() < 1e-12));
+    }
+
+    #[test]
+    fn a_settled_sample_has_smaller_errors_on_the_same_grid() {
+        let with = |settled_fraction| DataOptions {
+            noise: InitNoise {
+                settled_fraction,
+                ..InitNoise::default()
+            },
+            ..DataOptions::default()
+        };
+        let (plain, half) = (with(0.0), with(0.5));
+        let mut settled = 0;
+        for i in 0..8 {
+            let seed = training_seed(5, i);
+            let a = make_sample(seed, &plain, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+            let b = make_sample(seed, &half, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(b.grid_scale, 1.0);
+            // The same draws, scaled by one factor in the settled range or not at all.
+            let f = b.correction.angles.norm() / a.correction.angles.norm();
+            assert!((a.correction.angles * f - b.correction.angles).norm() < 1e-12);
+            assert!((a.correction.translation * f - b.correction.translation).norm() < 1e-12);
+            if (f - 1.0).abs() > 1e-9 {
+                let (lo, hi) = SETTLED_SCALES;
+                assert!((lo..=hi).contains(&f), "scale {f}");
+                settled += 1;
+            }
+        }
+        assert!((1..8).contains(&settled), "{settled} of 8 settled");
     }
 
     #[test]
