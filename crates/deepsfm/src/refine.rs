@@ -907,9 +907,9 @@ pub(crate) mod tests {
         );
     }
 
-    /// The median pair rotation (degrees) before and after 2 learned iterations, pose subnet on, with
-    /// the shipped weights file `file` (whose pose subnet turns about the pivot or not, as `pivot`
-    /// says) on six views of `kind` that are all off.
+    /// The median pair rotation (degrees) before and after 2 learned iterations at 192x144, pose subnet
+    /// on, with the shipped weights file `file` (whose pose subnet turns about the pivot or not, as
+    /// `pivot` says) on six views of `kind` that are all off.
     fn shipped_pose_subnet_pair_rotation(
         kind: SceneKind,
         file: &str,
@@ -927,6 +927,7 @@ pub(crate) mod tests {
             pose: true,
         };
         let options = RefineOptions {
+            max_size: 192,
             iterations: 2,
             pose_averaging,
             ..RefineOptions::default()
@@ -952,9 +953,10 @@ pub(crate) mod tests {
             false,
             Some(PoseAveragingOptions::default()),
         );
-        // Measured 0.733 -> 0.575 deg; the untrained subnet of lite.safetensors: 0.733 -> 0.747.
+        // Measured 0.733 -> 0.510 deg (at 320x240: 0.575; the untrained subnet of lite.safetensors there
+        // 0.747).
         assert!(
-            after < 0.88 * before,
+            after < 0.8 * before,
             "pair rotation {before} -> {after} deg"
         );
     }
@@ -970,9 +972,9 @@ pub(crate) mod tests {
             true,
             None,
         );
-        // Measured 0.740 -> 0.380 deg. Turning about the camera, the pair-trained subnet
-        // (`lite-pair-pose.safetensors`) gives 0.625, and one trained as this one, on the same samples
-        // but without the pivot, 0.687.
+        // Measured 0.740 -> 0.379 deg (at 320x240: 0.380; there, turning about the camera, the
+        // pair-trained subnet `lite-pair-pose.safetensors` gave 0.625, and one trained as this one, on
+        // the same samples but without the pivot, 0.687).
         assert!(
             after < 0.65 * before,
             "pair rotation {before} -> {after} deg"
@@ -1049,6 +1051,7 @@ pub(crate) mod tests {
         // hypotheses, centred on iteration 1's output, reach only the bound).
         let largest_change = |learned_max_log_change: f32| {
             let options = RefineOptions {
+                max_size: 192,
                 iterations: 3,
                 keep_history: true,
                 learned_max_log_change,
@@ -1066,6 +1069,7 @@ pub(crate) mod tests {
             largest
         };
         let bound = RefineOptions::default().learned_max_log_change;
+        // Measured at 192x144: bounded 0.100, free 0.489.
         let (bounded, free) = (largest_change(bound), largest_change(f32::INFINITY));
         eprintln!("largest log change: bounded {bounded}, free {free}");
         assert!(bounded <= bound + 1e-6, "{bounded} > {bound}");
