@@ -855,8 +855,6 @@ pub(crate) mod tests {
         assert!(refined < 0.7 * before, "{before} -> {refined} deg");
     }
 
-    /// A rendered room of 6 views, each turned by its own error of about 0.6°: the turned model, the
-    /// truth and the images.
     /// Six views of `kind`, each rotated by its own 0.6° or so about the world origin (the scene's
     /// centre, as `bench_refine --init noisy` does), with the true reconstruction and the images.
     fn scene_with_every_view_off(

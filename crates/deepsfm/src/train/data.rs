@@ -454,6 +454,11 @@ fn near_depth(depth: &DepthMap) -> Option<f64> {
     Some(f64::from(v[v.len() / 50]) * 0.8)
 }
 
+/// A draw log-uniform between `lo` and `hi` (both positive).
+fn log_uniform(rng: &mut Rng, lo: f64, hi: f64) -> f64 {
+    (lo.ln() + rng.uniform() * (hi / lo).ln()).exp()
+}
+
 /// Renders sample `seed`.
 ///
 /// # Errors
@@ -525,7 +530,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
     let mut settle = Rng::derive(seed, SETTLED_STREAM);
     let error_scale = if noise.settled_fraction > 0.0 && settle.uniform() < noise.settled_fraction {
         let (lo, hi) = SETTLED_SCALES;
-        grid_scale * (lo.ln() + settle.uniform() * (hi / lo).ln()).exp()
+        grid_scale * log_uniform(&mut settle, lo, hi)
     } else {
         grid_scale
     };
@@ -543,7 +548,7 @@ pub fn make_sample(seed: u64, options: &DataOptions, device: &Device) -> Result<
     // T_init = T_gt·ΔT, so that T_init·ΔT⁻¹ = T_gt; plus independent source noise.
     let source_rotation = match noise.source_rotation_max {
         Some(hi) if hi > noise.source_rotation && noise.source_rotation > 0.0 => {
-            (noise.source_rotation.ln() + rng.uniform() * (hi / noise.source_rotation).ln()).exp()
+            log_uniform(&mut rng, noise.source_rotation, hi)
         }
         _ => noise.source_rotation,
     } * error_scale;
