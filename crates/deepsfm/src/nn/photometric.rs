@@ -94,63 +94,149 @@ impl<'a> Reference<'a> {
         }
     }
 
-    /// One hypothesis: every pixel i warped at depth `depth(i)` with `pose`, its window's pixels at
-    /// their own depths; the ZNCC into `slice` (0 where the window leaves the source or is flat).
+    /// One hypothesis: every pixel i warped at depth `depth(i)` with `pose` into the source (`pairs`: its
+    /// pixels with their right neighbours, [`neighbour_pairs`]), its window's pixels at their own depths;
+    /// the ZNCC into `slice` (0 where the window leaves the source or is flat; `slice` holds zeros on
+    /// entry; no evidence in an image under 2 pixels wide or high).
+    ///
+    /// Streams the image row by row: each warped row's four planes (warped value, valid, square, product
+    /// with the reference) are summed over the window's width into a ring of the last 2r + 2 rows, and
+    /// running column sums over that ring give every window's sums, so the work stays in a few
+    /// kilobytes and every pass but the warp runs over contiguous rows.
     fn score(
         &self,
-        source: &[f32],
+        pairs: &[[f32; 2]],
         k: &Matrix3<f64>,
         pose: &RelPose,
         depth: impl Fn(usize) -> f32,
         slice: &mut [f32],
     ) {
         let (h, w) = self.size;
-        let n = h * w;
+        let r = self.radius;
+        if h < 2 || w < 2 {
+            return;
+        }
         // Pixel (x, y) at depth z lands at z·(M·(x, y, 1)) + K·t, M = K·R·K⁻¹ (in f32: a thousandth of
         // a pixel at most, far below the bilinear sample's resolution).
         let m = (k * pose.r * self.kinv).cast::<f32>();
         let kt = (k * pose.t).cast::<f32>();
         let (wmax, hmax) = ((w - 1) as f32, (h - 1) as f32);
-        let mut warped = vec![0.0f32; n];
-        let mut valid = vec![0.0f32; n];
+        let (xmax, ymax) = ((w - 2) as f32, (h - 2) as f32);
+        let slots = 2 * r + 2;
+        // Planes: warped, valid, warped², warped·reference; `ring[(plane·slots + slot)·w + x]`.
+        let mut raw = vec![0.0f32; 4 * w];
+        let mut ring = vec![0.0f32; 4 * slots * w];
+        let mut acc = vec![0.0f32; 4 * w];
+        let (mut cell, mut fx, mut fy) = (vec![0u32; w], vec![0.0f32; w], vec![0.0f32; w]);
+        let (mut top, mut bottom) = (vec![[0.0f32; 2]; w], vec![[0.0f32; 2]; w]);
+        let count_x: Vec<f32> = (0..w)
+            .map(|x| ((x + r).min(w - 1) + 1 - x.saturating_sub(r)) as f32)
+            .collect();
+        let mut added = 0;
         for y in 0..h {
-            let row = m * Vector3::new(0.0, y as f32, 1.0);
+            let last = (y + r).min(h - 1);
+            while added <= last {
+                let yr = added;
+                let (warped, rest) = raw.split_at_mut(w);
+                let (valid, rest) = rest.split_at_mut(w);
+                let (ww, rw) = rest.split_at_mut(w);
+                let row = m * Vector3::new(0.0, yr as f32, 1.0);
+                let gray = &self.gray[yr * w..][..w];
+                // Three passes, so that the first and last vectorise: the bilinear cells, the loads,
+                // the blends.
+                for x in 0..w {
+                    let z = depth(yr * w + x);
+                    let xf = x as f32;
+                    let pz = z * (row.z + m[(2, 0)] * xf) + kt.z;
+                    let inv = 1.0 / pz;
+                    let u = (z * (row.x + m[(0, 0)] * xf) + kt.x) * inv;
+                    let v = (z * (row.y + m[(1, 0)] * xf) + kt.y) * inv;
+                    let inside =
+                        z > 0.0 && pz > 1e-9 && u >= 0.0 && v >= 0.0 && u <= wmax && v <= hmax;
+                    let (uu, vv) = if inside { (u, v) } else { (0.0, 0.0) };
+                    let (x0, y0) = (uu.floor().min(xmax), vv.floor().min(ymax));
+                    cell[x] = small_index(y0) * w as u32 + small_index(x0);
+                    fx[x] = uu - x0;
+                    fy[x] = vv - y0;
+                    valid[x] = if inside { 1.0 } else { 0.0 };
+                }
+                for x in 0..w {
+                    let i = cell[x] as usize;
+                    (top[x], bottom[x]) = (pairs[i], pairs[i + w]);
+                }
+                for x in 0..w {
+                    let ([a, b], [c, d]) = (top[x], bottom[x]);
+                    let s = ((a + (b - a) * fx[x]) * (1.0 - fy[x]) + (c + (d - c) * fx[x]) * fy[x])
+                        * valid[x];
+                    warped[x] = s;
+                    ww[x] = s * s;
+                    rw[x] = s * gray[x];
+                }
+                let slot = yr % slots;
+                for p in 0..4 {
+                    let out = &mut ring[(p * slots + slot) * w..][..w];
+                    row_window_sums(&raw[p * w..][..w], r, out);
+                    for (a, v) in acc[p * w..][..w].iter_mut().zip(out.iter()) {
+                        *a += v;
+                    }
+                }
+                added += 1;
+            }
+            if y > r {
+                let slot = (y - r - 1) % slots;
+                for p in 0..4 {
+                    let old = &ring[(p * slots + slot) * w..][..w];
+                    for (a, v) in acc[p * w..][..w].iter_mut().zip(old) {
+                        *a -= v;
+                    }
+                }
+            }
+            let count_y = (last + 1 - y.saturating_sub(r)) as f32;
+            let (sw, rest) = acc.split_at(w);
+            let (sv, rest) = rest.split_at(w);
+            let (sww, srw) = rest.split_at(w);
+            let (mean_r, var_r) = (&self.mean[y * w..][..w], &self.var[y * w..][..w]);
+            let out = &mut slice[y * w..][..w];
+            // Branch-free, so that it vectorises.
             for x in 0..w {
-                let i = y * w + x;
-                let z = depth(i);
-                let xf = x as f32;
-                let pz = z * (row.z + m[(2, 0)] * xf) + kt.z;
-                if !(z > 0.0 && pz > 1e-9) {
-                    continue;
-                }
-                let u = (z * (row.x + m[(0, 0)] * xf) + kt.x) / pz;
-                let v = (z * (row.y + m[(1, 0)] * xf) + kt.y) / pz;
-                if !(u >= 0.0 && v >= 0.0 && u <= wmax && v <= hmax) {
-                    continue;
-                }
-                let (x0, y0) = (u as usize, v as usize);
-                let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-                let (fx, fy) = (u - x0 as f32, v - y0 as f32);
-                let top = source[y0 * w + x0] * (1.0 - fx) + source[y0 * w + x1] * fx;
-                let bottom = source[y1 * w + x0] * (1.0 - fx) + source[y1 * w + x1] * fx;
-                warped[i] = top * (1.0 - fy) + bottom * fy;
-                valid[i] = 1.0;
+                let count = count_x[x] * count_y;
+                let inv = 1.0 / count;
+                let mean_w = sw[x] * inv;
+                let var_w = (sww[x] * inv - mean_w * mean_w).max(0.0);
+                let denom = var_r[x] * var_w;
+                let score = ((srw[x] * inv - mean_r[x] * mean_w) / denom.max(1e-10).sqrt())
+                    .clamp(-1.0, 1.0);
+                let whole = sv[x] >= count - 0.5 && denom >= 1e-10;
+                out[x] = if whole { score } else { 0.0 };
             }
         }
-        let mut ww: Vec<f32> = warped.iter().map(|v| v * v).collect();
-        let mut rw: Vec<f32> = warped.iter().zip(self.gray).map(|(a, b)| a * b).collect();
-        let mut scratch = vec![0.0f32; n];
-        for plane in [&mut warped, &mut valid, &mut ww, &mut rw] {
-            box_mean(plane, w, h, self.radius, &mut scratch);
+    }
+}
+
+/// Per pixel of `row`, the sum over the 2r + 1 pixels about it (clipped at the ends) into `out`.
+fn row_window_sums(row: &[f32], r: usize, out: &mut [f32]) {
+    let w = row.len();
+    let direct = |x: usize| {
+        row[x.saturating_sub(r)..=(x + r).min(w - 1)]
+            .iter()
+            .sum::<f32>()
+    };
+    if w <= 2 * r {
+        for (x, o) in out.iter_mut().enumerate() {
+            *o = direct(x);
         }
-        for i in 0..n {
-            let var_w = (ww[i] - warped[i] * warped[i]).max(0.0);
-            let denom = self.var[i] * var_w;
-            if valid[i] < 0.999 || denom < 1e-10 {
-                continue;
-            }
-            slice[i] = ((rw[i] - self.mean[i] * warped[i]) / denom.sqrt()).clamp(-1.0, 1.0);
+        return;
+    }
+    // The interior as 2r + 1 shifted contiguous adds, which vectorise.
+    let inner = &mut out[r..w - r];
+    inner.copy_from_slice(&row[..w - 2 * r]);
+    for shift in 1..=2 * r {
+        for (o, v) in inner.iter_mut().zip(&row[shift..][..w - 2 * r]) {
+            *o += v;
         }
+    }
+    for x in (0..r).chain(w - r..w) {
+        out[x] = direct(x);
     }
 }
 
@@ -198,11 +284,12 @@ pub fn zncc_volume(
         ZnccWindow::FollowsDepth => {}
     }
     let r = Reference::new(reference, (h, w), k, radius);
+    let pairs = neighbour_pairs(source);
     let mut out = vec![0.0f32; factors.len() * n];
     out.par_chunks_mut(n)
         .zip(factors.par_iter())
         .for_each(|(slice, &factor)| {
-            r.score(source, k, pose, |i| centre[i] * factor as f32, slice);
+            r.score(&pairs, k, pose, |i| centre[i] * factor as f32, slice);
         });
     out
 }
@@ -450,11 +537,12 @@ pub fn zncc_pose_volume(
 ) -> Vec<f32> {
     let n = h * w;
     let r = Reference::new(reference, (h, w), k, radius);
+    let pairs = neighbour_pairs(source);
     let mut out = vec![0.0f32; poses.len() * n];
     out.par_chunks_mut(n)
         .zip(poses.par_iter())
         .for_each(|(slice, pose)| {
-            r.score(source, k, pose, |i| depth[i], slice);
+            r.score(&pairs, k, pose, |i| depth[i], slice);
         });
     out
 }
@@ -618,13 +706,16 @@ pub(crate) mod tests {
             (p.x / p.z, p.y / p.z)
         };
         let (mut compared, mut worst) = (0, 0.0f32);
+        let mut border = 0;
         for (i, &got) in scores.iter().enumerate() {
             let (x, y) = (i % w, i / w);
-            if x < radius || y < radius || x + radius >= w || y + radius >= h {
-                continue;
-            }
-            let window: Vec<usize> = (y - radius..=y + radius)
-                .flat_map(|qy| (x - radius..=x + radius).map(move |qx| qy * w + qx))
+            // Windows are clipped at the image's border.
+            let (xs, ys) = (
+                x.saturating_sub(radius)..=(x + radius).min(w - 1),
+                y.saturating_sub(radius)..=(y + radius).min(h - 1),
+            );
+            let window: Vec<usize> = ys
+                .flat_map(|qy| xs.clone().map(move |qx| qy * w + qx))
                 .collect();
             let warped: Vec<Option<f32>> = window
                 .iter()
@@ -639,9 +730,14 @@ pub(crate) mod tests {
             };
             let own: Vec<f32> = window.iter().map(|&j| reference[j]).collect();
             compared += 1;
+            border += usize::from(window.len() < 49);
             worst = worst.max((got - direct_zncc(&own, &warped)).abs());
         }
         assert!(compared > 800, "only {compared} scores compared");
+        assert!(
+            border > 50,
+            "only {border} clipped windows of {compared} compared"
+        );
         assert!(worst < 1e-3, "largest difference {worst}");
     }
 
