@@ -227,7 +227,18 @@ pub fn conv_unfold_chunked(
     // tap is unfolded and one product does the chunk (one output slice: the same columns, one product
     // instead of kd smaller ones).
     let split = kd > 1 && slices_fit > kd;
-    let (chunk, weights) = if split {
+    // With few output channels, every depth tap's weights stacked (`kd·O x C·kh·kw`): one product reads
+    // the columns once and gives each tap's response to every input slice, and output slice z sums tap
+    // a's at slice z + a. An 8-channel layer's product is then 7x as wide as one tap's (the lite P-CV's
+    // first convolution: 3x faster). Where that buffer would outgrow the columns, one product per tap.
+    let stack = split && kd * o <= c * kh * kw;
+    let (chunk, weights) = if stack {
+        let stacked = weight
+            .permute((2, 0, 1, 3, 4))?
+            .contiguous()?
+            .reshape((kd * o, c * kh * kw))?;
+        (slices_fit - (kd - 1), vec![stacked])
+    } else if split {
         let weights = (0..kd)
             .map(|a| weight.narrow(2, a, 1)?.reshape((o, c * kh * kw)))
             .collect::<Result<Vec<_>>>()?;
@@ -249,7 +260,16 @@ pub fn conv_unfold_chunked(
         } else {
             x.narrow(2, start, n + kd - 1)?.contiguous()?
         };
-        let y = if split {
+        let y = if stack {
+            let cols = part.apply_op1(geometry(1, n + kd - 1))?; // B x C·kh·kw x (n+kd-1)·slice
+            let taps = weights[0].broadcast_matmul(&cols)?; // B x kd·O x (n+kd-1)·slice
+            let at = |a: usize| taps.narrow(1, a * o, o)?.narrow(2, a * slice, n * slice);
+            let mut y = at(0)?;
+            for a in 1..kd {
+                y = (y + at(a)?)?;
+            }
+            y
+        } else if split {
             let cols = part.apply_op1(geometry(1, n + kd - 1))?; // B x C·kh·kw x (n+kd-1)·slice
             let mut y = weights[0].broadcast_matmul(&cols.narrow(2, 0, n * slice)?)?;
             for (a, wa) in weights.iter().enumerate().skip(1) {
@@ -347,36 +367,45 @@ mod tests {
             )
             .unwrap_or_else(|e| panic!("{e}"))
         };
-        // Odd sizes: candle's own conv2d gradient at stride 2 needs them.
-        let (x, wt) = (var((2, 3, 6, 7, 9)), var((4, 3, 3, 3, 3)));
-        // Every tap unfolded, one output slice per chunk (room for 3 input slices' (kh, kw) columns at
-        // stride 1); depth taps as views, two output slices per chunk (4); and no chunking.
-        for max_cols in [3 * 2 * 27 * 63, 4 * 2 * 27 * 63, 1 << 20] {
-            for (pad, stride) in [((1, 1, 1), 1), ((0, 1, 1), 2)] {
-                let run = |f: &dyn Fn() -> Result<Tensor>| {
-                    let y = f().unwrap_or_else(|e| panic!("{e}"));
-                    let g = y
-                        .sqr()
-                        .and_then(|s| s.sum_all())
-                        .and_then(|s| s.backward())
-                        .unwrap_or_else(|e| panic!("{e}"));
-                    let grad = |v: &Var| g.get(v).unwrap_or_else(|| panic!("no grad")).clone();
-                    (y, grad(&x), grad(&wt))
-                };
-                let reference = run(&|| {
-                    super::super::ops::conv3d_general(x.as_tensor(), wt.as_tensor(), pad, stride, 1)
-                });
-                let ours = run(&|| {
-                    conv_unfold_chunked(x.as_tensor(), wt.as_tensor(), pad, stride, 1, max_cols)
-                });
-                let diff = |a: &Tensor, b: &Tensor| {
-                    (a - b)
-                        .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
-                        .unwrap_or_else(|e| panic!("{e}"))
-                };
-                assert!(diff(&reference.0, &ours.0) < 1e-4, "forward");
-                assert!(diff(&reference.1, &ours.1) < 1e-3, "input gradient");
-                assert!(diff(&reference.2, &ours.2) < 1e-2, "weight gradient");
+        // Odd sizes: candle's own conv2d gradient at stride 2 needs them. Four output channels stack the
+        // depth taps' weights (3·4 rows against 27 column rows); ten do not (30).
+        let x = var((2, 3, 6, 7, 9));
+        for wt in [var((4, 3, 3, 3, 3)), var((10, 3, 3, 3, 3))] {
+            // Every tap unfolded, one output slice per chunk (room for 3 input slices' (kh, kw) columns at
+            // stride 1); depth taps as views, two output slices per chunk (4); and no chunking.
+            for max_cols in [3 * 2 * 27 * 63, 4 * 2 * 27 * 63, 1 << 20] {
+                for (pad, stride) in [((1, 1, 1), 1), ((0, 1, 1), 2)] {
+                    let run = |f: &dyn Fn() -> Result<Tensor>| {
+                        let y = f().unwrap_or_else(|e| panic!("{e}"));
+                        let g = y
+                            .sqr()
+                            .and_then(|s| s.sum_all())
+                            .and_then(|s| s.backward())
+                            .unwrap_or_else(|e| panic!("{e}"));
+                        let grad = |v: &Var| g.get(v).unwrap_or_else(|| panic!("no grad")).clone();
+                        (y, grad(&x), grad(&wt))
+                    };
+                    let reference = run(&|| {
+                        super::super::ops::conv3d_general(
+                            x.as_tensor(),
+                            wt.as_tensor(),
+                            pad,
+                            stride,
+                            1,
+                        )
+                    });
+                    let ours = run(&|| {
+                        conv_unfold_chunked(x.as_tensor(), wt.as_tensor(), pad, stride, 1, max_cols)
+                    });
+                    let diff = |a: &Tensor, b: &Tensor| {
+                        (a - b)
+                            .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
+                            .unwrap_or_else(|e| panic!("{e}"))
+                    };
+                    assert!(diff(&reference.0, &ours.0) < 1e-4, "forward");
+                    assert!(diff(&reference.1, &ours.1) < 1e-3, "input gradient");
+                    assert!(diff(&reference.2, &ours.2) < 1e-2, "weight gradient");
+                }
             }
         }
     }
