@@ -5,6 +5,7 @@
 //! configuration of the weights sfm trains and ships).
 
 pub mod depth_net;
+mod direct;
 pub mod feature;
 pub mod fill;
 pub mod layers;

@@ -175,6 +175,9 @@ pub fn conv_unfold(
     stride: usize,
     dilation: usize,
 ) -> Result<Tensor> {
+    if super::direct::takes(x, weight, stride) {
+        return super::direct::conv_direct(x, weight, padding, dilation);
+    }
     conv_unfold_chunked(x, weight, padding, stride, dilation, 4 << 20)
 }
 
