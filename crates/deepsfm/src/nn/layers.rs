@@ -196,6 +196,62 @@ impl Conv3d {
     }
 }
 
+impl Conv3d {
+    /// The response (no bias) to the first `C₀` input channels of a `depth`-slice input that holds
+    /// `constant` (`1 x C₀ x H x W`) in every slice, as a cost volume's reference features do: each depth
+    /// tap's kernel applied once in 2-D, and output slice z the sum of the taps that land inside the
+    /// input (the rest read the zero padding). `1 x O x D' x H' x W'`, for [`Self::forward_split`].
+    ///
+    /// # Errors
+    /// More constant channels than the kernel has inputs, or mismatched shapes.
+    pub fn constant_response(&self, constant: &Tensor, depth: usize) -> Result<Tensor> {
+        let (o, cin, kd, kh, kw) = self.weight.dims5()?;
+        let (_, c0, _, _) = constant.dims4()?;
+        if c0 > cin {
+            candle_core::bail!("conv3d: {c0} constant channels for a kernel with {cin} inputs");
+        }
+        let (pd, ph, _) = self.padding;
+        let od = (depth + 2 * pd + 1).checked_sub(kd).ok_or_else(|| {
+            candle_core::Error::Msg("conv3d: kernel deeper than the input".into())
+        })?;
+        // Every depth tap's 2-D kernel as one convolution with kd·O outputs.
+        let stacked = self
+            .weight
+            .narrow(1, 0, c0)?
+            .permute((2, 0, 1, 3, 4))?
+            .contiguous()?
+            .reshape((kd * o, c0, 1, kh, kw))?;
+        let taps = conv3d(&constant.unsqueeze(2)?, &stacked, None, (0, ph, ph))?;
+        let (_, _, _, ho, wo) = taps.dims5()?;
+        // Output slice z reads input slice z + a − pd through tap a.
+        let inside: Vec<f32> = (0..od)
+            .flat_map(|z| (0..kd).map(move |a| z + a))
+            .map(|za| f32::from(u8::from(za >= pd && za - pd < depth)))
+            .collect();
+        let mask = Tensor::from_vec(inside, (od, kd), constant.device())?;
+        mask.matmul(&taps.reshape((kd, o * ho * wo))?)?
+            .reshape((od, o, ho, wo))?
+            .permute((1, 0, 2, 3))?
+            .unsqueeze(0)?
+            .contiguous()
+    }
+
+    /// The convolution of an input whose first channels are constant over depth, given their
+    /// [`Self::constant_response`] and the other channels (`varying`, `1 x (C − C₀) x D x H x W`): equal to
+    /// [`Module::forward`] on the whole input, with the constant channels convolved once in 2-D.
+    ///
+    /// # Errors
+    /// Mismatched shapes.
+    pub fn forward_split(&self, response: &Tensor, varying: &Tensor) -> Result<Tensor> {
+        let (cin, cv) = (self.weight.dim(1)?, varying.dim(1)?);
+        let Some(c0) = cin.checked_sub(cv) else {
+            candle_core::bail!("conv3d: {cv} varying channels for a kernel with {cin} inputs");
+        };
+        let w = self.weight.narrow(1, c0, cv)?;
+        conv3d(varying, &w, self.bias.as_ref(), self.padding)? + response
+    }
+}
+
 impl Module for Conv3d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         conv3d(x, &self.weight, self.bias.as_ref(), self.padding)
@@ -227,8 +283,78 @@ impl Conv3dNorm {
     }
 }
 
+impl Conv3dNorm {
+    /// [`Conv3d::constant_response`] of the convolution.
+    ///
+    /// # Errors
+    /// As [`Conv3d::constant_response`].
+    pub fn constant_response(&self, constant: &Tensor, depth: usize) -> Result<Tensor> {
+        self.conv.constant_response(constant, depth)
+    }
+
+    /// [`Conv3d::forward_split`], then the norm.
+    ///
+    /// # Errors
+    /// Mismatched shapes.
+    pub fn forward_split(&self, response: &Tensor, varying: &Tensor) -> Result<Tensor> {
+        self.norm
+            .forward(&self.conv.forward_split(response, varying)?)
+    }
+}
+
 impl Module for Conv3dNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.norm.forward(&self.conv.forward(x)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// A cost volume's reference channels convolved once in 2-D give the whole convolution, on the
+    /// inference (direct) and the training (unfold, recorded gradient) paths, also where the volume is
+    /// shallower than the kernel.
+    #[test]
+    fn the_split_convolution_equals_the_whole() {
+        let dev = Device::Cpu;
+        let randn = |shape: &[usize]| {
+            Tensor::randn(0f32, 1.0, shape, &dev).unwrap_or_else(|e| panic!("{e}"))
+        };
+        for depth in [9, 4] {
+            let constant = randn(&[1, 3, 6, 7]);
+            let varying = randn(&[1, 2, depth, 6, 7]);
+            let whole = Tensor::cat(
+                &[
+                    &constant
+                        .unsqueeze(2)
+                        .and_then(|c| c.broadcast_as((1, 3, depth, 6, 7))?.contiguous())
+                        .unwrap_or_else(|e| panic!("{e}")),
+                    &varying,
+                ],
+                1,
+            )
+            .unwrap_or_else(|e| panic!("{e}"));
+            let weight = randn(&[4, 5, 7, 3, 3]);
+            let recorded = Var::from_tensor(&weight).unwrap_or_else(|e| panic!("{e}"));
+            for w in [weight.clone(), recorded.as_tensor().clone()] {
+                let conv = Conv3d {
+                    weight: w,
+                    bias: Some(randn(&[4])),
+                    padding: (3, 1, 1),
+                };
+                let full = conv.forward(&whole).unwrap_or_else(|e| panic!("{e}"));
+                let split = conv
+                    .constant_response(&constant, depth)
+                    .and_then(|r| conv.forward_split(&r, &varying))
+                    .unwrap_or_else(|e| panic!("{e}"));
+                assert_eq!(full.dims(), split.dims());
+                let diff = (full - split)
+                    .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
+                    .unwrap_or_else(|e| panic!("{e}"));
+                assert!(diff < 1e-4, "depth {depth}: differs by {diff}");
+            }
+        }
     }
 }

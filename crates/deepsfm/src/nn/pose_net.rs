@@ -200,7 +200,7 @@ pub(crate) fn median_positive(values: &[f32]) -> f64 {
 }
 
 struct Branch {
-    first: Vec<Conv3dNorm>,
+    first: Conv3dNorm,
     first_plain: Option<Conv3d>,
     after_pool: Conv3dNorm,
     blocks: Vec<(Box<dyn Module + Send + Sync>, Conv3dNorm)>,
@@ -264,7 +264,7 @@ impl PoseNet {
         let b4 = vb.pp(format!("dres{}", config.blocks + 1));
         let cl = vb.pp("classify");
         let rotation = Branch {
-            first: vec![Conv3dNorm::new(d0.pp("0"), cin, w0, K7, P7, g, true)?],
+            first: Conv3dNorm::new(d0.pp("0"), cin, w0, K7, P7, g, true)?,
             first_plain: Some(Conv3d::new(d0.pp("2").pp("0"), w0, w1, K7, P7, true)?),
             after_pool: Conv3dNorm::new(d0.pp("5"), w1, w2, K3, P3, g, true)?,
             blocks,
@@ -294,7 +294,7 @@ impl PoseNet {
         }
         let ct = vb.pp("classify_trans");
         let translation = Branch {
-            first: vec![Conv3dNorm::new(t0.pp("0"), cin, w1, K7, P7, g, true)?],
+            first: Conv3dNorm::new(t0.pp("0"), cin, w1, K7, P7, g, true)?,
             first_plain: None,
             after_pool: Conv3dNorm::new(t0.pp("3"), w1, w2, K3, P3, g, true)?,
             blocks,
@@ -331,12 +331,11 @@ impl PoseNet {
         &self.config
     }
 
-    fn branch(&self, b: &Branch, volume: &Tensor) -> Result<Tensor> {
+    /// A branch on one source's P-CV: `reference` is the first convolution's response to the reference
+    /// features ([`Conv3dNorm::constant_response`]), `volume` the rest of the P-CV.
+    fn branch(&self, b: &Branch, reference: &Tensor, volume: &Tensor) -> Result<Tensor> {
         let lrelu = |x: &Tensor| leaky_relu(x, 0.01);
-        let mut x = volume.clone();
-        for conv in &b.first {
-            x = lrelu(&conv.forward(&x)?)?;
-        }
+        let mut x = lrelu(&b.first.forward_split(reference, volume)?)?;
         if let Some(conv) = &b.first_plain {
             x = lrelu(&conv.forward(&x)?)?;
         }
@@ -493,6 +492,15 @@ impl PoseNet {
             }
         };
         let (_, _, hs, ws) = ref_feat.dims4()?;
+        // The reference features are the same in every hypothesis slice and for every source.
+        let rot_reference = self
+            .rotation
+            .first
+            .constant_response(ref_feat, angles.len())?;
+        let tr_reference = self
+            .translation
+            .first
+            .constant_response(ref_feat, trans.len())?;
         let mut rot_means = vec![0.0f32; angles.len()];
         let mut tr_means = vec![0.0f32; trans.len()];
         for (si, ((feat, depth), pose)) in source_feats
@@ -515,6 +523,7 @@ impl PoseNet {
                     .apply(pose)
                 })
                 .collect();
+            let tt = std::time::Instant::now();
             let photo = match &photo_in {
                 None => None,
                 Some(inputs) => {
@@ -525,6 +534,8 @@ impl PoseNet {
                 Some(c) => Tensor::cat(&[&v, c], 1),
                 None => Ok(v),
             };
+            let t_photo = tt.elapsed().as_secs_f64();
+            let tt = std::time::Instant::now();
             let vr = pose_volume(
                 ref_feat,
                 ref_depth,
@@ -536,7 +547,10 @@ impl PoseNet {
                 cfg.depth_sample,
             )?;
             let vr = with_photo(vr, photo.as_ref().map(|p| &p.rotation))?;
-            let r = self.branch(&self.rotation, &vr)?;
+            let t_vol = tt.elapsed().as_secs_f64();
+            let tt = std::time::Instant::now();
+            let r = self.branch(&self.rotation, &rot_reference, &vr)?;
+            let t_br = tt.elapsed().as_secs_f64();
             drop(vr);
             let vt = pose_volume(
                 ref_feat,
@@ -549,7 +563,14 @@ impl PoseNet {
                 cfg.depth_sample,
             )?;
             let vt = with_photo(vt, photo.as_ref().map(|p| &p.translation))?;
-            let t = self.branch(&self.translation, &vt)?;
+            let tt = std::time::Instant::now();
+            let t = self.branch(&self.translation, &tr_reference, &vt)?;
+            if std::env::var("SFM_POSE_TRACE").is_ok() {
+                eprintln!(
+                    "POSE photo {t_photo:.4} vol {t_vol:.4} rbranch {t_br:.4} tbranch {:.4}",
+                    tt.elapsed().as_secs_f64()
+                );
+            }
             if let Some(p) = &photo {
                 let ns = poses.len() as f32;
                 for (m, x) in rot_means.iter_mut().zip(&p.rotation_mean) {

@@ -173,11 +173,15 @@ pub fn depth_volume(
         proj,
         (mode, mode),
         ClampScope::PerSlice,
+        true,
     )
 }
 
-/// Pose cost volume of one source over `hypotheses` (relative poses `source_from_reference`):
-/// `1 x (2C+2) x N x h x w`, built from the reference's depth (`1 x 1 x H x W`, resized here).
+/// Pose cost volume of one source over `hypotheses` (relative poses `source_from_reference`), built
+/// from the reference's depth (`1 x 1 x H x W`, resized here), without the reference features: `1 x
+/// (C+2) x N x h x w` (warped source features, projected depth, warped source depth). The reference
+/// features, the same in every slice, enter through the first convolution's
+/// [`super::layers::Conv3dNorm::constant_response`].
 #[allow(clippy::too_many_arguments)]
 pub fn pose_volume(
     ref_feat: &Tensor,
@@ -223,6 +227,7 @@ pub fn pose_volume(
         proj,
         (SampleMode::Bilinear, depth_mode),
         ClampScope::Whole,
+        false,
     )
 }
 
@@ -235,8 +240,10 @@ enum ClampScope {
 }
 
 /// The shared tail of both volumes: source features and the source's depth (resized to the feature map)
-/// sampled at `grid`, the clamped projected depth, and the reference features repeated over the `N`
-/// hypothesis slices, stacked as `1 x (2C+2) x N x h x w`.
+/// sampled at `grid`, the clamped projected depth, and (`with_reference`) the reference features
+/// repeated over the `N` hypothesis slices, stacked as `1 x (2C+2) x N x h x w` (without them `1 x
+/// (C+2) x N x h x w`).
+#[allow(clippy::too_many_arguments)]
 fn assemble(
     ref_feat: &Tensor,
     src_feat: &Tensor,
@@ -245,6 +252,7 @@ fn assemble(
     proj: Vec<f32>,
     (feat_mode, depth_mode): (SampleMode, SampleMode),
     clamp: ClampScope,
+    with_reference: bool,
 ) -> Result<Tensor> {
     let (_, c, h, w) = ref_feat.dims4()?;
     let n = grid.len() / (h * w);
@@ -263,6 +271,9 @@ fn assemble(
             proj.clamp(1e-3f32, upper)?
         }
     };
+    if !with_reference {
+        return Tensor::cat(&[&warped_feat, &proj, &warped_depth], 1);
+    }
     let ref_rep = ref_feat.unsqueeze(2)?.broadcast_as((1, c, n, h, w))?;
     Tensor::cat(
         &[&ref_rep.contiguous()?, &warped_feat, &proj, &warped_depth],
