@@ -95,14 +95,34 @@ impl CustomOp2 for DirectConv {
                     dst[(y + ph) * wp + pw..][..w].copy_from_slice(row);
                 }
             });
-        // Weights as [tap][output channel], channels padded to whole blocks.
+        // Weights as [tap][block of output channels], the last block padded with zeros.
         let taps = c * kd * kh * kw;
-        let op = o.div_ceil(CHANNELS) * CHANNELS;
-        let mut wt = vec![0f32; taps * op];
+        let blocks = o.div_ceil(CHANNELS);
+        let op = blocks * CHANNELS;
+        let mut wt = vec![[0f32; CHANNELS]; taps * blocks];
         for (oc, kernel) in weight.chunks(taps).enumerate() {
             for (t, &v) in kernel.iter().enumerate() {
-                wt[t * op + oc] = v;
+                wt[t * blocks + oc / CHANNELS][oc % CHANNELS] = v;
             }
+        }
+        // Per output slice z, the taps that land on the input (the depth padding reads zeros): offsets
+        // into the padded input from output position (0, y = 0) and indices into the weights.
+        let mut taps_at: Vec<Vec<(usize, usize)>> = Vec::with_capacity(od);
+        for z in 0..od {
+            let (a_lo, a_hi) = (pd.saturating_sub(z), (d + pd).saturating_sub(z).min(kd));
+            let mut list = Vec::with_capacity(c * (a_hi - a_lo) * kh * kw);
+            for ch in 0..c {
+                for a in a_lo..a_hi {
+                    let zi = z + a - pd;
+                    for i in 0..kh {
+                        for j in 0..kw {
+                            let offset = ((ch * d + zi) * hp + i * dil) * wp + j * dil;
+                            list.push((offset, (((ch * kd + a) * kh + i) * kw + j) * blocks));
+                        }
+                    }
+                }
+            }
+            taps_at.push(list);
         }
         // One output row (batch, depth, y) per task, laid out [channel][x]; transposed after.
         let owp = blocks_x * POSITIONS;
@@ -112,26 +132,22 @@ impl CustomOp2 for DirectConv {
             .for_each(|(row, out)| {
                 let (bz, y) = (row / oh, row % oh);
                 let (bi, z) = (bz / od, bz % od);
-                let input = &padded[bi * c * d * hp * wp..][..c * d * hp * wp];
-                // The taps that land on the input (the depth padding reads zeros), as offsets into
-                // the padded input from the output position and indices into the weights.
-                let (a_lo, a_hi) = (pd.saturating_sub(z), (d + pd).saturating_sub(z).min(kd));
-                let taps_here: Vec<(usize, usize)> = (0..c)
-                    .flat_map(|ch| (a_lo..a_hi).map(move |a| (ch, a)))
-                    .flat_map(|(ch, a)| (0..kh).map(move |i| (ch, a, i)))
-                    .flat_map(|(ch, a, i)| (0..kw).map(move |j| (ch, a, i, j)))
-                    .map(|(ch, a, i, j)| {
-                        let zi = z + a - pd;
-                        let offset = ((ch * d + zi) * hp + y + i * dil) * wp + j * dil;
-                        (offset, (((ch * kd + a) * kh + i) * kw + j) * op)
-                    })
-                    .collect();
-                for ob in (0..op).step_by(CHANNELS) {
+                let input = &padded[bi * c * d * hp * wp + y * wp..];
+                let taps_here = &taps_at[z];
+                for blk in 0..blocks {
                     for x0 in (0..owp).step_by(POSITIONS) {
                         let mut acc = [[0f32; POSITIONS]; CHANNELS];
-                        for &(offset, wi) in &taps_here {
-                            let v = &input[offset + x0..][..POSITIONS];
-                            let wv = &wt[wi + ob..][..CHANNELS];
+                        for &(offset, wi) in taps_here {
+                            // Fixed-size views, so that the products unroll without bounds checks.
+                            let start = offset + x0;
+                            let Some(v) = input.get(start..start + POSITIONS) else {
+                                continue;
+                            };
+                            let (Ok(v), Some(wv)) =
+                                (<&[f32; POSITIONS]>::try_from(v), wt.get(wi + blk))
+                            else {
+                                continue;
+                            };
                             for (acc_q, &wq) in acc.iter_mut().zip(wv) {
                                 for (s, &vl) in acc_q.iter_mut().zip(v) {
                                     *s = wq.mul_add(vl, *s);
@@ -139,7 +155,8 @@ impl CustomOp2 for DirectConv {
                             }
                         }
                         for (q, acc_q) in acc.iter().enumerate() {
-                            out[(ob + q) * owp + x0..][..POSITIONS].copy_from_slice(acc_q);
+                            out[(blk * CHANNELS + q) * owp + x0..][..POSITIONS]
+                                .copy_from_slice(acc_q);
                         }
                     }
                 }

@@ -94,6 +94,26 @@ pub fn avg_pool3d(x: &Tensor, kernel: (usize, usize, usize)) -> Result<Tensor> {
             (d, h, w)
         );
     }
+    if !x.track_op() && x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+        // Inference: one pass over the input, each output the mean of its window.
+        let data = x.flatten_all()?.to_vec1::<f32>()?;
+        let scale = 1.0 / (kd * kh * kw) as f32;
+        let mut out = vec![0f32; b * c * od * oh * ow];
+        for (bc, dst) in out.chunks_mut(od * oh * ow).enumerate() {
+            let src = &data[bc * d * h * w..][..d * h * w];
+            for z in 0..od * kd {
+                for y in 0..oh * kh {
+                    let row = &src[(z * h + y) * w..][..ow * kw];
+                    let acc = &mut dst[((z / kd) * oh + y / kh) * ow..][..ow];
+                    for (a, cell) in acc.iter_mut().zip(row.chunks_exact(kw)) {
+                        *a += cell.iter().sum::<f32>();
+                    }
+                }
+            }
+            dst.iter_mut().for_each(|v| *v *= scale);
+        }
+        return Tensor::from_vec(out, (b, c, od, oh, ow), x.device());
+    }
     let x = x
         .narrow(2, 0, od * kd)?
         .narrow(3, 0, oh * kh)?
@@ -540,6 +560,24 @@ mod tests {
                 let want = (d * 9 + i) as f32 + if next < 27 { 2.0 * next as f32 } else { 0.0 };
                 assert_eq!(y[d * 9 + i], want);
             }
+        }
+    }
+
+    /// The inference pooling (one pass) against the recorded one (reductions candle differentiates), on
+    /// sizes the windows do not divide.
+    #[test]
+    fn inference_pooling_equals_the_recorded() {
+        let dev = candle_core::Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 9, 7, 11), &dev).unwrap_or_else(|e| panic!("{e}"));
+        let recorded = candle_core::Var::from_tensor(&x).unwrap_or_else(|e| panic!("{e}"));
+        for kernel in [(4, 2, 2), (2, 2, 2), (1, 3, 2)] {
+            let fast = avg_pool3d(&x, kernel).unwrap_or_else(|e| panic!("{e}"));
+            let slow = avg_pool3d(recorded.as_tensor(), kernel).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(fast.dims(), slow.dims());
+            let diff = (fast - slow)
+                .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
+                .unwrap_or_else(|e| panic!("{e}"));
+            assert!(diff < 1e-6, "{kernel:?}: {diff}");
         }
     }
 

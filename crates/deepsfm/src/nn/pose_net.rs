@@ -372,29 +372,29 @@ impl PoseNet {
             );
         }
         let stride = self.features.stride();
-        let channel = |hyp: &[RelPose]| -> Result<(Tensor, Vec<f32>)> {
-            let v = zncc_pose_volume(
-                reference,
-                source,
-                (hf, wf),
-                depth,
-                hyp,
-                k,
-                self.config.zncc_radius,
-            );
-            let n = hf * wf;
+        // Both grids in one call: one set of reference statistics, one parallel loop.
+        let all: Vec<RelPose> = rot_hyp.iter().chain(tr_hyp).copied().collect();
+        let v = zncc_pose_volume(
+            reference,
+            source,
+            (hf, wf),
+            depth,
+            &all,
+            k,
+            self.config.zncc_radius,
+        );
+        let n = hf * wf;
+        let split = rot_hyp.len() * n;
+        let channel = |v: &[f32], count: usize| -> Result<(Tensor, Vec<f32>)> {
             let means = v
                 .chunks(n)
                 .map(|c| c.iter().sum::<f32>() / n as f32)
                 .collect();
-            let small = pool_volume(&v, hyp.len(), (hf, wf), (h, w), stride);
-            Ok((
-                Tensor::from_vec(small, (1, 1, hyp.len(), h, w), dev)?,
-                means,
-            ))
+            let small = pool_volume(v, count, (hf, wf), (h, w), stride);
+            Ok((Tensor::from_vec(small, (1, 1, count, h, w), dev)?, means))
         };
-        let (rotation, rotation_mean) = channel(rot_hyp)?;
-        let (translation, translation_mean) = channel(tr_hyp)?;
+        let (rotation, rotation_mean) = channel(&v[..split], rot_hyp.len())?;
+        let (translation, translation_mean) = channel(&v[split..], tr_hyp.len())?;
         Ok(PosePhotometric {
             rotation,
             translation,
@@ -523,7 +523,6 @@ impl PoseNet {
                     .apply(pose)
                 })
                 .collect();
-            let tt = std::time::Instant::now();
             let photo = match &photo_in {
                 None => None,
                 Some(inputs) => {
@@ -534,8 +533,6 @@ impl PoseNet {
                 Some(c) => Tensor::cat(&[&v, c], 1),
                 None => Ok(v),
             };
-            let t_photo = tt.elapsed().as_secs_f64();
-            let tt = std::time::Instant::now();
             let vr = pose_volume(
                 ref_feat,
                 ref_depth,
@@ -547,10 +544,7 @@ impl PoseNet {
                 cfg.depth_sample,
             )?;
             let vr = with_photo(vr, photo.as_ref().map(|p| &p.rotation))?;
-            let t_vol = tt.elapsed().as_secs_f64();
-            let tt = std::time::Instant::now();
             let r = self.branch(&self.rotation, &rot_reference, &vr)?;
-            let t_br = tt.elapsed().as_secs_f64();
             drop(vr);
             let vt = pose_volume(
                 ref_feat,
@@ -563,14 +557,7 @@ impl PoseNet {
                 cfg.depth_sample,
             )?;
             let vt = with_photo(vt, photo.as_ref().map(|p| &p.translation))?;
-            let tt = std::time::Instant::now();
             let t = self.branch(&self.translation, &tr_reference, &vt)?;
-            if std::env::var("SFM_POSE_TRACE").is_ok() {
-                eprintln!(
-                    "POSE photo {t_photo:.4} vol {t_vol:.4} rbranch {t_br:.4} tbranch {:.4}",
-                    tt.elapsed().as_secs_f64()
-                );
-            }
             if let Some(p) = &photo {
                 let ns = poses.len() as f32;
                 for (m, x) in rot_means.iter_mut().zip(&p.rotation_mean) {
