@@ -1,9 +1,9 @@
-//! Direct 3-D convolution (spatial stride 1) for inference with few output channels: each block of four
-//! output channels and sixteen output positions is accumulated in registers over every tap of the
-//! kernel, reading the zero-padded input rows in place. The lite nets' layers have 1–32 output channels,
+//! Direct 3-D convolution (spatial stride 1) for inference with few output channels, after Zhang,
+//! Franchetti & Low, "High Performance Zero-Memory Overhead Direct Convolutions" (ICML 2018): each block
+//! of four output channels and sixteen output positions is accumulated in registers over every tap of
+//! the kernel, reading the zero-padded input in place. The lite nets' layers have 1–32 output channels,
 //! where unfold (im2col) writes and reads columns many times the size of the input for products only a
-//! few rows tall ([`super::unfold`]); this reads each input row once per tap. No gradient: training
-//! takes the unfold path.
+//! few rows tall ([`super::unfold`]). No gradient: training takes the unfold path.
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
