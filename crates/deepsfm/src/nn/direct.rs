@@ -110,7 +110,7 @@ impl CustomOp2 for DirectConv {
         let mut taps_at: Vec<Vec<(usize, usize)>> = Vec::with_capacity(od);
         for z in 0..od {
             let (a_lo, a_hi) = (pd.saturating_sub(z), (d + pd).saturating_sub(z).min(kd));
-            let mut list = Vec::with_capacity(c * (a_hi - a_lo) * kh * kw);
+            let mut list = Vec::with_capacity(c * a_hi.saturating_sub(a_lo) * kh * kw);
             for ch in 0..c {
                 for a in a_lo..a_hi {
                     let zi = z + a - pd;
@@ -192,6 +192,8 @@ mod tests {
             ((1, 2, 1, 11, 19), (3, 2, 1, 3, 3), (0, 2, 2), 2),
             ((1, 5, 4, 6, 8), (1, 5, 3, 1, 1), (1, 0, 0), 1),
             ((3, 2, 2, 5, 37), (6, 2, 1, 3, 3), (0, 1, 1), 1),
+            // Depth padding past the kernel: the outer slices read only zeros.
+            ((1, 2, 2, 5, 6), (3, 2, 1, 3, 3), (2, 1, 1), 1),
         ];
         for (xs, ws, pad, dil) in cases {
             let x = Tensor::randn(0f32, 1.0, xs, &dev).unwrap_or_else(|e| panic!("{e}"));
