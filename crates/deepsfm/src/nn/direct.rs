@@ -8,7 +8,7 @@
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::unfold::contiguous_f32;
+use super::unfold::{contiguous_f32, Unfold};
 
 /// Output channels per block and output positions per block (8 accumulators of 8 lanes).
 const CHANNELS: usize = 4;
@@ -72,20 +72,24 @@ impl CustomOp2 for DirectConv {
         if ci != c {
             candle_core::bail!("convolution: input has {c} channels, the kernel expects {ci}");
         }
+        if kd == 0 || kh == 0 || kw == 0 {
+            candle_core::bail!("convolution: empty kernel");
+        }
         let (pd, ph, pw) = self.padding;
         let dil = self.dilation;
-        let span = |k: usize| dil * (k.max(1) - 1) + 1;
-        let (od, oh, ow) = match (
-            (d + 2 * pd).checked_sub(kd.max(1)),
-            (h + 2 * ph).checked_sub(span(kh)),
-            (w + 2 * pw).checked_sub(span(kw)),
-        ) {
-            (Some(a), Some(bb), Some(cc)) if kd > 0 && kh > 0 && kw > 0 => (a + 1, bb + 1, cc + 1),
-            _ => candle_core::bail!("convolution: kernel larger than the input"),
+        let geometry = Unfold {
+            kernel: (kd, kh, kw),
+            padding: self.padding,
+            stride: 1,
+            dilation: dil,
+            input: (b, c, d, h, w),
         };
+        let (od, oh, ow) = geometry.out_dims().ok_or_else(|| {
+            candle_core::Error::Msg("convolution: kernel larger than the input".into())
+        })?;
         // The input zero-padded in height and width, each row long enough for a whole last block.
         let blocks_x = ow.div_ceil(POSITIONS);
-        let (hp, wp) = (h + 2 * ph, blocks_x * POSITIONS + span(kw) - 1);
+        let (hp, wp) = (h + 2 * ph, blocks_x * POSITIONS + dil * (kw - 1));
         let mut padded = vec![0f32; b * c * d * hp * wp];
         padded
             .par_chunks_mut(hp * wp)
