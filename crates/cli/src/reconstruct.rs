@@ -350,7 +350,9 @@ pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String, bool)> {
         info.depth_parameters,
         info.pose_parameters
     );
-    if !pose_trained {
+    if pose_trained {
+        tracing::info!("known poses are refined by the weights' pose subnet");
+    } else {
         tracing::info!("the weights' pose subnet is untrained: known poses are refined by the classical pose search");
     }
     Ok((nets, hash, pose_trained))

@@ -1,7 +1,7 @@
 //! Combines the depth subnet of one weights file with the pose subnet of another (each subnet trained on
 //! its own), keeping each part's configuration and the first file's metadata; `trained` names the subnets
 //! their own files say were trained, and the pose file's `validation`, `validation_data`, `steps` and
-//! `train_seed` are kept as `pose_validation` etc.
+//! `train_seed` are kept as `pose_validation` etc. (and its `pose_depth_passes` as it is).
 //!
 //!     cargo run --release -p sfm-deepsfm --example merge_weights -- DEPTH.safetensors POSE.safetensors OUT.safetensors
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
@@ -45,6 +45,9 @@ fn main() {
         if let Some(v) = pose_info.metadata.get(key) {
             meta.insert(format!("pose_{key}"), v.clone());
         }
+    }
+    if let Some(v) = pose_info.metadata.get("pose_depth_passes") {
+        meta.insert("pose_depth_passes".into(), v.clone());
     }
     save_weights(Path::new(out), &tensors, &config, &meta).unwrap_or_else(|e| panic!("{e}"));
     // The merged file must load as one network.

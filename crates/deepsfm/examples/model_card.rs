@@ -1,6 +1,8 @@
 //! Scores a weights file on the held-out validation samples and writes the figures into its metadata
 //! (`validation`: the mean over the 12 samples; `validation_sample_0`: sample 0 alone, which a test
-//! recomputes from the embedded weights), plus `KEY=VALUE` pairs given on the command line. The samples
+//! recomputes from the embedded weights; with a trained pose subnet also `pose_validation_sample_0`, from
+//! the file's `pose_validation_data` and `pose_depth_passes`), plus `KEY=VALUE` pairs given on the
+//! command line. The samples
 //! are made with the file's `validation_data` options (see `train::data::validation_data`).
 //!
 //!     cargo run --release -p sfm-deepsfm --example model_card -- IN.safetensors OUT.safetensors [KEY=VALUE ...]
@@ -11,7 +13,7 @@ use std::path::Path;
 use sfm_deepsfm::nn::weights::save_weights;
 use sfm_deepsfm::nn::Networks;
 use sfm_deepsfm::train::data::{make_sample, validation_data, validation_seed};
-use sfm_deepsfm::train::{validate_networks, validate_sample};
+use sfm_deepsfm::train::{pose_validation_sample_0, validate_networks, validate_sample};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -51,6 +53,17 @@ fn main() {
         "validation_sample_0".into(),
         serde_json::to_string(&v0).unwrap(),
     );
+    // A trained pose subnet: its own validation sample 0 (`pose_validation_data`), recomputed by the
+    // same test.
+    if info.trained("pose") {
+        if let Some(p0) = pose_validation_sample_0(&nets, &meta).unwrap() {
+            println!("pose validation sample 0: {p0:?}");
+            meta.insert(
+                "pose_validation_sample_0".into(),
+                serde_json::to_string(&p0).unwrap(),
+            );
+        }
+    }
     let tensors = sfm_deepsfm::nn::weights::read_state_dict(input, &device).unwrap();
     let tensors = tensors.into_iter().collect();
     save_weights(output, &tensors, &nets.config, &meta).unwrap();

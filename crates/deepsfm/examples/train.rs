@@ -331,11 +331,13 @@ fn main() {
         }
         t
     };
+    let mut pose_depth_passes = None;
     if let Some(spec) = get("--pose-depth-from") {
         // The pose steps' reference depth from this file's depth subnet, PASSES passes at each sample's
         // perturbed poses.
         let (file, passes) = spec.split_once(',').unwrap_or((spec.as_str(), "1"));
         let passes = passes.parse().expect("--pose-depth-from FILE[,PASSES]");
+        pose_depth_passes = Some(passes);
         trainer
             .set_pose_depth_net(Path::new(file), passes)
             .unwrap_or_else(|e| panic!("{e}"));
@@ -436,6 +438,10 @@ fn main() {
             );
             if let Some(v) = &last_val {
                 meta.insert("validation".into(), serde_json::to_string(v).unwrap());
+            }
+            if let Some(p) = pose_depth_passes {
+                // Read back by `train::pose_validation_sample_0` (after `merge_weights`).
+                meta.insert("pose_depth_passes".into(), p.to_string());
             }
             trainer
                 .export(&out, &meta)

@@ -959,20 +959,17 @@ pub(crate) mod tests {
         );
     }
 
-    /// The pose subnet with its rotation hypotheses about the median depth (`PoseNetConfig::pivot`,
-    /// `weights/lite-pivot-pose.safetensors`) corrects a facade's views, each off by a rotation about the
-    /// scene's centre, per frame.
+    /// The embedded pose subnet, with its rotation hypotheses about the median depth
+    /// (`PoseNetConfig::pivot`; trained as `weights/lite-pivot-pose.safetensors` and fine-tuned), corrects
+    /// a facade's views, each off by a rotation about the scene's centre, per frame.
     #[test]
-    fn the_pivot_pose_subnet_corrects_views_off_by_a_turn_about_the_scene_per_frame() {
-        let (before, after) = shipped_pose_subnet_pair_rotation(
-            SceneKind::Facade,
-            "lite-pivot-pose.safetensors",
-            true,
-            None,
-        );
-        // Measured 0.740 -> 0.379 deg (at 320x240: 0.380; there, turning about the camera, the
-        // pair-trained subnet `lite-pair-pose.safetensors` gave 0.625, and one trained as this one, on
-        // the same samples but without the pivot, 0.687).
+    fn the_embedded_pose_subnet_corrects_views_off_by_a_turn_about_the_scene_per_frame() {
+        let (before, after) =
+            shipped_pose_subnet_pair_rotation(SceneKind::Facade, "lite.safetensors", true, None);
+        // Measured 0.740 -> 0.412 deg (`lite-pivot-pose.safetensors`, its first 600 steps: 0.379; at
+        // 320x240 0.380, where, turning about the camera, the pair-trained subnet
+        // `lite-pair-pose.safetensors` gave 0.625, and one trained as that one, on the same samples but
+        // without the pivot, 0.687).
         assert!(
             after < 0.65 * before,
             "pair rotation {before} -> {after} deg"

@@ -567,7 +567,8 @@ mod shipped_tests {
     use crate::train::data::{make_sample, validation_data, validation_seed};
 
     /// The embedded weights reproduce the model card's figures on validation sample 0 (stored in the
-    /// file's metadata by `examples/model_card.rs`, and quoted in MODEL.md).
+    /// file's metadata by `examples/model_card.rs`, and quoted in MODEL.md), the pose subnet's too when
+    /// the file says it was trained.
     #[test]
     fn shipped_weights_reproduce_the_model_card() {
         let (nets, info) = Networks::embedded(&Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
@@ -596,5 +597,39 @@ mod shipped_tests {
         );
         // A trained network (the seeded initialisation scores abs_rel above 1).
         assert!(v.abs_rel < 0.2, "abs_rel {}", v.abs_rel);
+        // A trained pose subnet: its own sample 0 (`pose_validation_sample_0`).
+        if info.trained("pose") {
+            let card: serde_json::Value = serde_json::from_str(
+                info.metadata
+                    .get("pose_validation_sample_0")
+                    .unwrap_or_else(|| {
+                        panic!("no pose_validation_sample_0 in the shipped weights")
+                    }),
+            )
+            .unwrap_or_else(|e| panic!("{e}"));
+            let p = crate::train::pose_validation_sample_0(&nets, &info.metadata)
+                .unwrap_or_else(|e| panic!("{e}"))
+                .unwrap_or_else(|| panic!("no pose_validation_data in the shipped weights"));
+            let field = |k: &str| card[k].as_f64().unwrap_or(f64::NAN);
+            assert!(
+                (p.rotation_deg - field("rotation_deg")).abs() < 1e-3,
+                "rotation {} deg vs card {}",
+                p.rotation_deg,
+                field("rotation_deg")
+            );
+            assert!(
+                (p.translation_rel - field("translation_rel")).abs() < 1e-4,
+                "translation {} vs card {}",
+                p.translation_rel,
+                field("translation_rel")
+            );
+            // It corrects the sample (measured 0.661 -> 0.584 deg).
+            assert!(
+                p.rotation_deg < 0.95 * p.init_rotation_deg,
+                "rotation {} deg from {}",
+                p.rotation_deg,
+                p.init_rotation_deg
+            );
+        }
     }
 }

@@ -248,6 +248,24 @@ pub fn with_depth_at_initial_poses(
     Ok(s)
 }
 
+/// `s` as the pose steps see it: with `depth_net` (a file's networks and a pass count) its reference
+/// depth from that depth subnet ([`with_depth_at_initial_poses`]); with `pair`
+/// ([`DataOptions::pose_pair`]) as one pair ([`Sample::into_pair`]).
+///
+/// # Errors
+/// A failing tensor op.
+pub fn as_pose_sample(
+    depth_net: Option<(&Networks, usize)>,
+    pair: bool,
+    s: Sample,
+) -> candle_core::Result<Sample> {
+    let s = match depth_net {
+        Some((net, passes)) => with_depth_at_initial_poses(net, passes, s)?,
+        None => s,
+    };
+    Ok(if pair { s.into_pair() } else { s })
+}
+
 /// Depth mask: valid truth inside the planes' range.
 fn depth_mask(gt: &Tensor, config: &NetConfig) -> candle_core::Result<Tensor> {
     let l = config.depth.planes as f64;
@@ -504,15 +522,13 @@ impl Trainer {
     /// `s` as the pose steps see it: with [`Trainer::set_pose_depth_net`], its reference depth from
     /// that depth subnet ([`with_depth_at_initial_poses`]); with [`DataOptions::pose_pair`], as one pair.
     fn pose_sample(&self, s: Sample) -> candle_core::Result<Sample> {
-        let s = match &self.pose_depth_net {
-            Some((net, passes)) => with_depth_at_initial_poses(net, *passes, s)?,
-            None => s,
-        };
-        Ok(if self.options.data.pose_pair {
-            s.into_pair()
-        } else {
-            s
-        })
+        as_pose_sample(
+            self.pose_depth_net
+                .as_ref()
+                .map(|(net, passes)| (net, *passes)),
+            self.options.data.pose_pair,
+            s,
+        )
     }
 
     /// The current weights by name.
@@ -731,6 +747,35 @@ pub fn validate_networks_with(
         }
     }
     Ok(v)
+}
+
+/// The pose subnet's validation sample 0 as a weights file's model card states it
+/// (`pose_validation_sample_0`, written by `examples/model_card.rs`): made with the file's
+/// `pose_validation_data`, its reference depth from the file's own depth subnet after
+/// `pose_depth_passes` passes at the initial poses, as the pose run was trained
+/// ([`Trainer::set_pose_depth_net`]). `None` when the metadata has no `pose_validation_data`.
+///
+/// # Errors
+/// [`Error::Invalid`] for unreadable metadata or a failing tensor op.
+pub fn pose_validation_sample_0(
+    nets: &Networks,
+    metadata: &BTreeMap<String, String>,
+) -> Result<Option<Validation>> {
+    let Some(json) = metadata.get("pose_validation_data") else {
+        return Ok(None);
+    };
+    let data: DataOptions = serde_json::from_str(json)
+        .map_err(|e| Error::Invalid(format!("pose_validation_data: {e}")))?;
+    let passes: usize = match metadata.get("pose_depth_passes") {
+        Some(p) => p
+            .parse()
+            .map_err(|e| Error::Invalid(format!("pose_depth_passes {p:?}: {e}")))?,
+        None => 0,
+    };
+    let s = make_sample(validation_seed(0), &data, &nets.device)?;
+    let s =
+        as_pose_sample((passes > 0).then_some((nets, passes)), data.pose_pair, s).map_err(cerr)?;
+    Ok(Some(validate_sample(nets, &s).map_err(cerr)?))
 }
 
 /// Validation figures of `nets` on one sample: the depth subnet's abs_rel and δ<1.25 against the truth
