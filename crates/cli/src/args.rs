@@ -175,6 +175,12 @@ pub struct PipelineArgs {
     /// complete cloud, a less accurate depth).
     #[arg(long, value_name = "C", value_parser = confidence)]
     pub min_confidence: Option<f32>,
+    /// Learned refiner with --poses: refine the poses with the weights' pose subnet instead of the
+    /// classical pose search on the net's depths. The subnet is for poses about a degree off; after the
+    /// bundle adjustment of the known poses (0.04–0.06° on rendered scenes) the search is better
+    /// (MODEL.md).
+    #[arg(long, requires = "poses")]
+    pub pose_subnet: bool,
     /// Seed of every randomised step.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -229,5 +235,31 @@ fn confidence(s: &str) -> std::result::Result<f32, String> {
     match s.parse::<f32>() {
         Ok(c) if (0.0..=1.0).contains(&c) => Ok(c),
         _ => Err(format!("{s:?} is not a number in [0, 1]")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `--pose-subnet` needs known poses, and reaches the pipeline options with them.
+    #[test]
+    fn the_pose_subnet_flag_needs_known_poses() {
+        let parse = |extra: &[&str]| {
+            let mut argv = vec!["sfm", "reconstruct", "photos", "--refiner", "learned"];
+            argv.extend_from_slice(extra);
+            Cli::try_parse_from(argv)
+        };
+        assert!(parse(&["--pose-subnet"]).is_err());
+        let cli = parse(&["--poses", "model", "--pose-subnet"]).unwrap_or_else(|e| panic!("{e}"));
+        let Command::Reconstruct(r) = cli.command else {
+            panic!("not reconstruct");
+        };
+        assert!(r.pipeline.pose_subnet);
+        let cli = parse(&["--poses", "model"]).unwrap_or_else(|e| panic!("{e}"));
+        let Command::Reconstruct(r) = cli.command else {
+            panic!("not reconstruct");
+        };
+        assert!(!r.pipeline.pose_subnet);
     }
 }

@@ -172,6 +172,10 @@ pub struct ReconstructOptions {
     /// The learned refiner's confidence threshold (default: `RefineOptions`'s, 0.8; 0 keeps every
     /// pixel).
     pub min_confidence: Option<f32>,
+    /// With the learned refiner and known poses refined: the weights' pose subnet refines them instead
+    /// of the classical pose search on the net's depths (default false: the search, which is better on
+    /// bundle-adjusted poses; the subnet is for poses about a degree off, MODEL.md).
+    pub pose_subnet: bool,
     /// Seed of every randomised step.
     pub seed: u64,
     /// Progress display.
@@ -350,9 +354,7 @@ pub fn load_networks(path: Option<&Path>) -> Result<(Networks, String, bool)> {
         info.depth_parameters,
         info.pose_parameters
     );
-    if pose_trained {
-        tracing::info!("known poses are refined by the weights' pose subnet");
-    } else {
+    if !pose_trained {
         tracing::info!("the weights' pose subnet is untrained: known poses are refined by the classical pose search");
     }
     Ok((nets, hash, pose_trained))
@@ -368,7 +370,13 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let kinds = check_outputs(&options.outputs)?;
     // Weights are checked before any work.
     let nets = match options.refiner {
-        Refiner::Learned => Some(load_networks(options.weights.as_deref())?),
+        Refiner::Learned => {
+            let nets = load_networks(options.weights.as_deref())?;
+            if options.pose_subnet && !nets.2 {
+                tracing::warn!("--pose-subnet: the weights' pose subnet is untrained, so the classical pose search refines the poses");
+            }
+            Some(nets)
+        }
         Refiner::Classical => {
             if let Some(w) = &options.weights {
                 tracing::warn!("{}: ignored with --refiner classical", w.display());
@@ -704,8 +712,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let refine_key = stage_key(
         &init_key,
         &format!(
-            "{refine_options:?} {:?} {}",
+            "{refine_options:?} {:?} {} {}",
             options.refiner,
+            options.pose_subnet,
             nets.as_ref()
                 .map_or(String::new(), |(_, hash, _)| hash.clone())
         ),
@@ -735,10 +744,11 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
                 .count();
             let task = progress.stage("refine", frames_count * (refine_options.iterations + 1));
             let aggregator = match &nets {
-                // Like the classical search, the pose subnet runs only where poses are refined.
-                Some((n, _, pose)) => Aggregator::Learned {
+                // Like the classical search, the pose subnet runs only where poses are refined, and
+                // only when asked: on bundle-adjusted poses the search is better.
+                Some((n, _, trained)) => Aggregator::Learned {
                     nets: n,
-                    pose: *pose && refine_options.pose.is_some(),
+                    pose: *trained && options.pose_subnet && refine_options.pose.is_some(),
                 },
                 None => Aggregator::Classical,
             };

@@ -154,6 +154,7 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> ReconstructOptions {
         refiner: a.refiner,
         weights: a.weights.clone(),
         min_confidence: a.min_confidence,
+        pose_subnet: a.pose_subnet,
         seed: a.seed,
         progress: if quiet && a.progress == ProgressMode::Auto {
             ProgressMode::None
