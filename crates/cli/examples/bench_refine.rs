@@ -6,8 +6,8 @@
 //! our matches in both cases (`--noisy-ba`: then bundle-adjusted with the poses free, as `sfm reconstruct
 //! --poses` does).
 //! With `--refiner learned` the iterations run the learned networks (`--weights FILE`, default the embedded
-//! lite weights; the pose subnet only with `--poses`, as `sfm reconstruct` runs it only where poses are
-//! refined, trained or not (a note says when the file calls it untrained);
+//! lite weights; the pose subnet only with `--poses`, trained or not (a note says when the file calls it
+//! untrained), as `sfm reconstruct --poses FILE --pose-subnet` runs it;
 //! `--classical-poses` runs the classical pose search on the net's depths instead). `--poses` with the
 //! classical refiner runs its pose search; `--pose-depth-profile STEPS,LOG_RANGE` sets the search's depth
 //! scales (`1,0`: the current depth only), `--pose-one-way` scores only the reference's patches,
@@ -247,12 +247,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let rounds: usize = args.get(w + 1).map_or("", String::as_str).parse()?;
         n.config.pose.rounds = rounds.max(1);
     }
-    // As in `sfm reconstruct`: the pose subnet runs only where poses are refined.
+    // `sfm reconstruct --poses FILE --pose-subnet`: the pose subnet runs only where poses are refined.
     let pose_subnet = args.iter().any(|a| a == "--poses");
-    if let Some((_, _, false)) = &nets {
-        if pose_subnet {
-            eprintln!("note: the weights' pose subnet is untrained (its `trained` metadata)");
-        }
+    if pose_subnet && matches!(&nets, Some((_, _, false))) {
+        eprintln!("note: the weights' pose subnet is untrained (its `trained` metadata)");
     }
     let aggregator = match &nets {
         Some((n, _, _)) => Aggregator::Learned {

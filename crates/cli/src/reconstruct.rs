@@ -381,6 +381,9 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
             if let Some(w) = &options.weights {
                 tracing::warn!("{}: ignored with --refiner classical", w.display());
             }
+            if options.pose_subnet {
+                tracing::warn!("--pose-subnet: ignored with --refiner classical");
+            }
             None
         }
     };
