@@ -517,7 +517,8 @@ def camera_path(rng, builder, s, info):
             eye = c + Vector((r * math.cos(ang), r * math.sin(ang), z))
             target = c
         elif motion == "arc":
-            ang = math.radians(-25 + 50 * t)
+            # +-10 degrees at 30 m keeps the eye inside the street (|x| < 6 m; the buildings start at 8 m).
+            ang = math.radians(-10 + 20 * t)
             eye = c + Vector((dist * math.sin(ang), -dist * math.cos(ang), -1.2))
             target = c
         elif motion == "survey":
@@ -532,6 +533,20 @@ def camera_path(rng, builder, s, info):
             raise ValueError(f"unknown motion {motion}")
         path.append((eye, target))
     return path
+
+
+def solid_containing(eye):
+    """The name of the first box-like mesh (extent > 5 cm on every axis) whose world bounding box holds
+    `eye`, or None: a camera inside a building renders black frames and no error."""
+    for obj in bpy.data.objects:
+        if obj.type != "MESH":
+            continue
+        corners = [obj.matrix_world @ Vector(c) for c in obj.bound_box]
+        lo = [min(c[k] for c in corners) for k in range(3)]
+        hi = [max(c[k] for c in corners) for k in range(3)]
+        if all(hi[k] - lo[k] > 0.05 for k in range(3)) and all(lo[k] < eye[k] < hi[k] for k in range(3)):
+            return obj.name
+    return None
 
 
 def cam_from_world_colmap(matrix_world):
@@ -697,6 +712,9 @@ def render_scene(name, out_dir, overrides):
             m = m @ jitter
             eye = eye + Vector((rng.gauss(0, 0.02), rng.gauss(0, 0.02), rng.gauss(0, 0.02))) * info["distance"]
         m.translation = eye
+        inside = solid_containing(eye)
+        if inside is not None:
+            raise SystemExit(f"{name}: view {i} at {tuple(round(v, 2) for v in eye)} is inside {inside}")
         cam.matrix_world = m
         bpy.context.view_layer.update()
         image_name = f"frame_{i:04d}"

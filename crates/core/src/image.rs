@@ -268,8 +268,55 @@ pub fn sample_bilinear(
     Some(top * (1.0 - fy) + bottom * fy)
 }
 
+/// Below this product of the two windows' intensity variances a ZNCC is undefined (a blank window);
+/// [`zncc`] divides by it instead, and callers that must tell such windows apart compare with it.
+pub const ZNCC_MIN_VARIANCE_PRODUCT: f32 = 1e-10;
+
+/// Zero-mean normalised cross-correlation of two windows from their moments: the covariance and the two
+/// variances (any common scale: sums over the window work as well as means), clamped to [-1, 1]. The one
+/// ZNCC of the workspace: the dense stages gather the moments their own way (box filters, slanted windows,
+/// patches) and score them here.
+#[inline]
+pub fn zncc(covariance: f32, variance_a: f32, variance_b: f32) -> f32 {
+    (covariance
+        / (variance_a * variance_b)
+            .max(ZNCC_MIN_VARIANCE_PRODUCT)
+            .sqrt())
+    .clamp(-1.0, 1.0)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn zncc_of_moments_is_one_for_an_affine_copy_and_bounded_for_blank_windows() {
+        let a = [0.1f32, 0.4, 0.2, 0.9, 0.5];
+        let b: Vec<f32> = a.iter().map(|v| 0.3 + 2.0 * v).collect();
+        let moments = |x: &[f32], y: &[f32]| {
+            let n = x.len() as f32;
+            let (mx, my) = (x.iter().sum::<f32>() / n, y.iter().sum::<f32>() / n);
+            let cov = x
+                .iter()
+                .zip(y)
+                .map(|(p, q)| (p - mx) * (q - my))
+                .sum::<f32>()
+                / n;
+            let vx = x.iter().map(|p| (p - mx) * (p - mx)).sum::<f32>() / n;
+            let vy = y.iter().map(|q| (q - my) * (q - my)).sum::<f32>() / n;
+            (cov, vx, vy)
+        };
+        let (cov, va, vb) = moments(&a, &b);
+        assert!((zncc(cov, va, vb) - 1.0).abs() < 1e-6);
+        let inverted: Vec<f32> = a.iter().map(|v| 1.0 - v).collect();
+        let (cov, va, vb) = moments(&a, &inverted);
+        assert!((zncc(cov, va, vb) + 1.0).abs() < 1e-6);
+        // Sums instead of means: the same score.
+        let (cov, va, vb) = moments(&a, &b);
+        assert!((zncc(5.0 * cov, 5.0 * va, 5.0 * vb) - 1.0).abs() < 1e-6);
+        // A blank window: zero, not NaN; a nearly blank one stays in range.
+        assert_eq!(zncc(0.0, 0.04, 0.0), 0.0);
+        assert!((-1.0..=1.0).contains(&zncc(1e-6, 0.04, 1e-12)));
+    }
+
     use super::*;
 
     #[test]

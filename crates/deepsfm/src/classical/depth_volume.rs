@@ -12,7 +12,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
-use sfm_core::image::sample_bilinear;
+use sfm_core::image::{sample_bilinear, zncc};
 use sfm_core::{DepthMap, PinholeCamera};
 
 use crate::box_filter::box_mean;
@@ -284,9 +284,9 @@ impl<'a> SliceScorer<'a> {
                 }
                 let var_w = (b.warped_sq[i] - b.warped[i] * b.warped[i]).max(0.0);
                 let cov = b.cross[i] - self.mean[i] * b.warped[i];
-                let zncc = cov / (self.variance[i] * var_w + 1e-10).sqrt();
-                let score = zncc - self.options.geometric_weight * b.geometric[i];
-                insert_best(&mut best[..self.top_k], (score, zncc));
+                let z = zncc(cov, self.variance[i], var_w);
+                let score = z - self.options.geometric_weight * b.geometric[i];
+                insert_best(&mut best[..self.top_k], (score, z));
             }
         }
         for (i, out) in slice.iter_mut().enumerate() {

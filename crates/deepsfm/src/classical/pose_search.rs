@@ -14,7 +14,7 @@
 //! translation explain the same image motion and a one-axis search would crawl.
 
 use nalgebra::{Matrix3, Vector3, Vector6};
-use sfm_core::image::sample_bilinear;
+use sfm_core::image::{sample_bilinear, zncc};
 use sfm_core::{DepthMap, Rigid3};
 
 use crate::frame::Frame;
@@ -230,7 +230,7 @@ fn patch_cost(
             saa += (p - ma) * (p - ma);
             sbb += (q - mb) * (q - mb);
         }
-        1.0 - f64::from(sab / (saa * sbb + 1e-12).sqrt())
+        1.0 - f64::from(zncc(sab, saa, sbb))
     } else {
         2.0
     };

@@ -17,6 +17,7 @@ use candle_core::{Result, Tensor};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use sfm_core::image::{zncc, ZNCC_MIN_VARIANCE_PRODUCT};
 
 use super::volume::RelPose;
 use crate::box_filter::box_mean;
@@ -203,10 +204,8 @@ impl<'a> Reference<'a> {
                 let inv = 1.0 / count;
                 let mean_w = sw[x] * inv;
                 let var_w = (sww[x] * inv - mean_w * mean_w).max(0.0);
-                let denom = var_r[x] * var_w;
-                let score = ((srw[x] * inv - mean_r[x] * mean_w) / denom.max(1e-10).sqrt())
-                    .clamp(-1.0, 1.0);
-                let whole = sv[x] >= count - 0.5 && denom >= 1e-10;
+                let score = zncc(srw[x] * inv - mean_r[x] * mean_w, var_r[x], var_w);
+                let whole = sv[x] >= count - 0.5 && var_r[x] * var_w >= ZNCC_MIN_VARIANCE_PRODUCT;
                 out[x] = if whole { score } else { 0.0 };
             }
         }
@@ -402,11 +401,10 @@ fn planar_windows(
                     let (sw, sww, srw) = (row.sw[j], row.sww[j], row.srw[j]);
                     let mean_w = sw / count;
                     let var_w = (sww / count - mean_w * mean_w).max(0.0);
-                    let denom = r.var[i] * var_w;
-                    if !row.inside[j] || denom < 1e-10 {
+                    if !row.inside[j] || r.var[i] * var_w < ZNCC_MIN_VARIANCE_PRODUCT {
                         continue;
                     }
-                    slice[i] = ((srw / count - r.mean[i] * mean_w) / denom.sqrt()).clamp(-1.0, 1.0);
+                    slice[i] = zncc(srw / count - r.mean[i] * mean_w, r.var[i], var_w);
                 }
             }
         });
