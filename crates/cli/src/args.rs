@@ -58,9 +58,9 @@ pub enum Command {
     Mesh(StageArgs),
     /// Render a synthetic multi-view data set with exact depth and poses.
     Synth(SynthArgs),
-    /// Score a workspace (or a COLMAP text model folder) against a synthetic ground truth.
+    /// Score a workspace (or a COLMAP model folder, text or binary) against a synthetic ground truth.
     Eval(EvalArgs),
-    /// Copy a workspace's model out as a COLMAP text model.
+    /// Copy a workspace's model out as a COLMAP model (text, or binary with --binary).
     Export(ExportArgs),
     /// Inspect a weights file, or convert the official DeepSFM checkpoints to one.
     #[command(subcommand)]
@@ -106,9 +106,13 @@ pub struct EvalArgs {
 pub struct ExportArgs {
     /// Workspace.
     pub workspace: PathBuf,
-    /// Output folder for cameras.txt, images.txt, points3D.txt.
+    /// Output folder for the COLMAP model: cameras.txt, images.txt, points3D.txt (or, with --binary,
+    /// COLMAP 4.2's cameras.bin, images.bin, points3D.bin, rigs.bin, frames.bin).
     #[arg(long)]
     pub colmap: PathBuf,
+    /// Write COLMAP's binary model instead of the text one.
+    #[arg(long)]
+    pub binary: bool,
 }
 
 /// `sfm reconstruct`.
@@ -159,7 +163,7 @@ pub struct PipelineArgs {
     /// One camera (shared intrinsics) for all images of the same size.
     #[arg(long)]
     pub single_camera: bool,
-    /// Known poses: a COLMAP text model folder (cameras.txt, images.txt) or a cameras.json file
+    /// Known poses: a COLMAP model folder (text or binary, as COLMAP writes it) or a cameras.json file
     /// ({"images": [{"name", "cam_from_world": 3x4 rows}]}, world to camera); SfM is skipped. The poses are
     /// refined: bundle adjustment after triangulating at them (the first view and the scale held), then
     /// the refine stage's pose search (written to WORKSPACE/sparse/ and refined/). A COLMAP model's

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 use sfm_core::alignment::{max, median, pose_errors};
-use sfm_core::io::colmap::read_text_model;
+use sfm_core::io::colmap::read_model;
 use sfm_core::io::npy::read_depth_npy;
 use sfm_core::{DepthMap, Reconstruction};
 
@@ -98,8 +98,9 @@ pub struct CloudEvaluation {
 /// The model folder of a workspace: `refined/`, else `sparse/`, else the folder itself.
 pub fn model_dir(path: &Path) -> PathBuf {
     for sub in ["refined", "sparse"] {
-        if path.join(sub).join("images.txt").is_file() {
-            return path.join(sub);
+        let model = path.join(sub);
+        if model.join("images.txt").is_file() || model.join("images.bin").is_file() {
+            return model;
         }
     }
     path.to_path_buf()
@@ -111,9 +112,9 @@ pub fn model_dir(path: &Path) -> PathBuf {
 /// [`Error::Input`] when either model cannot be read.
 pub fn evaluate(estimate: &Path, gt: &Path) -> Result<Evaluation> {
     let read = |dir: &Path| {
-        read_text_model(dir).map_err(|e| Error::Input {
+        read_model(dir).map_err(|e| Error::Input {
             path: dir.to_path_buf(),
-            reason: format!("not a readable COLMAP text model ({e})"),
+            reason: format!("not a readable COLMAP model ({e})"),
         })
     };
     let mut est = read(&model_dir(estimate))?;

@@ -1,4 +1,4 @@
-//! Known poses for `--poses`: a COLMAP text model folder (`cameras.txt`, `images.txt`), or a
+//! Known poses for `--poses`: a COLMAP model folder (text or binary), or a
 //! `cameras.json` file listing each image's world-to-camera transform as a 3x4 (or 4x4) row-major matrix,
 //! the same convention as COLMAP's images.txt (`x_cam = R x_world + t`):
 //!
@@ -14,7 +14,7 @@ use std::path::Path;
 
 use nalgebra::{Matrix3, Matrix3x4};
 use serde::Deserialize;
-use sfm_core::io::colmap::read_text_model;
+use sfm_core::io::colmap::read_model;
 use sfm_core::{Camera, CameraId, Rigid3, ViewId};
 
 use crate::error::{Error, Result};
@@ -39,9 +39,9 @@ pub struct PosedImage {
 /// Largest deviation of `RᵀR` from the identity accepted as a rotation.
 const MAX_ROTATION_ERROR: f64 = 1e-3;
 
-/// A known-poses input, read once: a COLMAP text model or a cameras.json.
+/// A known-poses input, read once: a COLMAP model or a cameras.json.
 pub enum KnownPosesFile {
-    /// A COLMAP text model folder.
+    /// A COLMAP model folder (text or binary).
     Model {
         /// The folder.
         dir: std::path::PathBuf,
@@ -58,7 +58,7 @@ pub enum KnownPosesFile {
 }
 
 impl KnownPosesFile {
-    /// Reads `path` (a COLMAP text model folder or a `.json` file).
+    /// Reads `path` (a COLMAP model folder or a `.json` file).
     ///
     /// # Errors
     /// [`Error::Input`] naming the file when it is unreadable or malformed.
@@ -68,8 +68,8 @@ impl KnownPosesFile {
             reason,
         };
         if path.is_dir() {
-            let model = read_text_model(path)
-                .map_err(|e| bad(format!("not a readable COLMAP text model ({e})")))?;
+            let model =
+                read_model(path).map_err(|e| bad(format!("not a readable COLMAP model ({e})")))?;
             return Ok(Self::Model {
                 dir: path.to_path_buf(),
                 model,

@@ -428,6 +428,12 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let nets = networks_for(options)?;
     let progress = Progress::new(options.progress);
     let paths = list_photos(photos, options.recursive)?;
+    // Read before the workspace exists: a bad poses file leaves nothing behind.
+    let poses_file = options
+        .poses
+        .as_deref()
+        .map(KnownPosesFile::read)
+        .transpose()?;
     let ws_dir = options
         .workspace
         .clone()
@@ -435,7 +441,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let ws = Workspace::open(&ws_dir, options.force)?;
     let mut run = Run::new(ws, progress, options.until, started);
 
-    let loaded = load(&mut run, photos, &paths, options)?;
+    let loaded = load(&mut run, photos, &paths, poses_file, options)?;
     let sparse_options = sparse_options(&loaded, options);
     let (features, features_key) = features_stage(&mut run, &loaded, &sparse_options, options)?;
     if run.stops_after(Stage::Features) {
@@ -490,6 +496,7 @@ fn load(
     run: &mut Run,
     photos: &Path,
     paths: &[PathBuf],
+    poses_file: Option<KnownPosesFile>,
     options: &ReconstructOptions,
 ) -> Result<Loaded> {
     let t = Instant::now();
@@ -516,11 +523,6 @@ fn load(
     }
     run.report.images = photos_loaded.len();
     let (cameras, camera_of) = assign_cameras(&photos_loaded, &options.cameras)?;
-    let poses_file = options
-        .poses
-        .as_deref()
-        .map(KnownPosesFile::read)
-        .transpose()?;
     // Poses given with intrinsics bring them (unless --intrinsics overrides them).
     let known_cameras = match (&poses_file, options.cameras.intrinsics) {
         (Some(file), None) => {

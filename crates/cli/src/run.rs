@@ -97,11 +97,15 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Export(a) => {
             let dir = crate::eval::model_dir(&a.workspace);
             let model =
-                sfm_core::io::colmap::read_text_model(&dir).map_err(|e| crate::Error::Input {
+                sfm_core::io::colmap::read_model(&dir).map_err(|e| crate::Error::Input {
                     path: dir.clone(),
                     reason: format!("no readable model in the workspace ({e})"),
                 })?;
-            sfm_core::io::colmap::write_text_model(&model, &a.colmap)?;
+            if a.binary {
+                sfm_core::io::colmap_binary::write_binary_model(&model, &a.colmap)?;
+            } else {
+                sfm_core::io::colmap::write_text_model(&model, &a.colmap)?;
+            }
             if !cli.quiet {
                 eprintln!(
                     "sfm export: {} images, {} points from {} to {}",

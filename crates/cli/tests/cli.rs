@@ -641,3 +641,78 @@ fn the_learned_refiner_runs_with_the_embedded_weights() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("--min-confidence"), "{}", stderr(&o));
 }
+
+#[test]
+fn colmap_binary_models_are_exported_read_for_known_poses_and_refused_when_corrupt() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bin = tmp.path().join("bin");
+    let o = sfm(&[
+        "-q",
+        "export",
+        room().to_str().unwrap(),
+        "--colmap",
+        bin.to_str().unwrap(),
+        "--binary",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    for f in [
+        "cameras.bin",
+        "images.bin",
+        "points3D.bin",
+        "rigs.bin",
+        "frames.bin",
+    ] {
+        assert!(bin.join(f).is_file(), "{f}");
+    }
+    // The binary export of the true model scores as the truth.
+    let o = sfm(&[
+        "eval",
+        bin.to_str().unwrap(),
+        "--gt",
+        room().to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let eval: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(eval["poses"]["registered"], 8);
+    assert!(
+        eval["poses"]["rotation_median_deg"].as_f64().unwrap() < 1e-9,
+        "{eval}"
+    );
+    // It is a known-poses input as the text model is.
+    let photos = tmp.path().join("photos");
+    copy_images(&photos, 8);
+    let out = tmp.path().join("known.ply");
+    let o = sfm(&[
+        "-q",
+        "reconstruct",
+        photos.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--poses",
+        bin.to_str().unwrap(),
+        "--quality",
+        "draft",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(out.is_file());
+    // A corrupt images.bin: one line naming it, exit code 2, nothing written.
+    let images = bin.join("images.bin");
+    let bytes = std::fs::read(&images).unwrap();
+    std::fs::write(&images, &bytes[..bytes.len() / 2]).unwrap();
+    let out = tmp.path().join("corrupt.ply");
+    let o = sfm(&[
+        "reconstruct",
+        photos.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--poses",
+        bin.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("images.bin") && err.lines().count() == 1,
+        "{err}"
+    );
+    assert!(!out.exists() && !tmp.path().join("corrupt.sfm").exists());
+}

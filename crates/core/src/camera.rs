@@ -54,6 +54,24 @@ pub enum Camera {
     SimpleRadial(SimpleRadialCamera),
 }
 
+/// COLMAP's camera models as its binary files number them (`src/colmap/sensor/models.h`): id, name, number
+/// of parameters. sfm reads and writes the ones [`Camera::from_colmap`] accepts; the others are listed so
+/// that a model using one gets an error naming it.
+pub const COLMAP_MODELS: [(i32, &str, usize); 12] = [
+    (0, "SIMPLE_PINHOLE", 3),
+    (1, "PINHOLE", 4),
+    (2, "SIMPLE_RADIAL", 4),
+    (3, "RADIAL", 5),
+    (4, "OPENCV", 8),
+    (5, "OPENCV_FISHEYE", 8),
+    (6, "FULL_OPENCV", 12),
+    (7, "FOV", 5),
+    (8, "SIMPLE_RADIAL_FISHEYE", 4),
+    (9, "RADIAL_FISHEYE", 5),
+    (10, "THIN_PRISM_FISHEYE", 12),
+    (11, "RAD_TAN_THIN_PRISM_FISHEYE", 16),
+];
+
 /// COLMAP's focal-length prior for an unknown camera: `1.2 * max(width, height)`.
 pub fn default_focal_length_px(width: u32, height: u32) -> f64 {
     1.2 * f64::from(width.max(height))
@@ -157,6 +175,15 @@ impl Camera {
             Camera::Pinhole(_) => "PINHOLE",
             Camera::SimpleRadial(_) => "SIMPLE_RADIAL",
         }
+    }
+
+    /// COLMAP's numeric id of this model (`cameras.bin`).
+    pub fn colmap_model_id(&self) -> i32 {
+        let name = self.model_name();
+        COLMAP_MODELS
+            .iter()
+            .find(|(_, n, _)| *n == name)
+            .map_or(-1, |(id, _, _)| *id)
     }
 
     /// Parameters in COLMAP's order for this model.

@@ -138,6 +138,22 @@ fn fmt_f64(v: f64) -> String {
     format!("{v:?}")
 }
 
+/// Reads the COLMAP model in `dir` as COLMAP does: the binary files when `cameras.bin`, `images.bin` and
+/// `points3D.bin` are all there, else the text files.
+///
+/// # Errors
+/// As [`read_text_model`] or [`super::colmap_binary::read_binary_model`].
+pub fn read_model(dir: &Path) -> Result<Reconstruction> {
+    let binary = ["cameras.bin", "images.bin", "points3D.bin"]
+        .iter()
+        .all(|f| dir.join(f).is_file());
+    if binary {
+        super::colmap_binary::read_binary_model(dir)
+    } else {
+        read_text_model(dir)
+    }
+}
+
 /// Reads a COLMAP text model from `dir`.
 ///
 /// # Errors
@@ -195,7 +211,7 @@ pub fn read_text_model(dir: &Path) -> Result<Reconstruction> {
         }
         let name = tok[9..].join(" ");
         let pose = Rigid3::new(
-            UnitQuaternion::from_quaternion(q),
+            unit_quaternion_from_file(q),
             Vector3::new(nums[4], nums[5], nums[6]),
         );
         let (points_line_no, points_line) = it.next().unwrap_or((line_no + 1, String::new()));
@@ -299,6 +315,17 @@ fn data_lines_keep_empty(path: &Path) -> Result<Vec<(usize, String)>> {
         .filter(|(_, l)| !l.starts_with('#'))
         .map(|(i, l)| (i + 1, l.to_string()))
         .collect())
+}
+
+/// The rotation of a quaternion read from a model file: kept bit for bit when it is already unit to
+/// rounding (so that reading and writing a model is the identity; renormalising is not idempotent in
+/// floating point), normalised otherwise. The caller has rejected a zero quaternion.
+pub(crate) fn unit_quaternion_from_file(q: Quaternion<f64>) -> UnitQuaternion<f64> {
+    if (q.norm_squared() - 1.0).abs() < 1e-14 {
+        UnitQuaternion::new_unchecked(q)
+    } else {
+        UnitQuaternion::from_quaternion(q)
+    }
 }
 
 /// Views of `r` keyed by image name (the join key between models).

@@ -1,0 +1,81 @@
+#!/usr/bin/env python3
+"""COLMAP 4.2 interoperability of `sfm export`: the binary model it writes is what pycolmap 4.2.1 (COLMAP
+4.2's Python package, from PyPI) reads, and what pycolmap writes back is the same bytes; the text model
+reads into the same reconstruction; a model pycolmap writes reads back into sfm (`sfm eval` against the
+truth it came from scores zero error).
+
+    python3 scripts/interop/colmap_roundtrip.py WORKSPACE [--sfm target/release/sfm]
+                                                [--python /tmp/anchors/bin/python]
+
+WORKSPACE is an `sfm reconstruct` workspace (its refined/ or sparse/ model is exported). Needs pycolmap
+4.2.1 in the interpreter given by --python (`python3 -m venv /tmp/anchors && /tmp/anchors/bin/pip install
+pycolmap==4.2.1`). Prints one line per check and exits 1 on the first failure.
+"""
+import argparse
+import filecmp
+import os
+import subprocess
+import sys
+import tempfile
+
+CHECK = r'''
+import sys, pycolmap
+binary, text, out_bin, out_txt = sys.argv[1:5]
+a = pycolmap.Reconstruction(binary)
+b = pycolmap.Reconstruction(text)
+def summary(r):
+    return (r.num_cameras(), r.num_reg_images(), r.num_points3D(), r.compute_num_observations(),
+            round(r.compute_mean_reprojection_error(), 9))
+print("binary", summary(a))
+print("text", summary(b))
+assert summary(a) == summary(b), "binary and text exports differ"
+for image_id, image in a.images.items():
+    other = b.images[image_id]
+    assert image.name == other.name
+    d = (image.cam_from_world().inverse() * other.cam_from_world()).rotation.angle()
+    assert d < 1e-12, (image.name, d)
+a.write_binary(out_bin)
+a.write_text(out_txt)
+'''
+
+
+def run(cmd, **kw):
+    r = subprocess.run(cmd, capture_output=True, text=True, **kw)
+    if r.returncode != 0:
+        sys.exit(f"FAILED: {' '.join(cmd)}\n{r.stdout}{r.stderr}")
+    return r.stdout
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("workspace")
+    ap.add_argument("--sfm", default="target/release/sfm")
+    ap.add_argument("--python", default="/tmp/anchors/bin/python")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        binary, text = os.path.join(tmp, "bin"), os.path.join(tmp, "txt")
+        out_bin, out_txt = os.path.join(tmp, "pycolmap-bin"), os.path.join(tmp, "pycolmap-txt")
+        for d in (out_bin, out_txt):
+            os.makedirs(d)
+        run([args.sfm, "-q", "export", args.workspace, "--colmap", binary, "--binary"])
+        run([args.sfm, "-q", "export", args.workspace, "--colmap", text])
+        print(run([args.python, "-c", CHECK, binary, text, out_bin, out_txt]), end="")
+        print("pycolmap 4.2.1 reads the binary and the text export alike: ok")
+        names = sorted(os.listdir(binary))
+        same, diff, missing = filecmp.cmpfiles(binary, out_bin, names, shallow=False)
+        if diff or missing or sorted(os.listdir(out_bin)) != names:
+            sys.exit(f"FAILED: pycolmap rewrites {diff + missing} differently (ours: {names}, "
+                     f"pycolmap's: {sorted(os.listdir(out_bin))})")
+        print(f"pycolmap writes back the same bytes ({', '.join(same)}): ok")
+        # sfm reads what pycolmap wrote, binary and text, into the same model as its own export.
+        for d in (out_bin, out_txt):
+            again = os.path.join(tmp, "again-" + os.path.basename(d))
+            run([args.sfm, "-q", "export", d, "--colmap", again, "--binary"])
+            same, diff, missing = filecmp.cmpfiles(binary, again, names, shallow=False)
+            if diff or missing:
+                sys.exit(f"FAILED: sfm reads pycolmap's {os.path.basename(d)} model differently: {diff + missing}")
+        print("sfm reads pycolmap's binary and text models back to the same bytes: ok")
+
+
+if __name__ == "__main__":
+    main()
