@@ -1,13 +1,15 @@
 #!/usr/bin/env python3
 """COLMAP 4.2 interoperability of `sfm export`: the binary model it writes is what pycolmap 4.2.1 (COLMAP
 4.2's Python package, from PyPI) reads, and what pycolmap writes back is the same bytes; the text model
-reads into the same reconstruction; a model pycolmap writes reads back into sfm (`sfm eval` against the
-truth it came from scores zero error).
+reads into the same reconstruction; COLMAP's camera model reprojects the points with the errors sfm stored
+(so the distortion functions agree); the models pycolmap writes read back into sfm unchanged.
 
     python3 scripts/interop/colmap_roundtrip.py WORKSPACE [--sfm target/release/sfm]
                                                 [--python /tmp/anchors/bin/python]
 
-WORKSPACE is an `sfm reconstruct` workspace (its refined/ or sparse/ model is exported). Needs pycolmap
+WORKSPACE is an `sfm reconstruct` workspace (its refined/ or sparse/ model is exported). CI runs it on the
+main command's workspace (SIMPLE_RADIAL); run by hand on workspaces made with `--camera-model radial`,
+`opencv` and `opencv-fisheye` (2026-12-25) it passed on each. Needs pycolmap
 4.2.1 in the interpreter given by --python (`python3 -m venv /tmp/anchors && /tmp/anchors/bin/pip install
 pycolmap==4.2.1`). Prints one line per check and exits 1 on the first failure.
 """
@@ -34,6 +36,12 @@ for image_id, image in a.images.items():
     assert image.name == other.name
     d = (image.cam_from_world().inverse() * other.cam_from_world()).rotation.angle()
     assert d < 1e-12, (image.name, d)
+# COLMAP's own camera model reprojects our points with the errors we stored: the same distortion.
+stored = a.compute_mean_reprojection_error()
+a.update_point_3d_errors()
+print("reprojection error: stored %.9f px, recomputed by COLMAP %.9f px" % (stored, a.compute_mean_reprojection_error()))
+assert abs(stored - a.compute_mean_reprojection_error()) < 1e-6, "COLMAP projects our camera differently"
+a = pycolmap.Reconstruction(binary)
 a.write_binary(out_bin)
 a.write_text(out_txt)
 '''

@@ -10,9 +10,7 @@ use rayon::prelude::*;
 use sfm_core::hash::hash_hex;
 use sfm_core::image::size_within;
 use sfm_core::io::exif::{read_exif_camera, ExifCamera};
-use sfm_core::{
-    default_focal_length_px, Camera, CameraId, ImageF32, PinholeCamera, SimpleRadialCamera,
-};
+use sfm_core::{default_focal_length_px, Camera, CameraId, ImageF32, PinholeCamera};
 
 use crate::error::{Error, Result};
 use crate::progress::Progress;
@@ -40,23 +38,52 @@ pub struct Photo {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum CameraModel {
-    /// No distortion.
+    /// One focal length, no distortion (COLMAP's SIMPLE_PINHOLE).
+    SimplePinhole,
+    /// No distortion (COLMAP's PINHOLE: fx, fy; bundle adjustment holds their ratio).
     Pinhole,
     /// One radial coefficient (COLMAP's SIMPLE_RADIAL); the default for photos.
     #[default]
     SimpleRadial,
+    /// Two radial coefficients (COLMAP's RADIAL).
+    Radial,
+    /// Two radial and two tangential coefficients (COLMAP's OPENCV).
+    Opencv,
+    /// An equidistant fisheye with four coefficients (COLMAP's OPENCV_FISHEYE).
+    OpencvFisheye,
+}
+
+impl CameraModel {
+    /// COLMAP's name of the model.
+    pub fn colmap_name(self) -> &'static str {
+        match self {
+            Self::SimplePinhole => "SIMPLE_PINHOLE",
+            Self::Pinhole => "PINHOLE",
+            Self::SimpleRadial => "SIMPLE_RADIAL",
+            Self::Radial => "RADIAL",
+            Self::Opencv => "OPENCV",
+            Self::OpencvFisheye => "OPENCV_FISHEYE",
+        }
+    }
 }
 
 impl std::str::FromStr for CameraModel {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "pinhole" => Ok(Self::Pinhole),
-            "simple-radial" | "simple_radial" => Ok(Self::SimpleRadial),
-            _ => Err(format!(
-                "unknown camera model {s:?} (pinhole or simple-radial)"
-            )),
-        }
+        let all = [
+            Self::SimplePinhole,
+            Self::Pinhole,
+            Self::SimpleRadial,
+            Self::Radial,
+            Self::Opencv,
+            Self::OpencvFisheye,
+        ];
+        let wanted = s.to_ascii_uppercase().replace('-', "_");
+        all.into_iter()
+            .find(|m| m.colmap_name() == wanted)
+            .ok_or_else(|| {
+                format!("unknown camera model {s:?} (simple-pinhole, pinhole, simple-radial, radial, opencv or opencv-fisheye)")
+            })
     }
 }
 
@@ -344,22 +371,17 @@ fn camera_for(p: &Photo, options: &CameraOptions) -> Result<Camera> {
     let f0 = exif_focal_px(p).unwrap_or_else(|| default_focal_length_px(w0, h0));
     let f = f0 * 0.5 * (sx + sy);
     let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
-    Ok(match options.model {
-        CameraModel::Pinhole => Camera::Pinhole(PinholeCamera {
-            width: w,
-            height: h,
-            fx: f,
-            fy: f,
-            cx,
-            cy,
-        }),
-        CameraModel::SimpleRadial => Camera::SimpleRadial(SimpleRadialCamera {
-            width: w,
-            height: h,
-            f,
-            cx,
-            cy,
-            k1: 0.0,
-        }),
+    // The prior: focal length f, the principal point at the centre, no distortion.
+    let model = options.model.colmap_name();
+    let params: Vec<f64> = match options.model {
+        CameraModel::SimplePinhole => vec![f, cx, cy],
+        CameraModel::Pinhole => vec![f, f, cx, cy],
+        CameraModel::SimpleRadial => vec![f, cx, cy, 0.0],
+        CameraModel::Radial => vec![f, cx, cy, 0.0, 0.0],
+        CameraModel::Opencv | CameraModel::OpencvFisheye => vec![f, f, cx, cy, 0.0, 0.0, 0.0, 0.0],
+    };
+    Camera::from_colmap(model, w, h, &params).map_err(|e| Error::Input {
+        path: p.path.clone(),
+        reason: format!("cannot make a {model} camera for it ({e})"),
     })
 }

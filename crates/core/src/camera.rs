@@ -1,4 +1,6 @@
-//! Camera models: pinhole and COLMAP's `SIMPLE_RADIAL` (f, cx, cy, k1), behind one small enum.
+//! Camera models, with COLMAP's names, parameters and distortion functions (`src/colmap/sensor/models.h`):
+//! `PINHOLE` and `SIMPLE_RADIAL` (the two the pipeline estimates by default), and `SIMPLE_PINHOLE`,
+//! `RADIAL`, `OPENCV` and `OPENCV_FISHEYE` as [`LensCamera`]s; behind one small enum.
 //!
 //! Pixel convention (COLMAP's): the centre of the top-left pixel is at (0.5, 0.5); a pixel (col, row) covers
 //! [col, col + 1) x [row, row + 1). A principal point at (width / 2, height / 2) is the image centre.
@@ -44,7 +46,139 @@ pub struct SimpleRadialCamera {
     pub k1: f64,
 }
 
-/// A camera model. Only two are supported; the enum keeps the set closed and matchable.
+/// The lens of a [`LensCamera`], with its coefficients (normalised units), as COLMAP defines them.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "lens", rename_all = "snake_case")]
+pub enum LensModel {
+    /// `SIMPLE_PINHOLE` (f, cx, cy): no distortion, one focal length.
+    SimplePinhole,
+    /// `RADIAL` (f, cx, cy, k1, k2): `d = u (1 + k1 r^2 + k2 r^4)`.
+    Radial {
+        /// r^2 coefficient.
+        k1: f64,
+        /// r^4 coefficient.
+        k2: f64,
+    },
+    /// `OPENCV` (fx, fy, cx, cy, k1, k2, p1, p2): radial k1, k2 and tangential p1, p2 (Brown-Conrady).
+    OpenCv {
+        /// r^2 coefficient.
+        k1: f64,
+        /// r^4 coefficient.
+        k2: f64,
+        /// First tangential coefficient.
+        p1: f64,
+        /// Second tangential coefficient.
+        p2: f64,
+    },
+    /// `OPENCV_FISHEYE` (fx, fy, cx, cy, k1, k2, k3, k4): equidistant, `theta_d = theta (1 + k1 theta^2
+    /// + k2 theta^4 + k3 theta^6 + k4 theta^8)` with `theta = atan(r)`.
+    OpenCvFisheye {
+        /// theta^2 coefficient.
+        k1: f64,
+        /// theta^4 coefficient.
+        k2: f64,
+        /// theta^6 coefficient.
+        k3: f64,
+        /// theta^8 coefficient.
+        k4: f64,
+    },
+}
+
+impl LensModel {
+    /// Whether the model has one focal length (fx = fy): `SIMPLE_PINHOLE` and `RADIAL`.
+    pub fn single_focal(&self) -> bool {
+        matches!(self, LensModel::SimplePinhole | LensModel::Radial { .. })
+    }
+
+    /// The distortion coefficients in COLMAP's order.
+    pub fn coefficients(&self) -> Vec<f64> {
+        match *self {
+            LensModel::SimplePinhole => Vec::new(),
+            LensModel::Radial { k1, k2 } => vec![k1, k2],
+            LensModel::OpenCv { k1, k2, p1, p2 } => vec![k1, k2, p1, p2],
+            LensModel::OpenCvFisheye { k1, k2, k3, k4 } => vec![k1, k2, k3, k4],
+        }
+    }
+
+    /// Normalised undistorted coordinates to normalised distorted ones.
+    pub fn distort(&self, u: Vector2<f64>) -> Vector2<f64> {
+        match *self {
+            LensModel::SimplePinhole => u,
+            LensModel::Radial { k1, k2 } => {
+                let r2 = u.norm_squared();
+                u * (1.0 + k1 * r2 + k2 * r2 * r2)
+            }
+            LensModel::OpenCv { k1, k2, p1, p2 } => {
+                let (x, y) = (u.x, u.y);
+                let r2 = x * x + y * y;
+                let radial = 1.0 + k1 * r2 + k2 * r2 * r2;
+                Vector2::new(
+                    x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+                    y * radial + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y),
+                )
+            }
+            LensModel::OpenCvFisheye { k1, k2, k3, k4 } => {
+                let r = u.norm();
+                if r < 1e-12 {
+                    return u;
+                }
+                let theta = r.atan();
+                let t2 = theta * theta;
+                let theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))));
+                u * (theta_d / r)
+            }
+        }
+    }
+
+    /// Inverts [`LensModel::distort`] by Newton steps with a finite-difference Jacobian (COLMAP's
+    /// iterative undistortion); returns the last iterate where it does not converge.
+    pub fn undistort(&self, d: Vector2<f64>) -> Vector2<f64> {
+        if matches!(self, LensModel::SimplePinhole) {
+            return d;
+        }
+        let mut u = d;
+        for _ in 0..100 {
+            let h = 1e-7 * u.norm().max(1.0);
+            let fx = (self.distort(u + Vector2::new(h, 0.0))
+                - self.distort(u - Vector2::new(h, 0.0)))
+                / (2.0 * h);
+            let fy = (self.distort(u + Vector2::new(0.0, h))
+                - self.distort(u - Vector2::new(0.0, h)))
+                / (2.0 * h);
+            let j = nalgebra::Matrix2::from_columns(&[fx, fy]);
+            let Some(j_inv) = j.try_inverse() else {
+                break;
+            };
+            let step = j_inv * (self.distort(u) - d);
+            u -= step;
+            if step.norm_squared() < 1e-28 {
+                break;
+            }
+        }
+        u
+    }
+}
+
+/// One of COLMAP's further camera models: focal lengths, principal point and a [`LensModel`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LensCamera {
+    /// Image width in pixels.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Focal length along x, pixels.
+    pub fx: f64,
+    /// Focal length along y, pixels (equal to `fx` for single-focal models).
+    pub fy: f64,
+    /// Principal point x, pixels.
+    pub cx: f64,
+    /// Principal point y, pixels.
+    pub cy: f64,
+    /// The lens.
+    pub model: LensModel,
+}
+
+/// A camera model; the enum keeps the set closed and matchable.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "model", rename_all = "snake_case")]
 pub enum Camera {
@@ -52,6 +186,8 @@ pub enum Camera {
     Pinhole(PinholeCamera),
     /// [`SimpleRadialCamera`] (COLMAP `SIMPLE_RADIAL`).
     SimpleRadial(SimpleRadialCamera),
+    /// [`LensCamera`] (COLMAP `SIMPLE_PINHOLE`, `RADIAL`, `OPENCV`, `OPENCV_FISHEYE`).
+    Lens(LensCamera),
 }
 
 /// COLMAP's camera models as its binary files number them (`src/colmap/sensor/models.h`): id, name, number
@@ -128,6 +264,7 @@ impl Camera {
         match self {
             Camera::Pinhole(c) => (c.width, c.height),
             Camera::SimpleRadial(c) => (c.width, c.height),
+            Camera::Lens(c) => (c.width, c.height),
         }
     }
 
@@ -136,6 +273,7 @@ impl Camera {
         match self {
             Camera::Pinhole(c) => (c.fx, c.fy),
             Camera::SimpleRadial(c) => (c.f, c.f),
+            Camera::Lens(c) => (c.fx, c.fy),
         }
     }
 
@@ -151,6 +289,11 @@ impl Camera {
             Camera::SimpleRadial(c) => {
                 Camera::SimpleRadial(SimpleRadialCamera { f: focal_px, ..*c })
             }
+            Camera::Lens(c) => Camera::Lens(LensCamera {
+                fx: focal_px,
+                fy: c.fy * focal_px / c.fx,
+                ..*c
+            }),
         }
     }
 
@@ -159,6 +302,7 @@ impl Camera {
         match self {
             Camera::Pinhole(c) => (c.cx, c.cy),
             Camera::SimpleRadial(c) => (c.cx, c.cy),
+            Camera::Lens(c) => (c.cx, c.cy),
         }
     }
 
@@ -174,6 +318,12 @@ impl Camera {
         match self {
             Camera::Pinhole(_) => "PINHOLE",
             Camera::SimpleRadial(_) => "SIMPLE_RADIAL",
+            Camera::Lens(c) => match c.model {
+                LensModel::SimplePinhole => "SIMPLE_PINHOLE",
+                LensModel::Radial { .. } => "RADIAL",
+                LensModel::OpenCv { .. } => "OPENCV",
+                LensModel::OpenCvFisheye { .. } => "OPENCV_FISHEYE",
+            },
         }
     }
 
@@ -191,24 +341,34 @@ impl Camera {
         match self {
             Camera::Pinhole(c) => vec![c.fx, c.fy, c.cx, c.cy],
             Camera::SimpleRadial(c) => vec![c.f, c.cx, c.cy, c.k1],
+            Camera::Lens(c) => {
+                let mut p = if c.model.single_focal() {
+                    vec![c.fx, c.cx, c.cy]
+                } else {
+                    vec![c.fx, c.fy, c.cx, c.cy]
+                };
+                p.extend(c.model.coefficients());
+                p
+            }
         }
     }
 
-    /// Builds a camera from a COLMAP model name and its parameters. `SIMPLE_PINHOLE` (f, cx, cy) becomes a
-    /// pinhole camera with fx = fy.
+    /// Builds a camera from a COLMAP model name and its parameters (in COLMAP's order).
     ///
     /// # Errors
-    /// [`Error::Invalid`] for an unknown model or the wrong number of parameters.
+    /// [`Error::Invalid`] for a model sfm does not support or the wrong number of parameters.
     pub fn from_colmap(model: &str, width: u32, height: u32, params: &[f64]) -> Result<Self> {
-        let want = match model {
-            "SIMPLE_PINHOLE" => 3,
-            "PINHOLE" | "SIMPLE_RADIAL" => 4,
-            other => {
-                return Err(Error::invalid(
-                    "camera model",
-                    format!("{other} (supported: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL)"),
-                ))
-            }
+        const SUPPORTED: &str =
+            "SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, OPENCV_FISHEYE";
+        let Some(&(_, _, want)) = COLMAP_MODELS
+            .iter()
+            .find(|(_, n, _)| *n == model)
+            .filter(|(id, _, _)| *id <= 5)
+        else {
+            return Err(Error::invalid(
+                "camera model",
+                format!("{model} (supported: {SUPPORTED})"),
+            ));
         };
         if params.len() != want {
             return Err(Error::invalid(
@@ -216,31 +376,67 @@ impl Camera {
                 format!("{model} takes {want} parameters, got {}", params.len()),
             ));
         }
-        let camera = match model {
-            "SIMPLE_PINHOLE" => Camera::Pinhole(PinholeCamera {
+        let p = params;
+        let lens = |fx: f64, fy: f64, cx: f64, cy: f64, model: LensModel| {
+            Camera::Lens(LensCamera {
                 width,
                 height,
-                fx: params[0],
-                fy: params[0],
-                cx: params[1],
-                cy: params[2],
-            }),
+                fx,
+                fy,
+                cx,
+                cy,
+                model,
+            })
+        };
+        let camera = match model {
             "PINHOLE" => Camera::Pinhole(PinholeCamera {
                 width,
                 height,
-                fx: params[0],
-                fy: params[1],
-                cx: params[2],
-                cy: params[3],
+                fx: p[0],
+                fy: p[1],
+                cx: p[2],
+                cy: p[3],
             }),
-            _ => Camera::SimpleRadial(SimpleRadialCamera {
+            "SIMPLE_RADIAL" => Camera::SimpleRadial(SimpleRadialCamera {
                 width,
                 height,
-                f: params[0],
-                cx: params[1],
-                cy: params[2],
-                k1: params[3],
+                f: p[0],
+                cx: p[1],
+                cy: p[2],
+                k1: p[3],
             }),
+            "SIMPLE_PINHOLE" => lens(p[0], p[0], p[1], p[2], LensModel::SimplePinhole),
+            "RADIAL" => lens(
+                p[0],
+                p[0],
+                p[1],
+                p[2],
+                LensModel::Radial { k1: p[3], k2: p[4] },
+            ),
+            "OPENCV" => lens(
+                p[0],
+                p[1],
+                p[2],
+                p[3],
+                LensModel::OpenCv {
+                    k1: p[4],
+                    k2: p[5],
+                    p1: p[6],
+                    p2: p[7],
+                },
+            ),
+            _ => lens(
+                p[0],
+                p[1],
+                p[2],
+                p[3],
+                LensModel::OpenCvFisheye {
+                    k1: p[4],
+                    k2: p[5],
+                    k3: p[6],
+                    k4: p[7],
+                },
+            ),
         };
         camera.validate()?;
         Ok(camera)
@@ -257,6 +453,10 @@ impl Camera {
                 let d = normalized * (1.0 + c.k1 * r2);
                 Point2::new(c.f * d.x + c.cx, c.f * d.y + c.cy)
             }
+            Camera::Lens(c) => {
+                let d = c.model.distort(normalized);
+                Point2::new(c.fx * d.x + c.cx, c.fy * d.y + c.cy)
+            }
         }
     }
 
@@ -269,6 +469,10 @@ impl Camera {
                 let distorted = Vector2::new((pixel.x - c.cx) / c.f, (pixel.y - c.cy) / c.f);
                 undistort_simple_radial(distorted, c.k1)
             }
+            Camera::Lens(c) => c.model.undistort(Vector2::new(
+                (pixel.x - c.cx) / c.fx,
+                (pixel.y - c.cy) / c.fy,
+            )),
         }
     }
 
@@ -326,6 +530,23 @@ impl Camera {
                 cy: c.cy * sy,
                 k1: c.k1,
             }),
+            Camera::Lens(c) => {
+                let (fx, fy) = if c.model.single_focal() {
+                    let f = c.fx * (sx + sy) / 2.0;
+                    (f, f)
+                } else {
+                    (c.fx * sx, c.fy * sy)
+                };
+                Camera::Lens(LensCamera {
+                    width,
+                    height,
+                    fx,
+                    fy,
+                    cx: c.cx * sx,
+                    cy: c.cy * sy,
+                    ..*c
+                })
+            }
         }
     }
 
@@ -425,10 +646,64 @@ mod tests {
         assert!(Camera::from_colmap("PINHOLE", 640, 480, &[-1.0, 500.0, 320.0, 240.0]).is_err());
         assert!(Camera::from_colmap("PINHOLE", 0, 480, &[500.0, 500.0, 320.0, 240.0]).is_err());
         assert!(Camera::from_colmap("PINHOLE", 640, 480, &[f64::NAN, 1.0, 1.0, 1.0]).is_err());
-        assert!(Camera::from_colmap("OPENCV", 640, 480, &[1.0; 8]).is_err());
+        assert!(Camera::from_colmap("FULL_OPENCV", 640, 480, &[1.0; 12]).is_err());
+        assert!(Camera::from_colmap("OPENCV", 640, 480, &[1.0; 5]).is_err());
         assert!(Camera::from_colmap("SIMPLE_RADIAL", 640, 480, &[500.0, 320.0]).is_err());
         let c = Camera::from_colmap("SIMPLE_PINHOLE", 640, 480, &[500.0, 320.0, 240.0]).unwrap();
         assert_eq!(c.focal_lengths(), (500.0, 500.0));
+        assert_eq!(c.model_name(), "SIMPLE_PINHOLE");
+    }
+
+    /// One camera of each lens model, with COLMAP's parameter order.
+    fn lenses() -> Vec<Camera> {
+        [
+            ("SIMPLE_PINHOLE", vec![500.0, 321.0, 239.0]),
+            ("RADIAL", vec![500.0, 321.0, 239.0, -0.12, 0.03]),
+            (
+                "OPENCV",
+                vec![510.0, 505.0, 321.0, 239.0, -0.2, 0.05, 0.001, -0.002],
+            ),
+            (
+                "OPENCV_FISHEYE",
+                vec![300.0, 301.0, 321.0, 239.0, 0.05, -0.01, 0.002, -0.0005],
+            ),
+        ]
+        .into_iter()
+        .map(|(m, p)| Camera::from_colmap(m, 640, 480, &p).unwrap())
+        .collect()
+    }
+
+    #[test]
+    fn lens_models_keep_their_names_and_parameters_and_scale_with_the_image() {
+        for cam in lenses() {
+            let back = Camera::from_colmap(cam.model_name(), 640, 480, &cam.params()).unwrap();
+            assert_eq!(back, cam);
+            let id = cam.colmap_model_id();
+            assert!(COLMAP_MODELS
+                .iter()
+                .any(|&(i, n, k)| i == id && n == cam.model_name() && k == cam.params().len()));
+            // A point's pixel scales with the image (distortion is in normalised units).
+            let half = cam.scaled_to(320, 240);
+            let x = Vector3::new(0.3, -0.2, 1.7);
+            let (p, q) = (cam.project(&x).unwrap(), half.project(&x).unwrap());
+            assert!(
+                (q.x - p.x / 2.0).abs() < 1e-9 && (q.y - p.y / 2.0).abs() < 1e-9,
+                "{}",
+                cam.model_name()
+            );
+        }
+    }
+
+    #[test]
+    fn opencv_distortion_matches_its_formula_at_one_point() {
+        // u = (0.2, -0.1): r^2 = 0.05, radial = 1 - 0.2*0.05 + 0.05*0.0025 = 0.990125;
+        // x_d = 0.2*0.990125 + 2*0.001*0.2*(-0.1) + (-0.002)*(0.05 + 0.08) = 0.197725 - 0.00004 - 0.00026
+        let cam = lenses()[2];
+        let px = cam.img_from_cam(Vector2::new(0.2, -0.1));
+        let xd = 0.2 * 0.990125 - 0.00004 - 0.00026;
+        let yd = -0.1 * 0.990125 + 2.0 * -0.002 * 0.2 * -0.1 + 0.001 * (0.05 + 0.02);
+        assert_relative_eq!(px.x, 510.0 * xd + 321.0, epsilon = 1e-9);
+        assert_relative_eq!(px.y, 505.0 * yd + 239.0, epsilon = 1e-9);
     }
 
     #[test]
@@ -453,10 +728,11 @@ mod tests {
 
         #[test]
         fn distortion_round_trip(px in 0.0f64..640.0, py in 0.0f64..480.0) {
-            let cam = radial();
             let pixel = Point2::new(px, py);
-            let back = cam.img_from_cam(cam.cam_from_img(pixel));
-            prop_assert!((back - pixel).norm() < 1e-8);
+            for cam in std::iter::once(radial()).chain(lenses()) {
+                let back = cam.img_from_cam(cam.cam_from_img(pixel));
+                prop_assert!((back - pixel).norm() < 1e-8, "{}: {back} for {pixel}", cam.model_name());
+            }
         }
     }
 

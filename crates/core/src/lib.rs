@@ -30,7 +30,9 @@ pub mod rng;
 #[cfg(feature = "synthetic")]
 pub mod synthetic;
 
-pub use camera::{default_focal_length_px, Camera, PinholeCamera, SimpleRadialCamera};
+pub use camera::{
+    default_focal_length_px, Camera, LensCamera, LensModel, PinholeCamera, SimpleRadialCamera,
+};
 pub use depth_map::DepthMap;
 pub use error::{Error, Result};
 pub use ids::{CameraId, PointId, ViewId};

@@ -16,8 +16,8 @@ use faer::sparse::linalg::solvers::{Llt as SparseLlt, SymbolicLlt};
 use faer::sparse::{Pair, SparseColMat, SymbolicSparseColMat};
 use faer::{Mat, Side};
 use nalgebra::{
-    Matrix2x3, Matrix2x6, Matrix3, Matrix3x6, Matrix6, Point2, UnitQuaternion, Vector2, Vector3,
-    Vector6,
+    Matrix2x3, Matrix2x6, Matrix3, Matrix3x6, Matrix6, Point2, SMatrix, UnitQuaternion, Vector2,
+    Vector3, Vector6,
 };
 use rayon::prelude::*;
 use sfm_core::{Camera, Rigid3};
@@ -84,7 +84,10 @@ impl IntrinsicsRefinement {
         self.focal_length || self.principal_point || self.distortion
     }
 
-    /// Indices into `Camera::params()` that are free.
+    /// Indices into `Camera::params()` that are free, at most [`MAX_FREE_INTRINSICS`]: the focal length,
+    /// then the distortion coefficients, then the principal point while there is room (OPENCV and
+    /// OPENCV_FISHEYE, with four coefficients, refine theirs with the focal length but not the principal
+    /// point).
     fn free_params(&self, camera: &Camera) -> Vec<usize> {
         let mut free = Vec::new();
         match camera {
@@ -109,10 +112,33 @@ impl IntrinsicsRefinement {
                     free.push(3);
                 }
             }
+            Camera::Lens(c) => {
+                // COLMAP's parameter order: f (or fx, fy), cx, cy, then the coefficients.
+                let pp = if c.model.single_focal() { 1 } else { 2 };
+                if self.focal_length {
+                    free.push(0);
+                }
+                if self.distortion {
+                    free.extend(pp + 2..camera.params().len());
+                }
+                if self.principal_point && free.len() + 2 <= MAX_FREE_INTRINSICS {
+                    free.extend([pp, pp + 1]);
+                }
+            }
         }
         free
     }
 }
+
+/// The most intrinsics of one camera that bundle adjustment refines (its column blocks are 6 wide, as a
+/// pose's).
+const MAX_FREE_INTRINSICS: usize = 6;
+
+/// The most parameters a supported camera model has (OPENCV, OPENCV_FISHEYE).
+const MAX_CAMERA_PARAMS: usize = 8;
+
+/// Jacobian of a projection with respect to the camera's parameters, in `Camera::params()` order.
+type IntrinsicsJacobian = SMatrix<f64, 2, MAX_CAMERA_PARAMS>;
 
 /// What may move.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -154,11 +180,12 @@ pub struct BundleProblem {
 }
 
 /// Projection of a camera-frame point with its Jacobians with respect to the point (2x3) and to the
-/// camera's parameters in `Camera::params()` order (2x4).
+/// camera's parameters in `Camera::params()` order (2x8; for models with fx and fy, column 0 moves fy
+/// with fx at their aspect ratio, see `free_params`).
 fn project_with_jacobians(
     camera: &Camera,
     pc: &Vector3<f64>,
-) -> Option<(Vector2<f64>, Matrix2x3<f64>, nalgebra::Matrix2x4<f64>)> {
+) -> Option<(Vector2<f64>, Matrix2x3<f64>, IntrinsicsJacobian)> {
     if pc.z <= 1e-9 {
         return None;
     }
@@ -171,7 +198,18 @@ fn project_with_jacobians(
             let j = Matrix2x3::from_rows(&[jn.row(0) * c.fx, jn.row(1) * c.fy]);
             // Column 0: fx with fy = fx * (fy / fx) following it (see `free_params`); column 1 unused.
             let aspect = c.fy / c.fx;
-            let ji = nalgebra::Matrix2x4::new(n.x, 0.0, 1.0, 0.0, aspect * n.y, 0.0, 0.0, 1.0);
+            let mut ji = IntrinsicsJacobian::zeros();
+            ji.fixed_view_mut::<2, 4>(0, 0)
+                .copy_from(&nalgebra::Matrix2x4::new(
+                    n.x,
+                    0.0,
+                    1.0,
+                    0.0,
+                    aspect * n.y,
+                    0.0,
+                    0.0,
+                    1.0,
+                ));
             Some((px, j, ji))
         }
         Camera::SimpleRadial(c) => {
@@ -179,19 +217,68 @@ fn project_with_jacobians(
             let d = 1.0 + c.k1 * r2;
             let px = Vector2::new(c.f * n.x * d + c.cx, c.f * n.y * d + c.cy);
             let jd = nalgebra::Matrix2::identity() * d + n * n.transpose() * (2.0 * c.k1);
-            let ji = nalgebra::Matrix2x4::new(
-                n.x * d,
-                1.0,
-                0.0,
-                c.f * n.x * r2,
-                n.y * d,
-                0.0,
-                1.0,
-                c.f * n.y * r2,
-            );
+            let mut ji = IntrinsicsJacobian::zeros();
+            ji.fixed_view_mut::<2, 4>(0, 0)
+                .copy_from(&nalgebra::Matrix2x4::new(
+                    n.x * d,
+                    1.0,
+                    0.0,
+                    c.f * n.x * r2,
+                    n.y * d,
+                    0.0,
+                    1.0,
+                    c.f * n.y * r2,
+                ));
             Some((px, jd * jn * c.f, ji))
         }
+        Camera::Lens(c) => lens_projection_with_jacobians(camera, c, &n, &jn),
     }
+}
+
+/// [`project_with_jacobians`] for the further lens models: the distortion's Jacobian by central
+/// differences in normalised coordinates, the intrinsics' analytically from it.
+fn lens_projection_with_jacobians(
+    camera: &Camera,
+    c: &sfm_core::LensCamera,
+    n: &Vector2<f64>,
+    jn: &Matrix2x3<f64>,
+) -> Option<(Vector2<f64>, Matrix2x3<f64>, IntrinsicsJacobian)> {
+    let d = c.model.distort(*n);
+    let px = Vector2::new(c.fx * d.x + c.cx, c.fy * d.y + c.cy);
+    let h = 1e-6;
+    let dx = (c.model.distort(n + Vector2::new(h, 0.0))
+        - c.model.distort(n - Vector2::new(h, 0.0)))
+        / (2.0 * h);
+    let dy = (c.model.distort(n + Vector2::new(0.0, h))
+        - c.model.distort(n - Vector2::new(0.0, h)))
+        / (2.0 * h);
+    let jd = nalgebra::Matrix2::from_columns(&[dx, dy]);
+    let f = nalgebra::Matrix2::new(c.fx, 0.0, 0.0, c.fy);
+    let mut ji = IntrinsicsJacobian::zeros();
+    // The focal length (fy following fx at their ratio), the principal point.
+    ji[(0, 0)] = d.x;
+    ji[(1, 0)] = d.y * c.fy / c.fx;
+    let pp = if c.model.single_focal() { 1 } else { 2 };
+    ji[(0, pp)] = 1.0;
+    ji[(1, pp + 1)] = 1.0;
+    // The coefficients, by central differences of the whole projection.
+    let params = camera.params();
+    let (w, hgt) = camera.size();
+    for k in pp + 2..params.len() {
+        let step = 1e-7;
+        let at = |delta: f64| {
+            let mut p = params.clone();
+            p[k] += delta;
+            Camera::from_colmap(camera.model_name(), w, hgt, &p)
+                .ok()
+                .map(|cam| cam.img_from_cam(*n).coords)
+        };
+        let (Some(plus), Some(minus)) = (at(step), at(-step)) else {
+            return None;
+        };
+        ji.set_column(k, &((plus - minus) / (2.0 * step)));
+    }
+    Some((px, f * jd * jn, ji))
 }
 
 fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
@@ -277,6 +364,9 @@ struct Group {
     first: usize,
     free: Vec<usize>,
 }
+
+/// Of a camera's group, which entry of `Camera::params()` each of its columns moves.
+type CameraColumns = Vec<usize>;
 
 /// FxHash-style hasher for the block map (keys are small integer pairs; SipHash would dominate the Schur
 /// loop's lookups).
@@ -483,16 +573,7 @@ pub fn bundle_adjust(
             .observations
             .par_iter()
             .with_min_len(1024)
-            .map(|o| {
-                linearize(
-                    problem,
-                    o,
-                    &params.free_pose,
-                    config,
-                    &params.groups,
-                    options.huber_px,
-                )
-            })
+            .map(|o| linearize(problem, o, &params, config, options.huber_px))
             .collect();
         let normal = normal_equations(problem, &lin, &params, &mut system);
         let reduction = Reduction {
@@ -550,6 +631,9 @@ struct Parameters {
     free_pose: Vec<[bool; 6]>,
     /// Views first (index = view), then cameras (index = number of views + camera).
     groups: Vec<Group>,
+    /// Per camera, the parameter each of its group's columns moves (a camera group's `free` is its
+    /// columns, 0..k).
+    camera_columns: Vec<CameraColumns>,
     /// Columns of the reduced system.
     n: usize,
     refine_intrinsics: bool,
@@ -585,14 +669,20 @@ fn free_parameters(problem: &BundleProblem, config: &BundleConfig) -> Parameters
         groups.push(Group { first, free });
         first += groups[groups.len() - 1].free.len();
     }
+    let mut camera_columns = Vec::with_capacity(problem.cameras.len());
     for camera in &problem.cameras {
-        let free = config.intrinsics.free_params(camera);
-        groups.push(Group { first, free });
-        first += groups[groups.len() - 1].free.len();
+        let columns = config.intrinsics.free_params(camera);
+        groups.push(Group {
+            first,
+            free: (0..columns.len()).collect(),
+        });
+        first += columns.len();
+        camera_columns.push(columns);
     }
     Parameters {
         free_pose,
         groups,
+        camera_columns,
         n: first,
         refine_intrinsics: config.intrinsics.any(),
     }
@@ -783,16 +873,20 @@ impl Reduction<'_> {
         }
         if self.params.refine_intrinsics {
             for (c, camera) in candidate.cameras.iter_mut().enumerate() {
-                let mut d = steps[nv + c];
-                if let Camera::Pinhole(k) = camera {
-                    d[1] = d[0] * k.fy / k.fx;
+                let mut params = camera.params();
+                for (column, &i) in self.params.camera_columns[c].iter().enumerate() {
+                    params[i] += steps[nv + c][column];
                 }
-                let params: Vec<f64> = camera
-                    .params()
-                    .iter()
-                    .enumerate()
-                    .map(|(i, p)| p + d[i])
-                    .collect();
+                // fy follows fx at their ratio where the model has both.
+                let separate_fy = match camera {
+                    Camera::Pinhole(_) => true,
+                    Camera::Lens(l) => !l.model.single_focal(),
+                    Camera::SimpleRadial(_) => false,
+                };
+                if separate_fy && self.params.camera_columns[c].first() == Some(&0) {
+                    let (fx, fy) = camera.focal_lengths();
+                    params[1] += steps[nv + c][0] * fy / fx;
+                }
                 let (w, h) = camera.size();
                 *camera = Camera::from_colmap(camera.model_name(), w, h, &params).ok()?;
             }
@@ -817,11 +911,11 @@ impl Reduction<'_> {
 fn linearize(
     problem: &BundleProblem,
     o: &BaObservation,
-    free_pose: &[[bool; 6]],
+    params: &Parameters,
     config: &BundleConfig,
-    groups: &[Group],
     huber_px: f64,
 ) -> Option<Linearized> {
+    let (free_pose, groups) = (&params.free_pose, &params.groups);
     let pose = &problem.poses[o.view];
     let x = problem.points[o.point];
     let rx = pose.rotation * x;
@@ -848,8 +942,8 @@ fn linearize(
     };
     let g_cam = problem.poses.len() + cam;
     let mut jint = Matrix2x6::<f64>::zeros();
-    for &i in &groups[g_cam].free {
-        jint.set_column(i, &ji.column(i));
+    for (column, &i) in params.camera_columns[cam].iter().enumerate() {
+        jint.set_column(column, &ji.column(i));
     }
     let num_parts = if groups[g_cam].free.is_empty() { 1 } else { 2 };
     Some(Linearized {
@@ -1077,6 +1171,78 @@ mod tests {
             &BundleOptions::default(),
         );
         assert!(rf.final_rmse_px > 1.05 * r.final_rmse_px, "{rf:?} vs {r:?}");
+    }
+
+    #[test]
+    fn opencv_and_fisheye_focal_lengths_and_coefficients_are_recovered() {
+        for (model, truth_params, start_params) in [
+            (
+                "OPENCV",
+                vec![525.0, 520.0, 320.0, 240.0, -0.12, 0.02, 0.002, -0.001],
+                vec![556.5, 551.2, 320.0, 240.0, 0.0, 0.0, 0.0, 0.0],
+            ),
+            (
+                "OPENCV_FISHEYE",
+                vec![400.0, 400.0, 320.0, 240.0, 0.04, -0.01, 0.0, 0.0],
+                vec![424.0, 424.0, 320.0, 240.0, 0.0, 0.0, 0.0, 0.0],
+            ),
+            (
+                "RADIAL",
+                vec![525.0, 320.0, 240.0, -0.1, 0.02],
+                vec![556.5, 320.0, 240.0, 0.0, 0.0],
+            ),
+        ] {
+            let truth_camera = Camera::from_colmap(model, 640, 480, &truth_params).unwrap();
+            let (truth, noisy) = problem_with_camera(0.3, 6, truth_camera);
+            let mut start = BundleProblem {
+                cameras: vec![Camera::from_colmap(model, 640, 480, &start_params).unwrap()],
+                view_cameras: vec![0; noisy.poses.len()],
+                ..noisy
+            };
+            let floor = truth.rmse_px();
+            let config = BundleConfig {
+                intrinsics: IntrinsicsRefinement::focal_and_distortion(),
+                ..Default::default()
+            };
+            let r = bundle_adjust(&mut start, &config, &BundleOptions::default());
+            let (cam, p) = (start.cameras[0], start.cameras[0].params());
+            assert!(
+                (p[0] - truth_params[0]).abs() < 0.01 * truth_params[0],
+                "{model} f {p:?}"
+            );
+            if model != "RADIAL" {
+                let (fx, fy) = cam.focal_lengths();
+                let held = start_params[1] / start_params[0];
+                assert!(
+                    (fy / fx - held).abs() < 1e-9,
+                    "{model}: the aspect ratio is held"
+                );
+            }
+            assert!(
+                r.final_rmse_px < 1.05 * floor,
+                "{model}: {r:?} floor {floor}"
+            );
+            // The lens maps the rays the points span as the truth does (the fisheye's four coefficients
+            // trade off against each other over that field, so they are compared through it).
+            let mut worst = 0.0f64;
+            for k in 0..25 {
+                let ray = Vector2::new(
+                    -0.3 + 0.15 * f64::from(k % 5),
+                    -0.2 + 0.1 * f64::from(k / 5),
+                );
+                let d = cam.img_from_cam(ray) - truth_camera.img_from_cam(ray);
+                worst = worst.max(d.norm() * 525.0 / truth_params[0]);
+            }
+            assert!(worst < 1.5, "{model}: {worst} px from the true lens");
+            if model != "OPENCV_FISHEYE" {
+                let k = if model == "RADIAL" { 3 } else { 4 };
+                let (k1, k1_truth) = (p[k], truth_params[k]);
+                assert!(
+                    (k1 - k1_truth).abs() < 0.2 * k1_truth.abs(),
+                    "{model} k1 {k1} vs {k1_truth}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -498,6 +498,36 @@ mod tests {
     }
 
     #[test]
+    fn every_supported_camera_model_round_trips_through_both_formats() {
+        let mut r = model();
+        let models: [(&str, &[f64]); 4] = [
+            ("SIMPLE_PINHOLE", &[500.0, 320.0, 240.0]),
+            ("RADIAL", &[500.0, 320.0, 240.0, -0.1, 0.01]),
+            (
+                "OPENCV",
+                &[500.0, 501.0, 320.0, 240.0, -0.1, 0.01, 0.001, -0.002],
+            ),
+            (
+                "OPENCV_FISHEYE",
+                &[300.0, 301.0, 320.0, 240.0, 0.1, -0.01, 0.001, 0.0],
+            ),
+        ];
+        for (k, (name, params)) in models.iter().enumerate() {
+            r.cameras.insert(
+                10 + k as u32,
+                Camera::from_colmap(name, 640, 480, params).unwrap(),
+            );
+        }
+        let dir = tempfile::tempdir().unwrap();
+        write_binary_model(&r, &dir.path().join("bin")).unwrap();
+        crate::io::colmap::write_text_model(&r, &dir.path().join("txt")).unwrap();
+        for sub in ["bin", "txt"] {
+            let back = crate::io::colmap::read_model(&dir.path().join(sub)).unwrap();
+            assert_eq!(back.cameras, r.cameras, "{sub}");
+        }
+    }
+
+    #[test]
     fn truncated_padded_and_overclaiming_files_are_errors_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();
         write_binary_model(&model(), dir.path()).unwrap();
