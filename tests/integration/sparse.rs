@@ -106,7 +106,7 @@ fn render_orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Render
     let (cameras, camera_of) = assign_cameras(&photos, &options).unwrap();
     Rendered {
         _dir: dir,
-        images: working_images(&photos, &camera_of),
+        images: working_images(&photos, &camera_of, None),
         cameras,
         truth,
     }

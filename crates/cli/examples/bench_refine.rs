@@ -162,7 +162,7 @@ fn sparse_model(
             single_camera: true,
         },
     )?;
-    let images = working_images(&photos, &camera_of);
+    let images = working_images(&photos, &camera_of, None);
     let so = SparseOptions::default();
     let features = extract_features(&images, &so.features, &progress)?;
     let putative = match_features(&features, &so, &progress);

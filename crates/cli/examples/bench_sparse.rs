@@ -62,7 +62,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         single_camera: true,
     };
     let (cameras, camera_of) = assign_cameras(&photos, &options)?;
-    let images = working_images(&photos, &camera_of);
+    let images = working_images(&photos, &camera_of, None);
     let mut so = sparse_options(&args, unknown, guided)?;
     let t_load = t0.elapsed().as_secs_f64();
     let t = Instant::now();

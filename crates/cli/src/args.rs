@@ -171,6 +171,10 @@ pub struct PipelineArgs {
     /// intrinsics (held), unless --intrinsics is given.
     #[arg(long)]
     pub poses: Option<PathBuf>,
+    /// Masks, COLMAP's convention: DIR/NAME.png (or DIR/STEM.png) for photo NAME, the photo's size,
+    /// 0 = ignore (no features, no depth, nothing fused there). Every photo needs one.
+    #[arg(long, value_name = "DIR")]
+    pub masks: Option<PathBuf>,
     /// Hold the `--poses` as given (no bundle adjustment of them, no pose search); with a cameras.json
     /// without intrinsics, give the ones they were made with (`--intrinsics`) too, since held poses cannot
     /// correct a wrong focal length.

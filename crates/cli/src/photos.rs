@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use sfm_core::hash::hash_hex;
 use sfm_core::image::size_within;
 use sfm_core::io::exif::{read_exif_camera, ExifCamera};
-use sfm_core::{default_focal_length_px, Camera, CameraId, ImageF32, PinholeCamera};
+use sfm_core::{default_focal_length_px, Camera, CameraId, ImageF32, Mask, PinholeCamera};
 
 use crate::error::{Error, Result};
 use crate::progress::Progress;
@@ -283,6 +283,84 @@ fn load_one(root: &Path, path: &Path, max_size: u32) -> std::result::Result<Phot
         rgb,
         exif: read_exif_camera(path),
     })
+}
+
+/// The masks of a photo folder ([`read_masks`]), by photo name, each with the hash of its file.
+#[derive(Clone, Debug, Default)]
+pub struct Masks {
+    /// Mask and file hash by photo name.
+    pub by_name: BTreeMap<String, (Mask, String)>,
+}
+
+impl Masks {
+    /// The mask of photo `name`.
+    pub fn get(&self, name: &str) -> Option<&Mask> {
+        self.by_name.get(name).map(|(m, _)| m)
+    }
+
+    /// Every mask's name and hash, for a stage key.
+    pub fn key(&self) -> String {
+        self.by_name
+            .iter()
+            .map(|(n, (_, h))| format!("{n}:{h}"))
+            .collect::<Vec<_>>()
+            .join(",")
+    }
+}
+
+/// Reads the masks in `dir` for the photos `paths` under `root`, in COLMAP's convention: photo `NAME`
+/// (its path relative to `root`) takes `dir/NAME.png`, else `dir/STEM.png` (`IMG_1.jpg` → `IMG_1.png`);
+/// 0 = ignore. Files that are not readable images are left to the photo loader, which skips them.
+///
+/// # Errors
+/// [`Error::Input`] naming the file: a photo without a mask, a mask that does not decode, or one whose
+/// size is not its photo's.
+pub fn read_masks(dir: &Path, root: &Path, paths: &[PathBuf]) -> Result<Masks> {
+    if !dir.is_dir() {
+        return Err(Error::Input {
+            path: dir.to_path_buf(),
+            reason: "no such mask folder".into(),
+        });
+    }
+    let mut masks = Masks::default();
+    for path in paths {
+        let Ok((w, h)) = image::image_dimensions(path) else {
+            continue;
+        };
+        let name = path
+            .strip_prefix(root)
+            .unwrap_or(path)
+            .to_string_lossy()
+            .replace('\\', "/");
+        let stem = Path::new(&name).with_extension("png");
+        let candidates = [dir.join(format!("{name}.png")), dir.join(stem)];
+        let Some(file) = candidates.iter().find(|c| c.is_file()) else {
+            return Err(Error::Input {
+                path: candidates[0].clone(),
+                reason: format!(
+                    "no mask for photo {name} (expected {name}.png or {})",
+                    candidates[1]
+                        .file_name()
+                        .map_or_else(String::new, |f| f.to_string_lossy().into_owned())
+                ),
+            });
+        };
+        let bad = |reason: String| Error::Input {
+            path: file.clone(),
+            reason,
+        };
+        let mask = Mask::read(file).map_err(|e| bad(format!("not a readable mask ({e})")))?;
+        // The photo's size before EXIF orientation; a rotated photo's mask is its turned size.
+        if (mask.width, mask.height) != (w, h) && (mask.width, mask.height) != (h, w) {
+            return Err(bad(format!(
+                "mask is {}x{}, its photo {name} is {w}x{h}",
+                mask.width, mask.height
+            )));
+        }
+        let bytes = std::fs::read(file).map_err(|e| bad(format!("cannot read: {e}")))?;
+        masks.by_name.insert(name, (mask, hash_hex(&bytes)));
+    }
+    Ok(masks)
 }
 
 /// Cameras for the photos (at their working resolution) and the camera id of each photo.

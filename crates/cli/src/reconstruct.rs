@@ -169,6 +169,10 @@ pub struct ReconstructOptions {
     pub poses: Option<PathBuf>,
     /// Hold the known poses as given (default false).
     pub fixed_poses: bool,
+    /// Masks in COLMAP's convention ([`crate::photos::read_masks`]): `DIR/NAME.png` (or `DIR/STEM.png`)
+    /// for photo `NAME`, 0 = ignore. Masked pixels get no features, no depth and nothing fused. Every photo
+    /// needs one, of its size.
+    pub masks: Option<PathBuf>,
     /// Largest image side for features and SfM (default: the quality preset's).
     pub max_image_size: Option<u32>,
     /// Quality preset.
@@ -414,6 +418,8 @@ struct Loaded {
     /// Cameras whose focal length is the prior (no intrinsics given, none from EXIF or the known poses).
     uncalibrated: Vec<sfm_core::CameraId>,
     feature_size: u32,
+    /// `--masks`, by photo name.
+    masks: Option<crate::photos::Masks>,
 }
 
 /// Runs the whole pipeline on the photo folder `photos`.
@@ -428,7 +434,12 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let nets = networks_for(options)?;
     let progress = Progress::new(options.progress);
     let paths = list_photos(photos, options.recursive)?;
-    // Read before the workspace exists: a bad poses file leaves nothing behind.
+    // Read before the workspace exists: a bad poses file or mask leaves nothing behind.
+    let masks = options
+        .masks
+        .as_deref()
+        .map(|dir| crate::photos::read_masks(dir, photos, &paths))
+        .transpose()?;
     let poses_file = options
         .poses
         .as_deref()
@@ -441,7 +452,7 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let ws = Workspace::open(&ws_dir, options.force)?;
     let mut run = Run::new(ws, progress, options.until, started);
 
-    let loaded = load(&mut run, photos, &paths, poses_file, options)?;
+    let loaded = load(&mut run, photos, &paths, (poses_file, masks), options)?;
     let sparse_options = sparse_options(&loaded, options);
     let (features, features_key) = features_stage(&mut run, &loaded, &sparse_options, options)?;
     if run.stops_after(Stage::Features) {
@@ -496,7 +507,7 @@ fn load(
     run: &mut Run,
     photos: &Path,
     paths: &[PathBuf],
-    poses_file: Option<KnownPosesFile>,
+    (poses_file, masks): (Option<KnownPosesFile>, Option<crate::photos::Masks>),
     options: &ReconstructOptions,
 ) -> Result<Loaded> {
     let t = Instant::now();
@@ -568,7 +579,10 @@ fn load(
         "photos_dir": std::path::absolute(photos).unwrap_or_else(|_| photos.to_path_buf()).display().to_string(),
     });
     run.record(Stage::Load, t, false);
-    let images = working_images(&photos_loaded, &camera_of);
+    if let Some(m) = &masks {
+        check_mask_sizes(m, &photos_loaded)?;
+    }
+    let images = working_images(&photos_loaded, &camera_of, masks.as_ref());
     let uncalibrated = if intrinsics_known {
         Vec::new()
     } else {
@@ -584,7 +598,27 @@ fn load(
         intrinsics_known,
         uncalibrated,
         feature_size,
+        masks,
     })
+}
+
+/// Each mask against its photo's size after EXIF orientation (the check before loading allowed either
+/// orientation).
+fn check_mask_sizes(masks: &crate::photos::Masks, photos: &[Photo]) -> Result<()> {
+    for p in photos {
+        if let Some(m) = masks.get(&p.name) {
+            if (m.width, m.height) != p.original_size {
+                return Err(Error::Input {
+                    path: p.path.clone(),
+                    reason: format!(
+                        "its mask is {}x{}, the photo after EXIF orientation {}x{}",
+                        m.width, m.height, p.original_size.0, p.original_size.1
+                    ),
+                });
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The sparse stages' options: the mapper self-calibrates focal length and distortion unless the
@@ -622,11 +656,12 @@ fn features_stage(
     let key = stage_key(
         &inputs_text,
         &format!(
-            "{} {:?} {:?} {:?}",
+            "{} {:?} {:?} {:?} {}",
             loaded.feature_size,
             sparse_options.features,
             options.cameras,
-            loaded.intrinsics_from_poses.then_some(&loaded.cameras)
+            loaded.intrinsics_from_poses.then_some(&loaded.cameras),
+            loaded.masks.as_ref().map(|m| m.key()).unwrap_or_default()
         ),
     );
     let features = run.stage(
@@ -943,6 +978,14 @@ fn refine_stage(
                 &|| task.inc(),
             )?;
             drop(task);
+            let mut out = out;
+            if let Some(masks) = &loaded.masks {
+                for (f, d) in out.frames.iter().zip(out.depths.iter_mut()) {
+                    if let Some(m) = masks.get(&f.name) {
+                        mask_depth(d, m);
+                    }
+                }
+            }
             write_text_model(&out.reconstruction, &run.ws.dir.join("refined"))?;
             for (f, d) in out.frames.iter().zip(&out.depths) {
                 let stem = view_stem(&f.name);
@@ -971,6 +1014,18 @@ fn refine_stage(
         })).collect::<Vec<_>>(),
     });
     Ok((frames, depths, key))
+}
+
+/// No depth where `mask` ignores the photo: those pixels are neither written nor fused.
+fn mask_depth(depth: &mut sfm_core::DepthMap, mask: &sfm_core::Mask) {
+    let (w, h) = (depth.width, depth.height);
+    for y in 0..h {
+        for x in 0..w {
+            if !mask.keeps(f64::from(x) + 0.5, f64::from(y) + 0.5, w, h) {
+                depth.depth[(y * w + x) as usize] = 0.0;
+            }
+        }
+    }
 }
 
 /// Fuse stage: the fused point cloud (`points.ply`).
@@ -1158,4 +1213,26 @@ fn read_refined(
         })
         .collect();
     Some((frames, depths?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn masked_pixels_lose_their_depth_at_any_resolution() {
+        // A 8x4 mask keeping its right half, applied to a 4x2 depth map.
+        let mask = sfm_core::Mask {
+            width: 8,
+            height: 4,
+            keep: (0..32).map(|i| i % 8 >= 4).collect(),
+        };
+        let mut depth = sfm_core::DepthMap {
+            width: 4,
+            height: 2,
+            depth: vec![1.0; 8],
+        };
+        mask_depth(&mut depth, &mask);
+        assert_eq!(depth.depth, vec![0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0]);
+    }
 }

@@ -160,6 +160,7 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> ReconstructOptions {
         },
         poses: a.poses.clone(),
         fixed_poses: a.fixed_poses,
+        masks: a.masks.clone(),
         max_image_size: a.max_image_size,
         quality: a.quality,
         iterations: a.iterations,

@@ -31,12 +31,15 @@ pub struct WorkingImage {
     pub camera_id: CameraId,
     /// RGB in [0, 1].
     pub rgb: ImageF32,
+    /// Where features may be (`--masks`); `None`: everywhere.
+    pub mask: Option<sfm_core::Mask>,
 }
 
 /// The working images of loaded photos, with the camera id of each (from [`crate::photos::assign_cameras`]).
 pub fn working_images(
     photos: &[crate::photos::Photo],
     camera_of: &[CameraId],
+    masks: Option<&crate::photos::Masks>,
 ) -> Vec<WorkingImage> {
     photos
         .iter()
@@ -45,8 +48,27 @@ pub fn working_images(
             name: p.name.clone(),
             camera_id: c,
             rgb: p.rgb.clone(),
+            mask: masks.and_then(|m| m.get(&p.name)).cloned(),
         })
         .collect()
+}
+
+/// `features` without the keypoints (and their descriptors) that `mask` ignores, for an image of
+/// `width` x `height`.
+fn masked(features: Features, mask: &sfm_core::Mask, (width, height): (u32, u32)) -> Features {
+    let dim = features.descriptors.dim;
+    let mut keypoints = Vec::with_capacity(features.keypoints.len());
+    let mut data = Vec::with_capacity(features.descriptors.data.len());
+    for (i, k) in features.keypoints.iter().enumerate() {
+        if mask.keeps(f64::from(k.x), f64::from(k.y), width, height) {
+            keypoints.push(*k);
+            data.extend_from_slice(features.descriptors.row(i));
+        }
+    }
+    Features {
+        keypoints,
+        descriptors: sfm_core::Descriptors { dim, data },
+    }
 }
 
 /// Options of the sparse stages.
@@ -116,10 +138,15 @@ pub fn extract_features(
     images
         .par_iter()
         .map(|im| {
-            let f = detect_and_describe(&im.rgb, options).map_err(|e| crate::Error::Stage {
-                stage: "features",
-                reason: format!("{}: {e}", im.name),
-            });
+            let f = detect_and_describe(&im.rgb, options)
+                .map(|f| match &im.mask {
+                    Some(m) => masked(f, m, (im.rgb.width, im.rgb.height)),
+                    None => f,
+                })
+                .map_err(|e| crate::Error::Stage {
+                    stage: "features",
+                    reason: format!("{}: {e}", im.name),
+                });
             task.inc();
             f
         })
@@ -724,6 +751,34 @@ pub fn sparse_from_images(
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_mask_drops_the_keypoints_and_descriptors_it_ignores() {
+        let features = Features {
+            keypoints: [1.0f32, 5.0, 7.0]
+                .iter()
+                .map(|&x| sfm_core::Keypoint {
+                    x,
+                    y: 1.0,
+                    scale: 1.0,
+                    orientation: 0.0,
+                })
+                .collect(),
+            descriptors: sfm_core::Descriptors::new(2, vec![1, 1, 5, 5, 7, 7]).unwrap(),
+        };
+        // Keeps x >= 4 of an 8x2 image; the features are of a 16x4 copy (x 1, 5, 7 map to 0.5, 2.5, 3.5).
+        let mask = sfm_core::Mask {
+            width: 8,
+            height: 2,
+            keep: (0..16).map(|i| i % 8 >= 4).collect(),
+        };
+        let kept = masked(features.clone(), &mask, (8, 2));
+        assert_eq!(kept.keypoints.len(), 2);
+        assert_eq!(kept.descriptors.data, vec![5, 5, 7, 7]);
+        let kept = masked(features, &mask, (16, 4));
+        assert!(kept.keypoints.is_empty() && kept.descriptors.data.is_empty());
+    }
+
     use super::*;
     use sfm_core::{Match, Point3D, Reconstruction, TrackElement};
 

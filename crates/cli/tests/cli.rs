@@ -716,3 +716,154 @@ fn colmap_binary_models_are_exported_read_for_known_poses_and_refused_when_corru
     );
     assert!(!out.exists() && !tmp.path().join("corrupt.sfm").exists());
 }
+
+/// A turntable: the orbit preset's table and objects (pixels whose world point lies above the floor within
+/// 2 m of the centre) pasted over one fixed frame of the room preset, so the background stays still while
+/// the object turns. Writes `photos/`, `masks/NAME.png` (COLMAP's convention: 255 on the object) and the
+/// truth (the object's frame) in `gt/`.
+fn turntable(dir: &Path) {
+    const W: u32 = 640;
+    const H: u32 = 480;
+    let gt = dir.join("gt");
+    let orbit = SyntheticScene::preset(
+        SceneKind::Orbit,
+        &SceneOptions {
+            views: 10,
+            width: W,
+            height: H,
+            // 6.7 degrees apart: the object alone is little texture (at 13 degrees apart our mapper
+            // registers three of the ten views flipped, masks or not).
+            orbit_arc_deg: 60.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    write_dataset(&orbit, &gt).unwrap();
+    let room_dir = dir.join("room");
+    let room = SyntheticScene::preset(
+        SceneKind::Room,
+        &SceneOptions {
+            views: 2,
+            width: W,
+            height: H,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    write_dataset(&room, &room_dir).unwrap();
+    let background = image::open(room_dir.join("images/frame_0000.png"))
+        .unwrap()
+        .into_rgb8();
+    let model = sfm_core::io::colmap::read_text_model(&gt.join("sparse")).unwrap();
+    for sub in ["photos", "masks"] {
+        std::fs::create_dir_all(dir.join(sub)).unwrap();
+    }
+    for view in model.views.values() {
+        let camera = model.cameras[&view.camera_id];
+        let world_from_cam = view.cam_from_world.unwrap().inverse();
+        let stem = view.name.trim_end_matches(".png");
+        let depth =
+            sfm_core::io::npy::read_depth_npy(&gt.join(format!("depth/{stem}.npy"))).unwrap();
+        let photo = image::open(gt.join("images").join(&view.name))
+            .unwrap()
+            .into_rgb8();
+        let mut out = background.clone();
+        let mut mask = image::GrayImage::new(W, H);
+        for y in 0..H {
+            for x in 0..W {
+                let d = depth.depth[(y * W + x) as usize];
+                let ray = camera.ray_in_cam(nalgebra::Point2::new(
+                    f64::from(x) + 0.5,
+                    f64::from(y) + 0.5,
+                ));
+                let p = world_from_cam.transform_vector_point(&(ray * f64::from(d)));
+                if d > 0.0 && p.z > 0.02 && p.x.hypot(p.y) < 2.0 {
+                    out.put_pixel(x, y, *photo.get_pixel(x, y));
+                    mask.put_pixel(x, y, image::Luma([255]));
+                }
+            }
+        }
+        out.save(dir.join("photos").join(&view.name)).unwrap();
+        mask.save(dir.join("masks").join(format!("{}.png", view.name)))
+            .unwrap();
+    }
+}
+
+/// Rotation median (degrees) and registered views of a workspace against `gt`.
+fn pose_errors(ws: &Path, gt: &Path) -> (f64, u64) {
+    let o = sfm(&["eval", ws.to_str().unwrap(), "--gt", gt.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    (
+        e["poses"]["rotation_median_deg"]
+            .as_f64()
+            .unwrap_or(f64::INFINITY),
+        e["poses"]["registered"].as_u64().unwrap(),
+    )
+}
+
+#[test]
+fn masks_reconstruct_a_turntable_object_that_the_static_background_would_hide() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    turntable(t);
+    let (photos, masks, gt) = (t.join("photos"), t.join("masks"), t.join("gt"));
+    let init = |ws: &Path, masks: Option<&Path>| {
+        let mut args = vec![
+            "-q".to_string(),
+            "init".into(),
+            ws.display().to_string(),
+            "--photos".into(),
+            photos.display().to_string(),
+        ];
+        if let Some(m) = masks {
+            args.extend(["--masks".into(), m.display().to_string()]);
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        sfm(&args)
+    };
+    let with = t.join("with.sfm");
+    let o = init(&with, Some(&masks));
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let (rot_with, reg_with) = pose_errors(&with, &gt);
+    // Without masks the still background outweighs the object: the views come out (nearly) unmoved, or
+    // do not register at all.
+    let without = t.join("without.sfm");
+    let o = init(&without, None);
+    let (rot_without, reg_without) = if o.status.code() == Some(0) {
+        pose_errors(&without, &gt)
+    } else {
+        (f64::INFINITY, 0)
+    };
+    eprintln!("turntable: with masks {reg_with}/10 at {rot_with:.3} deg, without {reg_without}/10 at {rot_without:.3} deg");
+    assert!(
+        reg_with >= 9 && rot_with < 0.5,
+        "with masks: {reg_with} views, {rot_with} deg"
+    );
+    assert!(
+        rot_without > 10.0 * rot_with.max(0.1),
+        "without masks: {reg_without} views, {rot_without} deg"
+    );
+
+    // A missing mask and a mask of the wrong size: one line naming the file, exit 2, nothing written.
+    let check = |masks: &Path, needle: &str| {
+        let ws = t.join("bad.sfm");
+        let o = init(&ws, Some(masks));
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(needle) && err.lines().count() == 1, "{err}");
+        assert!(!ws.exists(), "{err}");
+    };
+    let missing = t.join("missing");
+    std::fs::create_dir_all(&missing).unwrap();
+    check(&missing, "frame_0000.png.png");
+    let small = t.join("small");
+    std::fs::create_dir_all(&small).unwrap();
+    for e in std::fs::read_dir(&masks).unwrap() {
+        let p = e.unwrap().path();
+        image::GrayImage::new(100, 100)
+            .save(small.join(p.file_name().unwrap()))
+            .unwrap();
+    }
+    check(&small, "mask is 100x100");
+}
