@@ -171,6 +171,14 @@ pub struct PipelineArgs {
     /// intrinsics (held), unless --intrinsics is given.
     #[arg(long)]
     pub poses: Option<PathBuf>,
+    /// Which pairs are matched: auto (exhaustive up to 40 photos, retrieval beyond), exhaustive,
+    /// sequential (video frames, in name order) or retrieval.
+    #[arg(long, value_enum, default_value_t = crate::reconstruct::Matching::Auto)]
+    pub matching: crate::reconstruct::Matching,
+    /// A text file naming the photos to use, one per line (relative to the photo folder; blank lines and
+    /// lines starting with # skipped).
+    #[arg(long, value_name = "FILE")]
+    pub image_list: Option<PathBuf>,
     /// Masks, COLMAP's convention: DIR/NAME.png (or DIR/STEM.png) for photo NAME, the photo's size,
     /// 0 = ignore (no features, no depth, nothing fused there). Every photo needs one.
     #[arg(long, value_name = "DIR")]

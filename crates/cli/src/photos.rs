@@ -285,6 +285,37 @@ fn load_one(root: &Path, path: &Path, max_size: u32) -> std::result::Result<Phot
     })
 }
 
+/// The photos among `paths` (the folder's listing) that `names` lists, in the list's order; names are
+/// relative to `root`, as `--image-list` gives them (blank lines and `#` comments skipped by the caller).
+///
+/// # Errors
+/// [`Error::Input`] naming the first listed photo that is not in the folder.
+pub fn listed_photos(root: &Path, paths: &[PathBuf], names: &[String]) -> Result<Vec<PathBuf>> {
+    let by_name: BTreeMap<String, &PathBuf> = paths
+        .iter()
+        .map(|p| {
+            let name = p
+                .strip_prefix(root)
+                .unwrap_or(p)
+                .to_string_lossy()
+                .replace('\\', "/");
+            (name, p)
+        })
+        .collect();
+    names
+        .iter()
+        .map(|n| {
+            by_name
+                .get(n.as_str())
+                .map(|p| (*p).clone())
+                .ok_or_else(|| Error::Input {
+                    path: root.join(n),
+                    reason: "listed in --image-list but not a photo of the folder".into(),
+                })
+        })
+        .collect()
+}
+
 /// The masks of a photo folder ([`read_masks`]), by photo name, each with the hash of its file.
 #[derive(Clone, Debug, Default)]
 pub struct Masks {

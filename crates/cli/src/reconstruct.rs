@@ -148,6 +148,33 @@ impl Stage {
     }
 }
 
+/// Which image pairs are matched (`--matching`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+pub enum Matching {
+    /// Exhaustive up to 40 photos, retrieval (VLAD top 20) beyond.
+    #[default]
+    Auto,
+    /// Every pair.
+    Exhaustive,
+    /// Each photo with its 10 neighbours in name order and quadratically spaced ones (video frames).
+    Sequential,
+    /// Each photo with its 20 most similar by a VLAD global descriptor, whatever the number.
+    Retrieval,
+}
+
+impl Matching {
+    /// The pair selection of the features crate.
+    pub fn selection(self) -> sfm_features::PairSelection {
+        match self {
+            Matching::Auto => sfm_features::PairSelection::Automatic,
+            Matching::Exhaustive => sfm_features::PairSelection::Exhaustive,
+            Matching::Sequential => sfm_features::PairSelection::Sequential,
+            Matching::Retrieval => sfm_features::PairSelection::Retrieval,
+        }
+    }
+}
+
 /// Options of [`reconstruct`]. `Default` is what `sfm reconstruct PHOTOS -o OUT` uses.
 #[derive(Clone, Debug, Default)]
 pub struct ReconstructOptions {
@@ -169,6 +196,10 @@ pub struct ReconstructOptions {
     pub poses: Option<PathBuf>,
     /// Hold the known poses as given (default false).
     pub fixed_poses: bool,
+    /// Which pairs are matched (default: exhaustive up to 40 photos, retrieval beyond).
+    pub matching: Matching,
+    /// Only these photos of the folder (names relative to it), as `--image-list` gives them.
+    pub image_list: Option<Vec<String>>,
     /// Masks in COLMAP's convention ([`crate::photos::read_masks`]): `DIR/NAME.png` (or `DIR/STEM.png`)
     /// for photo `NAME`, 0 = ignore. Masked pixels get no features, no depth and nothing fused. Every photo
     /// needs one, of its size.
@@ -434,6 +465,10 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     let nets = networks_for(options)?;
     let progress = Progress::new(options.progress);
     let paths = list_photos(photos, options.recursive)?;
+    let paths = match &options.image_list {
+        Some(names) => crate::photos::listed_photos(photos, &paths, names)?,
+        None => paths,
+    };
     // Read before the workspace exists: a bad poses file or mask leaves nothing behind.
     let masks = options
         .masks
@@ -632,6 +667,10 @@ fn sparse_options(loaded: &Loaded, options: &ReconstructOptions) -> SparseOption
             } else {
                 IntrinsicsRefinement::focal_and_distortion()
             },
+            ..Default::default()
+        },
+        pairs: sfm_features::AutomaticPairsOptions {
+            selection: options.matching.selection(),
             ..Default::default()
         },
         ..Default::default()

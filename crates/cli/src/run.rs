@@ -45,7 +45,7 @@ pub fn run(cli: Cli) -> Result<()> {
     }
     match cli.command {
         Command::Reconstruct(a) => {
-            let mut options = pipeline_options(&a.pipeline, cli.quiet);
+            let mut options = pipeline_options(&a.pipeline, cli.quiet)?;
             options.outputs = a.output;
             options.workspace = a.workspace;
             let out = reconstruct(&a.photos, &options)?;
@@ -149,8 +149,8 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
-fn pipeline_options(a: &PipelineArgs, quiet: bool) -> ReconstructOptions {
-    ReconstructOptions {
+fn pipeline_options(a: &PipelineArgs, quiet: bool) -> Result<ReconstructOptions> {
+    Ok(ReconstructOptions {
         force: a.force,
         recursive: a.recursive,
         cameras: CameraOptions {
@@ -161,6 +161,8 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> ReconstructOptions {
         poses: a.poses.clone(),
         fixed_poses: a.fixed_poses,
         masks: a.masks.clone(),
+        matching: a.matching,
+        image_list: a.image_list.as_deref().map(read_image_list).transpose()?,
         max_image_size: a.max_image_size,
         quality: a.quality,
         iterations: a.iterations,
@@ -175,7 +177,28 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> ReconstructOptions {
             a.progress
         },
         ..Default::default()
+    })
+}
+
+/// The photo names of an `--image-list` file: one per line, blank lines and `#` comments skipped.
+fn read_image_list(path: &std::path::Path) -> Result<Vec<String>> {
+    let text = std::fs::read_to_string(path).map_err(|e| crate::Error::Input {
+        path: path.to_path_buf(),
+        reason: format!("cannot read the image list ({e})"),
+    })?;
+    let names: Vec<String> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+        .map(String::from)
+        .collect();
+    if names.is_empty() {
+        return Err(crate::Error::Input {
+            path: path.to_path_buf(),
+            reason: "the image list names no photo".into(),
+        });
     }
+    Ok(names)
 }
 
 /// Prints the command's error once: `error: ...`, or with `--progress json` a JSON line
@@ -216,7 +239,7 @@ fn stage(a: StageArgs, until: Stage, quiet: bool, json: bool) -> Result<()> {
         Some(p) => p,
         None => crate::workspace::recorded_photos(&a.workspace)?,
     };
-    let mut options = pipeline_options(&a.pipeline, quiet);
+    let mut options = pipeline_options(&a.pipeline, quiet)?;
     options.workspace = Some(a.workspace.clone());
     options.until = Some(until);
     let out = reconstruct(&photos, &options)?;

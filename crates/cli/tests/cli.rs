@@ -867,3 +867,51 @@ fn masks_reconstruct_a_turntable_object_that_the_static_background_would_hide() 
     }
     check(&small, "mask is 100x100");
 }
+
+#[test]
+fn an_image_list_and_sequential_matching_choose_the_photos_and_pairs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let list = tmp.path().join("list.txt");
+    std::fs::write(
+        &list,
+        "# five of the eight\nframe_0000.png\nframe_0001.png\n\nframe_0002.png\nframe_0003.png\nframe_0004.png\n",
+    )
+    .unwrap();
+    let ws = tmp.path().join("ws");
+    let photos = room().join("images");
+    let o = sfm(&[
+        "-q",
+        "match",
+        ws.to_str().unwrap(),
+        "--photos",
+        photos.to_str().unwrap(),
+        "--image-list",
+        list.to_str().unwrap(),
+        "--matching",
+        "sequential",
+        "--intrinsics",
+        K,
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["images"], 5, "{report}");
+    // Five photos, each with its ten neighbours: all 10 pairs (exhaustive would be the same here; the
+    // pair count is what the option changes on longer sequences, tested in sfm-features).
+    assert_eq!(report["putative_pairs"], 10, "{report}");
+    std::fs::write(&list, "frame_0000.png\nnot_there.png\n").unwrap();
+    let o = sfm(&[
+        "match",
+        tmp.path().join("ws2").to_str().unwrap(),
+        "--photos",
+        photos.to_str().unwrap(),
+        "--image-list",
+        list.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("not_there.png") && err.lines().count() == 1,
+        "{err}"
+    );
+}

@@ -38,9 +38,28 @@ pub fn sequential_pairs(ids: &[ViewId], window: usize) -> Vec<(ViewId, ViewId)> 
     set.into_iter().map(|(i, j)| (ids[i], ids[j])).collect()
 }
 
+/// How [`automatic_pairs`] chooses the pairs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum PairSelection {
+    /// Exhaustive up to [`AutomaticPairsOptions::exhaustive_up_to`] images, retrieval beyond (default).
+    #[default]
+    Automatic,
+    /// Every pair, whatever the number of images.
+    Exhaustive,
+    /// [`sequential_pairs`] in the images' order (video frames), with
+    /// [`AutomaticPairsOptions::sequential_window`].
+    Sequential,
+    /// The VLAD retrieval's top-k whatever the number of images.
+    Retrieval,
+}
+
 /// Options of [`automatic_pairs`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AutomaticPairsOptions {
+    /// How the pairs are chosen (default [`PairSelection::Automatic`]).
+    pub selection: PairSelection,
+    /// Neighbours matched on each side in [`PairSelection::Sequential`] (default 10, COLMAP's overlap).
+    pub sequential_window: usize,
     /// Sets of at most this many images are matched exhaustively (default 40).
     pub exhaustive_up_to: usize,
     /// Candidates kept per image otherwise (default 20).
@@ -56,6 +75,8 @@ pub struct AutomaticPairsOptions {
 impl Default for AutomaticPairsOptions {
     fn default() -> Self {
         Self {
+            selection: PairSelection::Automatic,
+            sequential_window: 10,
             exhaustive_up_to: 40,
             top_k: 20,
             vocabulary_size: 16,
@@ -65,14 +86,22 @@ impl Default for AutomaticPairsOptions {
     }
 }
 
-/// Exhaustive for small sets; otherwise each image with its `top_k` most similar images by VLAD descriptor.
-/// `descriptors[i]` belongs to `ids[i]`.
+/// The pairs `options.selection` asks for. Automatic: exhaustive for small sets; otherwise each image with
+/// its `top_k` most similar images by VLAD descriptor. `descriptors[i]` belongs to `ids[i]`.
 pub fn automatic_pairs(
     ids: &[ViewId],
     descriptors: &[&Descriptors],
     options: &AutomaticPairsOptions,
 ) -> Vec<(ViewId, ViewId)> {
-    if ids.len() <= options.exhaustive_up_to || ids.len() != descriptors.len() {
+    match options.selection {
+        PairSelection::Exhaustive => return exhaustive_pairs(ids),
+        PairSelection::Sequential => return sequential_pairs(ids, options.sequential_window),
+        PairSelection::Automatic if ids.len() <= options.exhaustive_up_to => {
+            return exhaustive_pairs(ids)
+        }
+        PairSelection::Automatic | PairSelection::Retrieval => {}
+    }
+    if ids.len() != descriptors.len() || ids.len() < 2 {
         return exhaustive_pairs(ids);
     }
     let globals = vlad_descriptors(descriptors, options);
@@ -248,5 +277,29 @@ mod tests {
         assert_eq!(same, pairs.len(), "{pairs:?}");
         assert_eq!(pairs.len(), 2 * 15);
         assert_eq!(automatic_pairs(&ids[..4], &refs[..4], &o).len(), 6);
+        // The selection modes: exhaustive and sequential whatever the count, retrieval below it.
+        let with = |selection| AutomaticPairsOptions {
+            selection,
+            sequential_window: 2,
+            ..o
+        };
+        assert_eq!(
+            automatic_pairs(&ids, &refs, &with(PairSelection::Exhaustive)).len(),
+            66
+        );
+        assert_eq!(
+            automatic_pairs(&ids, &refs, &with(PairSelection::Sequential)),
+            sequential_pairs(&ids, 2)
+        );
+        let one = AutomaticPairsOptions {
+            top_k: 1,
+            ..with(PairSelection::Retrieval)
+        };
+        let retrieved = automatic_pairs(&ids[..4], &refs[..4], &one);
+        assert!(
+            retrieved.iter().all(|(a, b)| a % 2 == b % 2),
+            "{retrieved:?}"
+        );
+        assert_eq!(retrieved.len(), 2);
     }
 }
