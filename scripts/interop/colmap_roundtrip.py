@@ -2,7 +2,8 @@
 """COLMAP 4.2 interoperability of `sfm export`: the binary model it writes is what pycolmap 4.2.1 (COLMAP
 4.2's Python package, from PyPI) reads, and what pycolmap writes back is the same bytes; the text model
 reads into the same reconstruction; COLMAP's camera model reprojects the points with the errors sfm stored
-(so the distortion functions agree); the models pycolmap writes read back into sfm unchanged.
+(so the distortion functions agree); the models pycolmap writes read back into sfm unchanged; and
+pycolmap reads the undistorted dense workspace (`sfm export --undistorted`).
 
     python3 scripts/interop/colmap_roundtrip.py WORKSPACE [--sfm target/release/sfm]
                                                 [--python /tmp/anchors/bin/python]
@@ -46,6 +47,18 @@ a.write_binary(out_bin)
 a.write_text(out_txt)
 '''
 
+UNDISTORTED = r'''
+import os, sys, pycolmap
+distorted, undistorted, images = sys.argv[1:4]
+a, u = pycolmap.Reconstruction(distorted), pycolmap.Reconstruction(undistorted)
+assert u.num_reg_images() == a.num_reg_images() == len(os.listdir(images)), "images missing"
+assert all(c.model.name == "PINHOLE" for c in u.cameras.values()), "not PINHOLE"
+a.update_point_3d_errors(); u.update_point_3d_errors()
+ea, eu = a.compute_mean_reprojection_error(), u.compute_mean_reprojection_error()
+print("undistorted: %d images, reprojection error %.4f px (distorted %.4f px)" % (u.num_reg_images(), eu, ea))
+assert abs(ea - eu) < 0.05, "the undistorted observations do not fit the undistorted cameras"
+'''
+
 
 def run(cmd, **kw):
     r = subprocess.run(cmd, capture_output=True, text=True, **kw)
@@ -83,6 +96,13 @@ def main():
             if diff or missing:
                 sys.exit(f"FAILED: sfm reads pycolmap's {os.path.basename(d)} model differently: {diff + missing}")
         print("sfm reads pycolmap's binary and text models back to the same bytes: ok")
+        # The undistorted dense workspace: pycolmap reads its PINHOLE model, and the undistorted
+        # observations reproject about as well as the distorted ones did.
+        und = os.path.join(tmp, "undistorted")
+        run([args.sfm, "-q", "export", args.workspace, "--undistorted", und, "--binary"])
+        print(run([args.python, "-c", UNDISTORTED, binary, os.path.join(und, "sparse"),
+                   os.path.join(und, "images")]), end="")
+        print("pycolmap reads the undistorted workspace: ok")
 
 
 if __name__ == "__main__":

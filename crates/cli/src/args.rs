@@ -106,13 +106,23 @@ pub struct EvalArgs {
 pub struct ExportArgs {
     /// Workspace.
     pub workspace: PathBuf,
-    /// Output folder for the COLMAP model: cameras.txt, images.txt, points3D.txt (or, with --binary,
-    /// COLMAP 4.2's cameras.bin, images.bin, points3D.bin, rigs.bin, frames.bin).
-    #[arg(long)]
-    pub colmap: PathBuf,
+    /// Output folder for the COLMAP model at the photos' resolution: cameras.txt, images.txt,
+    /// points3D.txt (or, with --binary, COLMAP 4.2's cameras.bin, images.bin, points3D.bin, rigs.bin,
+    /// frames.bin).
+    #[arg(long, required_unless_present = "undistorted")]
+    pub colmap: Option<PathBuf>,
+    /// Output folder for COLMAP's dense-workspace layout: images/ undistorted to PINHOLE cameras,
+    /// sparse/ (their model) and nerfstudio's transforms.json (what OpenMVS's InterfaceCOLMAP and
+    /// Gaussian-splatting trainers read).
+    #[arg(long, value_name = "DIR")]
+    pub undistorted: Option<PathBuf>,
     /// Write COLMAP's binary model instead of the text one.
     #[arg(long)]
     pub binary: bool,
+    /// The photo folder (default: the one the workspace's manifest records; without either the model
+    /// is exported at its own resolution).
+    #[arg(long, value_name = "DIR")]
+    pub photos: Option<PathBuf>,
 }
 
 /// `sfm reconstruct`.

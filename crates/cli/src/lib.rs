@@ -20,6 +20,7 @@
 pub mod args;
 pub mod error;
 pub mod eval;
+pub mod export;
 pub mod known_poses;
 pub mod photos;
 pub mod progress;

@@ -94,29 +94,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let _ = writeln!(std::io::stdout(), "{json}");
             Ok(())
         }
-        Command::Export(a) => {
-            let dir = crate::eval::model_dir(&a.workspace);
-            let model =
-                sfm_core::io::colmap::read_model(&dir).map_err(|e| crate::Error::Input {
-                    path: dir.clone(),
-                    reason: format!("no readable model in the workspace ({e})"),
-                })?;
-            if a.binary {
-                sfm_core::io::colmap_binary::write_binary_model(&model, &a.colmap)?;
-            } else {
-                sfm_core::io::colmap::write_text_model(&model, &a.colmap)?;
-            }
-            if !cli.quiet {
-                eprintln!(
-                    "sfm export: {} images, {} points from {} to {}",
-                    model.num_registered(),
-                    model.points.len(),
-                    dir.display(),
-                    a.colmap.display()
-                );
-            }
-            Ok(())
-        }
+        Command::Export(a) => export_command(&a, cli.quiet),
         Command::Weights(w) => weights_command(w),
         Command::Synth(a) => {
             prepare_output(&a.output)?;
@@ -316,4 +294,56 @@ fn weights_command(command: crate::args::WeightsCommand) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// `sfm export`: the workspace's model at the photos' resolution, as COLMAP text or binary, and/or
+/// COLMAP's undistorted dense workspace.
+fn export_command(a: &crate::args::ExportArgs, quiet: bool) -> Result<()> {
+    let dir = crate::eval::model_dir(&a.workspace);
+    let model = sfm_core::io::colmap::read_model(&dir).map_err(|e| crate::Error::Input {
+        path: dir.clone(),
+        reason: format!("no readable model in the workspace ({e})"),
+    })?;
+    let photos = a
+        .photos
+        .clone()
+        .or_else(|| crate::workspace::recorded_photos(&a.workspace).ok());
+    let model = match &photos {
+        Some(p) => crate::export::at_photo_resolution(&model, p)?,
+        None => model,
+    };
+    if let Some(out) = &a.colmap {
+        crate::export::write_model(&model, out, a.binary)?;
+    }
+    let mut undistorted = 0;
+    if let Some(out) = &a.undistorted {
+        let Some(p) = &photos else {
+            return Err(crate::Error::Input {
+                path: a.workspace.clone(),
+                reason: "--undistorted needs the photos: the workspace records no photo folder; pass --photos DIR".into(),
+            });
+        };
+        undistorted = crate::export::write_undistorted(&model, p, out, a.binary)?;
+    }
+    if !quiet {
+        eprintln!(
+            "sfm export: {} images, {} points from {}{}{}",
+            model.num_registered(),
+            model.points.len(),
+            dir.display(),
+            match (&photos, &a.colmap) {
+                (Some(_), Some(c)) => format!(", at the photos' resolution, to {}", c.display()),
+                (None, Some(c)) => format!(
+                    ", at the model's resolution (no photo folder known), to {}",
+                    c.display()
+                ),
+                (_, None) => String::new(),
+            },
+            a.undistorted
+                .as_ref()
+                .map(|u| format!("; {undistorted} undistorted images to {}", u.display()))
+                .unwrap_or_default()
+        );
+    }
+    Ok(())
 }

@@ -915,3 +915,58 @@ fn an_image_list_and_sequential_matching_choose_the_photos_and_pairs() {
         "{err}"
     );
 }
+
+#[test]
+fn export_writes_the_model_at_the_photos_resolution_and_an_undistorted_workspace() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ws = tmp.path().join("ws");
+    let photos = room().join("images");
+    // SfM at half the photos' size.
+    let o = sfm(&[
+        "-q",
+        "init",
+        ws.to_str().unwrap(),
+        "--photos",
+        photos.to_str().unwrap(),
+        "--max-image-size",
+        "160",
+        "--intrinsics",
+        K,
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let (full, und) = (tmp.path().join("full"), tmp.path().join("und"));
+    let o = sfm(&[
+        "-q",
+        "export",
+        ws.to_str().unwrap(),
+        "--colmap",
+        full.to_str().unwrap(),
+        "--undistorted",
+        und.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let model = sfm_core::io::colmap::read_model(&full).unwrap();
+    let camera = model.cameras.values().next().unwrap();
+    assert_eq!(camera.size(), (320, 240));
+    assert!(
+        (camera.focal_lengths().0 - 262.5).abs() < 1e-9,
+        "{camera:?}"
+    );
+    // The observations are in the photos' pixels: they reproject there.
+    let rmse = model.reprojection_rmse_px().unwrap();
+    assert!(rmse < 1.5, "{rmse}");
+    // The undistorted workspace: every registered photo, a PINHOLE model, nerfstudio's frames.
+    let und_model = sfm_core::io::colmap::read_model(&und.join("sparse")).unwrap();
+    assert_eq!(
+        und_model.cameras.values().next().unwrap().model_name(),
+        "PINHOLE"
+    );
+    let n = model.num_registered();
+    assert_eq!(std::fs::read_dir(und.join("images")).unwrap().count(), n);
+    let img = image::open(und.join("images/frame_0000.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (320, 240));
+    let t: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(und.join("transforms.json")).unwrap()).unwrap();
+    assert_eq!(t["frames"].as_array().unwrap().len(), n);
+    assert_eq!(t["frames"][0]["w"], 320);
+}

@@ -202,6 +202,33 @@ pub fn load_image(path: &Path) -> Result<DynamicImage> {
     Ok(img)
 }
 
+/// The size of an image file after its EXIF orientation, from its header alone (no pixels decoded).
+///
+/// # Errors
+/// [`Error::Io`] or [`Error::Image`] naming the file.
+pub fn oriented_dimensions(path: &Path) -> Result<(u32, u32)> {
+    use image::metadata::Orientation;
+    use image::ImageDecoder;
+    let reader = ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?;
+    let image_err = |source| Error::Image {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut decoder = reader.into_decoder().map_err(image_err)?;
+    let (w, h) = decoder.dimensions();
+    let turned = matches!(
+        decoder.orientation().map_err(image_err)?,
+        Orientation::Rotate90
+            | Orientation::Rotate270
+            | Orientation::Rotate90FlipH
+            | Orientation::Rotate270FlipH
+    );
+    Ok(if turned { (h, w) } else { (w, h) })
+}
+
 /// Loads an image as f32 RGB (see [`load_image`]).
 ///
 /// # Errors
