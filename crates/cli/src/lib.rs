@@ -21,6 +21,7 @@ pub mod args;
 pub mod error;
 pub mod eval;
 pub mod export;
+pub mod georeference;
 pub mod known_poses;
 pub mod photos;
 pub mod progress;

@@ -865,6 +865,8 @@ fn init_stage(
                         &run.progress,
                     );
                     record_rematch(run, loaded, rematch, &further)?;
+                    let mut sr = sr;
+                    georeference_model(run, &mut sr.reconstruction, &loaded.photos)?;
                     sr
                 }
             };
@@ -1053,6 +1055,31 @@ fn refine_stage(
         })).collect::<Vec<_>>(),
     });
     Ok((frames, depths, key))
+}
+
+/// Moves a model SfM made into the ENU frame of its photos' GPS, when they have enough
+/// ([`crate::georeference`]), and writes `georeference.json`; removes a stale one otherwise.
+fn georeference_model(run: &Run, model: &mut Reconstruction, photos: &[Photo]) -> Result<()> {
+    let path = run.ws.dir.join(crate::georeference::GEOREFERENCE_FILE);
+    match crate::georeference::georeference(model, photos) {
+        Some(g) => {
+            tracing::info!(
+                "georeferenced to the GPS of {} of {} photos (RMS {:.2} m)",
+                g.photos_fitted,
+                g.photos_with_gps,
+                g.rms_m
+            );
+            let json = serde_json::to_vec_pretty(&g).map_err(|e| Error::Output {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+            sfm_core::io::write_atomic(&path, &json)?;
+        }
+        None => {
+            let _ = std::fs::remove_file(&path);
+        }
+    }
+    Ok(())
 }
 
 /// No depth where `mask` ignores the photo: those pixels are neither written nor fused.

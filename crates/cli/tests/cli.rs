@@ -970,3 +970,131 @@ fn export_writes_the_model_at_the_photos_resolution_and_an_undistorted_workspace
     assert_eq!(t["frames"].as_array().unwrap().len(), n);
     assert_eq!(t["frames"][0]["w"], 320);
 }
+
+/// A JPEG of `rgb` whose EXIF records this GPS position (degrees, metres).
+fn jpeg_with_gps(rgb: &image::RgbImage, path: &Path, (lat, lon, alt): (f64, f64, f64)) {
+    use exif::{Field, In, Rational, Tag, Value};
+    let dms = |v: f64| {
+        let v = v.abs();
+        let (d, m) = (v.floor(), (v.fract() * 60.0).floor());
+        let s = ((v - d) * 60.0 - m) * 60.0;
+        Value::Rational(vec![
+            Rational {
+                num: d as u32,
+                denom: 1,
+            },
+            Rational {
+                num: m as u32,
+                denom: 1,
+            },
+            Rational {
+                num: (s * 1e6).round() as u32,
+                denom: 1_000_000,
+            },
+        ])
+    };
+    let ascii = |s: &str| Value::Ascii(vec![s.as_bytes().to_vec()]);
+    let field = |tag, value| Field {
+        tag,
+        ifd_num: In::PRIMARY,
+        value,
+    };
+    let fields = [
+        field(
+            Tag::GPSLatitudeRef,
+            ascii(if lat < 0.0 { "S" } else { "N" }),
+        ),
+        field(Tag::GPSLatitude, dms(lat)),
+        field(
+            Tag::GPSLongitudeRef,
+            ascii(if lon < 0.0 { "W" } else { "E" }),
+        ),
+        field(Tag::GPSLongitude, dms(lon)),
+        field(
+            Tag::GPSAltitude,
+            Value::Rational(vec![Rational {
+                num: (alt * 1000.0).round() as u32,
+                denom: 1000,
+            }]),
+        ),
+    ];
+    let mut writer = exif::experimental::Writer::new();
+    for f in &fields {
+        writer.push_field(f);
+    }
+    let mut tiff = std::io::Cursor::new(Vec::new());
+    writer.write(&mut tiff, true).unwrap();
+    let tiff = tiff.into_inner();
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95)
+        .encode_image(rgb)
+        .unwrap();
+    let mut out = jpeg[..2].to_vec();
+    out.extend_from_slice(&[0xff, 0xe1]);
+    out.extend_from_slice(&u16::try_from(tiff.len() + 8).unwrap().to_be_bytes());
+    out.extend_from_slice(b"Exif\0\0");
+    out.extend_from_slice(&tiff);
+    out.extend_from_slice(&jpeg[2..]);
+    std::fs::write(path, out).unwrap();
+}
+
+#[test]
+fn gps_in_exif_puts_the_model_in_a_local_east_north_up_frame() {
+    use sfm_core::geo::{EnuFrame, Geodetic};
+    let tmp = tempfile::tempdir().unwrap();
+    let photos = tmp.path().join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    // The room's true camera centres, turned 30 degrees about up and moved, as ENU positions near Zurich.
+    let truth = sfm_core::io::colmap::read_text_model(&room().join("sparse")).unwrap();
+    let place = EnuFrame::new(Geodetic {
+        latitude_deg: 47.0,
+        longitude_deg: 8.0,
+        height_m: 400.0,
+    });
+    let turn =
+        nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), 30f64.to_radians());
+    let mut gps = Vec::new();
+    for view in truth.views.values() {
+        let centre = view.cam_from_world.unwrap().inverse().translation;
+        let g = place.geodetic(&(turn * centre + nalgebra::Vector3::new(10.0, 20.0, 5.0)));
+        let rgb = image::open(room().join("images").join(&view.name))
+            .unwrap()
+            .into_rgb8();
+        let name = view.name.replace(".png", ".jpg");
+        jpeg_with_gps(
+            &rgb,
+            &photos.join(&name),
+            (g.latitude_deg, g.longitude_deg, g.height_m),
+        );
+        gps.push((name, g));
+    }
+    let ws = tmp.path().join("ws");
+    let o = sfm(&[
+        "-q",
+        "init",
+        ws.to_str().unwrap(),
+        "--photos",
+        photos.to_str().unwrap(),
+        "--intrinsics",
+        K,
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let geo: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.join("georeference.json")).unwrap()).unwrap();
+    assert_eq!(geo["photos_fitted"], 8, "{geo}");
+    assert!(geo["rms_m"].as_f64().unwrap() < 0.02, "{geo}");
+    // The model's cameras sit at their GPS positions in the frame the file names.
+    let frame = EnuFrame::new(Geodetic {
+        latitude_deg: geo["origin_latitude_deg"].as_f64().unwrap(),
+        longitude_deg: geo["origin_longitude_deg"].as_f64().unwrap(),
+        height_m: geo["origin_height_m"].as_f64().unwrap(),
+    });
+    let model = sfm_core::io::colmap::read_model(&ws.join("sparse")).unwrap();
+    let mut worst = 0.0f64;
+    for (name, g) in &gps {
+        let (_, view) = model.view_by_name(name).unwrap();
+        let centre = view.cam_from_world.unwrap().inverse().translation;
+        worst = worst.max((centre - frame.enu(g)).norm());
+    }
+    assert!(worst < 0.03, "a camera {worst} m from its GPS position");
+}

@@ -18,6 +18,7 @@ pub mod alignment;
 pub mod camera;
 pub mod depth_map;
 pub mod error;
+pub mod geo;
 pub mod hash;
 pub mod ids;
 pub mod image;
