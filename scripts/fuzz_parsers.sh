@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Fuzzes every parser of user and workspace files (crates/cli/tests/parsers_fuzz.rs: COLMAP text and binary
-# models, .npy, feature/match/verified-pair files, cameras.json, the workspace manifest, weights files) with
+# models, .npy, feature/match/verified-pair files, cameras.json, the workspace manifest, weights files, masks,
+# photos' EXIF) with
 # CASES random and mutated inputs each (default 20000; the weights files keep their 48), under a wall-clock
 # bound of LIMIT seconds (default 900). A panic, a hang past the bound, or a single allocation over 256 MiB
 # fails it. The README's test command runs the same test with 256 cases.

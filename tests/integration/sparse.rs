@@ -102,6 +102,7 @@ fn render_orbit(views: usize, known_intrinsics: bool, unrelated: bool) -> Render
             CameraModel::SimpleRadial
         },
         single_camera: true,
+        camera_per_folder: false,
     };
     let (cameras, camera_of) = assign_cameras(&photos, &options).unwrap();
     Rendered {

@@ -160,6 +160,7 @@ fn sparse_model(
             }),
             model: CameraModel::Pinhole,
             single_camera: true,
+            camera_per_folder: false,
         },
     )?;
     let images = working_images(&photos, &camera_of, None);

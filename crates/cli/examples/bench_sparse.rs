@@ -60,6 +60,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             CameraModel::Pinhole
         },
         single_camera: true,
+        camera_per_folder: false,
     };
     let (cameras, camera_of) = assign_cameras(&photos, &options)?;
     let images = working_images(&photos, &camera_of, None);

@@ -173,6 +173,9 @@ pub struct PipelineArgs {
     /// One camera (shared intrinsics) for all images of the same size.
     #[arg(long)]
     pub single_camera: bool,
+    /// One camera per subfolder of the photo folder (with --recursive), as COLMAP's PER_FOLDER.
+    #[arg(long)]
+    pub camera_per_folder: bool,
     /// Known poses: a COLMAP model folder (text or binary, as COLMAP writes it) or a cameras.json file
     /// ({"images": [{"name", "cam_from_world": 3x4 rows}]}, world to camera); SfM is skipped. The poses are
     /// refined: bundle adjustment after triangulating at them (the first view and the scale held), then

@@ -143,6 +143,9 @@ pub struct CameraOptions {
     pub model: CameraModel,
     /// One camera for all images of the same size, whatever their EXIF camera.
     pub single_camera: bool,
+    /// One camera per subfolder (COLMAP's PER_FOLDER, with `--recursive`: a folder per camera of a rig
+    /// or a capture), besides size and EXIF camera.
+    pub camera_per_folder: bool,
 }
 
 const EXTENSIONS: [&str; 6] = ["jpg", "jpeg", "png", "tif", "tiff", "webp"];
@@ -412,11 +415,24 @@ pub fn assign_cameras(
             .map(|e| e.make_model.clone())
             .unwrap_or_default();
         // One camera per image size at least: intrinsics in pixels cannot be shared across sizes.
-        let key = if options.single_camera {
-            (p.original_size.0, p.original_size.1, String::new())
+        let make = if options.single_camera {
+            String::new()
         } else {
-            (p.original_size.0, p.original_size.1, make)
+            make
         };
+        let folder = if options.camera_per_folder {
+            Path::new(&p.name)
+                .parent()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        } else {
+            String::new()
+        };
+        let key = (
+            p.original_size.0,
+            p.original_size.1,
+            format!("{make}\u{0}{folder}"),
+        );
         let idx = match keys.iter().position(|k| *k == key) {
             Some(i) => i,
             None => {
@@ -493,4 +509,61 @@ fn camera_for(p: &Photo, options: &CameraOptions) -> Result<Camera> {
         path: p.path.clone(),
         reason: format!("cannot make a {model} camera for it ({e})"),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn photo(name: &str, size: (u32, u32)) -> Photo {
+        Photo {
+            path: PathBuf::from(name),
+            name: name.into(),
+            bytes: 0,
+            hash: String::new(),
+            original_size: size,
+            rgb: ImageF32 {
+                width: size.0,
+                height: size.1,
+                channels: 3,
+                data: vec![0.0; (size.0 * size.1 * 3) as usize],
+            },
+            exif: None,
+        }
+    }
+
+    #[test]
+    fn cameras_are_shared_by_size_and_split_by_folder_when_asked() {
+        let photos = [
+            photo("left/a.jpg", (64, 48)),
+            photo("left/b.jpg", (64, 48)),
+            photo("right/a.jpg", (64, 48)),
+            photo("c.jpg", (48, 64)),
+        ];
+        let (cameras, of) = assign_cameras(&photos, &CameraOptions::default()).unwrap();
+        assert_eq!((cameras.len(), of), (2, vec![1, 1, 1, 2]));
+        let per_folder = CameraOptions {
+            camera_per_folder: true,
+            ..Default::default()
+        };
+        let (cameras, of) = assign_cameras(&photos, &per_folder).unwrap();
+        assert_eq!((cameras.len(), of), (3, vec![1, 1, 2, 3]));
+    }
+
+    #[test]
+    fn an_image_list_keeps_its_order_and_names_what_is_missing() {
+        let root = Path::new("/photos");
+        let paths = vec![
+            root.join("a.jpg"),
+            root.join("sub/b.jpg"),
+            root.join("c.jpg"),
+        ];
+        let names = vec!["c.jpg".to_string(), "sub/b.jpg".to_string()];
+        assert_eq!(
+            listed_photos(root, &paths, &names).unwrap(),
+            vec![root.join("c.jpg"), root.join("sub/b.jpg")]
+        );
+        let e = listed_photos(root, &paths, &["d.jpg".to_string()]).unwrap_err();
+        assert!(e.to_string().contains("d.jpg"), "{e}");
+    }
 }

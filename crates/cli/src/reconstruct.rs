@@ -609,6 +609,7 @@ fn load(
         "intrinsics": options.cameras.intrinsics.map(|k| [k.fx, k.fy, k.cx, k.cy]),
         "intrinsics_from_poses": intrinsics_from_poses,
         "single_camera": options.cameras.single_camera,
+        "camera_per_folder": options.cameras.camera_per_folder,
         "poses": options.poses.as_ref().map(|p| p.display().to_string()),
         "fixed_poses": options.fixed_poses,
         "photos_dir": std::path::absolute(photos).unwrap_or_else(|_| photos.to_path_buf()).display().to_string(),

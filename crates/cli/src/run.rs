@@ -135,6 +135,7 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> Result<ReconstructOptions>
             intrinsics: a.intrinsics,
             model: a.camera_model,
             single_camera: a.single_camera,
+            camera_per_folder: a.camera_per_folder,
         },
         poses: a.poses.clone(),
         fixed_poses: a.fixed_poses,

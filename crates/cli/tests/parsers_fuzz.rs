@@ -1,6 +1,6 @@
 //! Every file sfm reads from a user or a workspace, fed random and mutated bytes: COLMAP text and binary
 //! models, `.npy` depth maps, feature / match / verified-pair files, `cameras.json`, the workspace
-//! manifest and weights files. Each parser must return (a value or an error), never panic, and never ask
+//! manifest, weights files, masks and photos' EXIF. Each parser must return (a value or an error), never panic, and never ask
 //! for more memory than the input can justify: the test's allocator refuses any single request over
 //! 256 MiB, which aborts the test. A header that claims 10^12 records is one of the mutations.
 //!
@@ -320,6 +320,29 @@ proptest! {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("manifest.json"), &bytes).unwrap();
         let _ = sfm::workspace::Workspace::open(dir.path(), false);
+    }
+}
+
+fn mask_seed() -> Vec<u8> {
+    let mut bytes = Vec::new();
+    image::GrayImage::from_fn(16, 12, |x, _| image::Luma([if x < 8 { 0 } else { 255 }]))
+        .write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .unwrap();
+    bytes
+}
+
+proptest! {
+    #[test]
+    fn mask_files(bytes in mutated(mask_seed())) {
+        let _ = read_bytes_as(&bytes, "m.png", sfm_core::Mask::read);
+    }
+
+    #[test]
+    fn exif_of_photos(bytes in mutated(std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/photos/frame_0000.jpg")).unwrap_or_default())) {
+        let _ = read_bytes_as(&bytes, "p.jpg", sfm_core::io::exif::read_exif_camera);
     }
 }
 
