@@ -8,8 +8,8 @@
 #
 #   bash scripts/fuzz_parsers.sh [CASES] [LIMIT]
 #
-# Measured on this 2-core machine (2026-12-25): 5000 cases per parser (11 parsers) in 36 s after the build, no
-# failure.
+# Measured on this 2-core machine (2026-12-25), after the build, no failure: 5000 cases per parser (11 parsers)
+# in 36 s; the default 20,000 in 209 s.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cases=${1:-20000}
