@@ -11,7 +11,7 @@ use nalgebra::{Matrix4, Point2};
 use sfm_core::image::{load_image, oriented_dimensions, sample_bilinear};
 use sfm_core::io::colmap::write_text_model;
 use sfm_core::io::colmap_binary::write_binary_model;
-use sfm_core::{Camera, ImageF32, PinholeCamera, Reconstruction};
+use sfm_core::{Camera, ImageF32, Reconstruction};
 
 use crate::error::{Error, Result};
 
@@ -86,12 +86,8 @@ pub fn at_photo_resolution(model: &Reconstruction, photos_dir: &Path) -> Result<
     Ok(out)
 }
 
-/// The pinhole camera an undistorted photo of `camera` has: the same focal lengths and principal point.
-fn undistorted_camera(camera: &Camera) -> PinholeCamera {
-    camera.pinhole()
-}
-
-/// `model` with every camera replaced by its undistorted pinhole and every observation undistorted.
+/// `model` with every camera replaced by its undistorted pinhole (the same focal lengths and principal
+/// point, [`Camera::pinhole`]) and every observation undistorted.
 pub fn undistorted_model(model: &Reconstruction) -> Reconstruction {
     let mut out = model.clone();
     for view in out.views.values_mut() {
@@ -102,7 +98,7 @@ pub fn undistorted_model(model: &Reconstruction) -> Reconstruction {
         }
     }
     for camera in out.cameras.values_mut() {
-        *camera = Camera::Pinhole(undistorted_camera(camera));
+        *camera = Camera::Pinhole(camera.pinhole());
     }
     out
 }
@@ -110,7 +106,7 @@ pub fn undistorted_model(model: &Reconstruction) -> Reconstruction {
 /// The photo at `path` (at `camera`'s size) resampled to `camera`'s undistorted pinhole.
 fn undistort_photo(path: &Path, camera: &Camera) -> Result<image::RgbImage> {
     let photo = ImageF32::rgb_from_dynamic(&load_image(path)?);
-    let pinhole = undistorted_camera(camera);
+    let pinhole = camera.pinhole();
     let (w, h) = (pinhole.width, pinhole.height);
     let mut out = image::RgbImage::new(w, h);
     for (x, y, px) in out.enumerate_pixels_mut() {

@@ -39,17 +39,14 @@ pub struct Georeference {
 /// Moves `model` into the ENU frame of its photos' GPS positions; `None` (the model untouched) with
 /// fewer than three usable positions or positions on a line.
 pub fn georeference(model: &mut Reconstruction, photos: &[Photo]) -> Option<Georeference> {
-    let mut pairs: Vec<(nalgebra::Vector3<f64>, Geodetic)> = Vec::new();
-    let with_altitude = photos
+    let gps_of: std::collections::HashMap<&str, sfm_core::io::exif::GpsPosition> = photos
         .iter()
-        .filter_map(|p| p.exif.as_ref()?.gps)
-        .all(|g| g.altitude_m.is_some());
+        .filter_map(|p| Some((p.name.as_str(), p.exif.as_ref()?.gps?)))
+        .collect();
+    let with_altitude = gps_of.values().all(|g| g.altitude_m.is_some());
+    let mut pairs: Vec<(nalgebra::Vector3<f64>, Geodetic)> = Vec::new();
     for (_, view, pose) in model.registered_views() {
-        let Some(gps) = photos
-            .iter()
-            .find(|p| p.name == view.name)
-            .and_then(|p| p.exif.as_ref()?.gps)
-        else {
+        let Some(&gps) = gps_of.get(view.name.as_str()) else {
             continue;
         };
         let height_m = if with_altitude {

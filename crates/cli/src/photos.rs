@@ -272,20 +272,23 @@ fn load_one(root: &Path, path: &Path, max_size: u32) -> std::result::Result<Phot
     } else {
         rgb
     };
-    let name = path
-        .strip_prefix(root)
-        .unwrap_or(path)
-        .to_string_lossy()
-        .replace('\\', "/");
     Ok(Photo {
         path: path.to_path_buf(),
-        name,
+        name: photo_name(root, path),
         bytes: bytes.len() as u64,
         hash: hash_hex(&bytes),
         original_size: (w, h),
         rgb,
         exif: read_exif_camera(path),
     })
+}
+
+/// A photo's name: its path relative to the photo folder, with `/` separators (the view's name).
+fn photo_name(root: &Path, path: &Path) -> String {
+    path.strip_prefix(root)
+        .unwrap_or(path)
+        .to_string_lossy()
+        .replace('\\', "/")
 }
 
 /// The photos among `paths` (the folder's listing) that `names` lists, in the list's order; names are
@@ -297,11 +300,7 @@ pub fn listed_photos(root: &Path, paths: &[PathBuf], names: &[String]) -> Result
     let by_name: BTreeMap<String, &PathBuf> = paths
         .iter()
         .map(|p| {
-            let name = p
-                .strip_prefix(root)
-                .unwrap_or(p)
-                .to_string_lossy()
-                .replace('\\', "/");
+            let name = photo_name(root, p);
             (name, p)
         })
         .collect();
@@ -358,14 +357,10 @@ pub fn read_masks(dir: &Path, root: &Path, paths: &[PathBuf]) -> Result<Masks> {
     }
     let mut masks = Masks::default();
     for path in paths {
-        let Ok((w, h)) = image::image_dimensions(path) else {
+        let Ok((w, h)) = sfm_core::image::oriented_dimensions(path) else {
             continue;
         };
-        let name = path
-            .strip_prefix(root)
-            .unwrap_or(path)
-            .to_string_lossy()
-            .replace('\\', "/");
+        let name = photo_name(root, path);
         let stem = Path::new(&name).with_extension("png");
         let candidates = [dir.join(format!("{name}.png")), dir.join(stem)];
         let Some(file) = candidates.iter().find(|c| c.is_file()) else {
@@ -383,15 +378,16 @@ pub fn read_masks(dir: &Path, root: &Path, paths: &[PathBuf]) -> Result<Masks> {
             path: file.clone(),
             reason,
         };
-        let mask = Mask::read(file).map_err(|e| bad(format!("not a readable mask ({e})")))?;
-        // The photo's size before EXIF orientation; a rotated photo's mask is its turned size.
-        if (mask.width, mask.height) != (w, h) && (mask.width, mask.height) != (h, w) {
+        let bytes = std::fs::read(file).map_err(|e| bad(format!("cannot read: {e}")))?;
+        let mask =
+            Mask::decode(&bytes, file).map_err(|e| bad(format!("not a readable mask ({e})")))?;
+        // The photo's size after EXIF orientation, as it is loaded.
+        if (mask.width, mask.height) != (w, h) {
             return Err(bad(format!(
                 "mask is {}x{}, its photo {name} is {w}x{h}",
                 mask.width, mask.height
             )));
         }
-        let bytes = std::fs::read(file).map_err(|e| bad(format!("cannot read: {e}")))?;
         masks.by_name.insert(name, (mask, hash_hex(&bytes)));
     }
     Ok(masks)

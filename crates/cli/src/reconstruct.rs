@@ -615,9 +615,6 @@ fn load(
         "photos_dir": std::path::absolute(photos).unwrap_or_else(|_| photos.to_path_buf()).display().to_string(),
     });
     run.record(Stage::Load, t, false);
-    if let Some(m) = &masks {
-        check_mask_sizes(m, &photos_loaded)?;
-    }
     let images = working_images(&photos_loaded, &camera_of, masks.as_ref());
     let uncalibrated = if intrinsics_known {
         Vec::new()
@@ -636,25 +633,6 @@ fn load(
         feature_size,
         masks,
     })
-}
-
-/// Each mask against its photo's size after EXIF orientation (the check before loading allowed either
-/// orientation).
-fn check_mask_sizes(masks: &crate::photos::Masks, photos: &[Photo]) -> Result<()> {
-    for p in photos {
-        if let Some(m) = masks.get(&p.name) {
-            if (m.width, m.height) != p.original_size {
-                return Err(Error::Input {
-                    path: p.path.clone(),
-                    reason: format!(
-                        "its mask is {}x{}, the photo after EXIF orientation {}x{}",
-                        m.width, m.height, p.original_size.0, p.original_size.1
-                    ),
-                });
-            }
-        }
-    }
-    Ok(())
 }
 
 /// The sparse stages' options: the mapper self-calibrates focal length and distortion unless the

@@ -187,19 +187,29 @@ pub fn size_within(width: u32, height: u32, max_size: u32) -> (u32, u32) {
 /// [`Error::Io`] when the file cannot be opened, [`Error::Image`] when it is not a decodable image
 /// (unknown format, truncated, corrupt).
 pub fn load_image(path: &Path) -> Result<DynamicImage> {
-    let reader = ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?;
-    let image_err = |source| Error::Image {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut decoder = reader.into_decoder().map_err(image_err)?;
+    let (mut decoder, image_err) = (open_decoder(path)?, image_error(path));
     let orientation = decoder.orientation().map_err(image_err)?;
     let mut img = DynamicImage::from_decoder(decoder).map_err(image_err)?;
     img.apply_orientation(orientation);
     Ok(img)
+}
+
+/// The decoder of an image file (format guessed from its bytes).
+fn open_decoder(path: &Path) -> Result<impl image::ImageDecoder> {
+    ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?
+        .into_decoder()
+        .map_err(image_error(path))
+}
+
+/// The error a decoding failure of `path` maps to.
+fn image_error(path: &Path) -> impl Fn(image::ImageError) -> Error + Copy + '_ {
+    move |source| Error::Image {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// The size of an image file after its EXIF orientation, from its header alone (no pixels decoded).
@@ -209,15 +219,7 @@ pub fn load_image(path: &Path) -> Result<DynamicImage> {
 pub fn oriented_dimensions(path: &Path) -> Result<(u32, u32)> {
     use image::metadata::Orientation;
     use image::ImageDecoder;
-    let reader = ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?;
-    let image_err = |source| Error::Image {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut decoder = reader.into_decoder().map_err(image_err)?;
+    let (mut decoder, image_err) = (open_decoder(path)?, image_error(path));
     let (w, h) = decoder.dimensions();
     let turned = matches!(
         decoder.orientation().map_err(image_err)?,

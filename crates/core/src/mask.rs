@@ -22,17 +22,16 @@ impl Mask {
     /// # Errors
     /// [`Error::Io`] for a missing file, [`Error::Format`] naming it for one that does not decode.
     pub fn read(path: &Path) -> Result<Self> {
-        if !path.is_file() {
-            return Err(Error::io(
-                path,
-                std::io::Error::new(std::io::ErrorKind::NotFound, "no such mask file"),
-            ));
-        }
-        let grey = image::ImageReader::open(path)
-            .map_err(|e| Error::io(path, e))?
-            .with_guessed_format()
-            .map_err(|e| Error::io(path, e))?
-            .decode()
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Self::decode(&bytes, path)
+    }
+
+    /// Decodes a mask file's bytes (`path` names it in errors).
+    ///
+    /// # Errors
+    /// [`Error::Format`] naming `path` for bytes that do not decode.
+    pub fn decode(bytes: &[u8], path: &Path) -> Result<Self> {
+        let grey = image::load_from_memory(bytes)
             .map_err(|e| Error::format(path, format!("not a readable mask image ({e})")))?
             .into_luma8();
         Ok(Self {

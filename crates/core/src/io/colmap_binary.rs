@@ -249,10 +249,6 @@ impl<'a> Reader<'a> {
     }
 }
 
-fn read_file(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| Error::io(path, e))
-}
-
 /// Reads a COLMAP binary model (`cameras.bin`, `images.bin`, `points3D.bin`) from `dir`.
 ///
 /// # Errors
@@ -260,37 +256,25 @@ fn read_file(path: &Path) -> Result<Vec<u8>> {
 /// malformed content, a count larger than the file can hold, a camera model sfm does not support, or a
 /// reference to a camera, image or observation that does not exist.
 pub fn read_binary_model(dir: &Path) -> Result<Reconstruction> {
+    type ReadFile = fn(&mut Reader, &mut Reconstruction) -> Result<()>;
     let mut r = Reconstruction::default();
-    let path = dir.join("cameras.bin");
-    let bytes = read_file(&path)?;
-    read_cameras(
-        &mut Reader {
-            path: &path,
-            bytes: &bytes,
-            at: 0,
-        },
-        &mut r,
-    )?;
-    let path = dir.join("images.bin");
-    let bytes = read_file(&path)?;
-    read_images(
-        &mut Reader {
-            path: &path,
-            bytes: &bytes,
-            at: 0,
-        },
-        &mut r,
-    )?;
-    let path = dir.join("points3D.bin");
-    let bytes = read_file(&path)?;
-    read_points(
-        &mut Reader {
-            path: &path,
-            bytes: &bytes,
-            at: 0,
-        },
-        &mut r,
-    )?;
+    let files: [(&str, ReadFile); 3] = [
+        ("cameras.bin", read_cameras),
+        ("images.bin", read_images),
+        ("points3D.bin", read_points),
+    ];
+    for (name, read) in files {
+        let path = dir.join(name);
+        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        read(
+            &mut Reader {
+                path: &path,
+                bytes: &bytes,
+                at: 0,
+            },
+            &mut r,
+        )?;
+    }
     Ok(r)
 }
 
