@@ -26,6 +26,7 @@ import json
 import math
 import os
 import random
+import shutil
 import struct
 import sys
 import time
@@ -565,9 +566,11 @@ def write_npy_f32(path, rows, cols, values):
     header = "{'descr': '<f4', 'fortran_order': False, 'shape': (%d, %d), }" % (rows, cols)
     pad = 64 - (10 + len(header) + 1) % 64
     header = header + " " * pad + "\n"
-    with open(path, "wb") as f:
+    # Written beside and renamed, so a render stopped mid-write leaves no truncated file to resume from.
+    with open(path + ".part", "wb") as f:
         f.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header.encode("latin1"))
         f.write(array.array("f", values).tobytes())
+    os.replace(path + ".part", path)
 
 
 def write_colmap_model(dir_, width, height, fx, poses, names):
@@ -722,6 +725,14 @@ def render_scene(name, out_dir, overrides):
         poses.append(cam_from_world_colmap(cam.matrix_world))
         ev = rng.uniform(-exposure, exposure) if exposure else 0.0
         exposures.append(ev)
+        depth_path = os.path.join(out_dir, "depth", image_name + ".npy")
+        time_path = os.path.join(tmp_dir, f"seconds_{i:04d}.txt")
+        if os.path.exists(depth_path) and os.path.exists(time_path):
+            # Resumed: this view was rendered by an earlier, stopped run (the depth is written last).
+            with open(time_path) as f:
+                times.append(float(f.read()))
+            print(f"[photoreal] {name} view {i + 1}/{s['views']}: kept from an earlier run", flush=True)
+            continue
         start = time.time()
         # Colour: the scene's samples, 1.5 px filter, its exposure.
         scene.cycles.samples = s["samples"]
@@ -740,8 +751,10 @@ def render_scene(name, out_dir, overrides):
         exr = os.path.join(tmp_dir, "depth_%04d.exr" % scene.frame_current)
         depth = read_depth_exr(exr, width, height)
         os.remove(exr)
-        write_npy_f32(os.path.join(out_dir, "depth", image_name + ".npy"), height, width, depth)
         times.append(time.time() - start)
+        with open(time_path, "w") as f:
+            f.write(f"{times[-1]:.2f}")
+        write_npy_f32(depth_path, height, width, depth)
         print(f"[photoreal] {name} view {i + 1}/{s['views']}: {times[-1]:.1f} s", flush=True)
 
     write_colmap_model(os.path.join(out_dir, "sparse"), width, height, fx, poses, names)
@@ -753,10 +766,7 @@ def render_scene(name, out_dir, overrides):
                 seconds_per_view=[round(t, 2) for t in times], blender=bpy.app.version_string)
     with open(os.path.join(out_dir, "scene.json"), "w") as f:
         json.dump(meta, f, indent=1)
-    try:
-        os.rmdir(tmp_dir)
-    except OSError:
-        pass
+    shutil.rmtree(tmp_dir, ignore_errors=True)
 
 
 def main():

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Renders the photoreal test bed (scripts/photoreal/generate.py) into OUT, one scene after another, in the
-# background-friendly way: nice 19, each scene skipped when OUT/NAME/scene.json already exists (so a stopped
-# run resumes), one log per scene in OUT/logs/. Blender 3.4 (Debian: apt-get install blender).
+# background-friendly way: nice 19, each scene skipped when OUT/NAME/scene.json already exists and a stopped
+# scene resumed at its first view not yet rendered (generate.py keeps the finished ones), one log per scene in
+# OUT/logs/. Blender 3.4 (Debian: apt-get install blender).
 #
 #   bash scripts/photoreal/render_all.sh OUT [SCENE ...]     # default: every scene of the catalogue
 #
@@ -21,9 +22,8 @@ fi
 mkdir -p "$out/logs"
 for s in "${scenes[@]}"; do
   if [ -f "$out/$s/scene.json" ]; then echo "skip $s (done)"; continue; fi
-  rm -rf "$out/$s"
   start=$(date +%s)
-  if nice -n 19 blender -b --factory-startup -P "$gen" -- --scene "$s" --out "$out/$s" > "$out/logs/$s.log" 2>&1 \
+  if nice -n 19 blender -b --factory-startup -P "$gen" -- --scene "$s" --out "$out/$s" >> "$out/logs/$s.log" 2>&1 \
       && [ -f "$out/$s/scene.json" ]; then
     echo "$s: $(( $(date +%s) - start )) s"
   else
