@@ -584,6 +584,43 @@ fn a_killed_run_resumes_to_the_same_result() {
     );
 }
 
+/// `sfm weights convert` on a checkpoint that `torch.save` wrote in the official format (a part of PSNet;
+/// crates/deepsfm/src/nn/checkpoint_tests.rs checks its layers against PyTorch): the file is read, its
+/// keys are checked against the official networks, and what is missing is one line, exit 2, no output.
+#[test]
+fn weights_convert_reads_a_torch_checkpoint_and_names_what_it_lacks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("official.safetensors");
+    let part = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../deepsfm/tests/fixtures/official_subset.pth.tar");
+    let part = part.to_str().unwrap();
+    let o = sfm(&[
+        "weights",
+        "convert",
+        "--depth",
+        part,
+        "--pose",
+        part,
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    // The official nets have 364 + 393 tensors; the part holds 71 of the depth net's, and given as the
+    // pose checkpoint 54 of its names exist in PoseNet (7 of another shape): 293 + 339 = 632 missing.
+    assert!(
+        err.contains("official_subset.pth.tar")
+            && err.contains("632 missing (depth.convs.0.0.weight"),
+        "{err}"
+    );
+    assert!(
+        err.contains("7 of the wrong shape (pose.classify.0.0.weight is [32, 32, 3, 3, 3]"),
+        "{err}"
+    );
+    assert!(!out.exists(), "no output after a failure");
+}
+
 #[test]
 fn the_learned_refiner_runs_with_the_embedded_weights() {
     let tmp = tempfile::tempdir().unwrap();

@@ -195,18 +195,34 @@ impl FeatureExtractor {
         BRANCH_POOLS.map(|p| p * 4 / self.stride)
     }
 
-    /// `B x 3 x H x W` normalised RGB (in [−1, 1]) to `B x out x H/s x W/s`, s the [`Self::stride`].
-    /// H and W must be at least 128 (the widest pyramid window is 128 image pixels).
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// The stem (`firstconv`: three convolutions, each with its norm and a ReLU), at 1/2 resolution.
+    pub(crate) fn stem(&self, x: &Tensor) -> Result<Tensor> {
         let mut y = x.clone();
         for conv in &self.stem {
             y = conv.forward(&y)?.relu()?;
         }
+        Ok(y)
+    }
+
+    /// Residual layer `l` (0-based, `layer{l + 1}` in the state_dict).
+    pub(crate) fn layer(&self, l: usize, x: &Tensor) -> Result<Tensor> {
+        let blocks = self.layers.get(l).ok_or_else(|| {
+            candle_core::Error::Msg(format!("feature extractor: no layer{}", l + 1))
+        })?;
+        let mut y = x.clone();
+        for block in blocks {
+            y = block.forward(&y)?;
+        }
+        Ok(y)
+    }
+
+    /// `B x 3 x H x W` normalised RGB (in [−1, 1]) to `B x out x H/s x W/s`, s the [`Self::stride`].
+    /// H and W must be at least 128 (the widest pyramid window is 128 image pixels).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut y = self.stem(x)?;
         let mut raw = None;
-        for (l, layer) in self.layers.iter().enumerate() {
-            for block in layer {
-                y = block.forward(&y)?;
-            }
+        for l in 0..self.layers.len() {
+            y = self.layer(l, &y)?;
             if l == 1 {
                 raw = Some(y.clone());
             }

@@ -4,6 +4,8 @@
 //! load) and [`NetConfig::lite`] (the same structure, narrower and with fewer hypotheses, for CPUs; the
 //! configuration of the weights sfm trains and ships).
 
+#[cfg(test)]
+mod checkpoint_tests;
 pub mod conv;
 pub mod convert;
 mod cpu;
