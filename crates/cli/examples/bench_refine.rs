@@ -91,7 +91,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         None => Aggregator::Classical,
     };
     let t = Instant::now();
-    let out = refine_with(&sparse, &view_images, &options, &aggregator, &|| {})?;
+    let out = refine_with(
+        &sparse,
+        &view_images,
+        &std::collections::BTreeMap::new(),
+        &options,
+        &aggregator,
+        &|| {},
+    )?;
     let secs = t.elapsed().as_secs_f64();
     let truths: Vec<DepthMap> = out
         .frames

@@ -990,22 +990,24 @@ fn refine_stage(
                 },
                 None => Aggregator::Classical,
             };
+            let view_masks: BTreeMap<ViewId, sfm_core::Mask> = match &loaded.masks {
+                Some(masks) => init
+                    .sparse
+                    .views
+                    .iter()
+                    .filter_map(|(&id, v)| Some((id, masks.get(&v.name)?.clone())))
+                    .collect(),
+                None => BTreeMap::new(),
+            };
             let out = refine_with(
                 &init.sparse,
                 &view_images,
+                &view_masks,
                 &refine_options,
                 &aggregator,
                 &|| task.inc(),
             )?;
             drop(task);
-            let mut out = out;
-            if let Some(masks) = &loaded.masks {
-                for (f, d) in out.frames.iter().zip(out.depths.iter_mut()) {
-                    if let Some(m) = masks.get(&f.name) {
-                        mask_depth(d, m);
-                    }
-                }
-            }
             write_text_model(&out.reconstruction, &run.ws.dir.join("refined"))?;
             for (f, d) in out.frames.iter().zip(&out.depths) {
                 let stem = view_stem(&f.name);
@@ -1059,18 +1061,6 @@ fn georeference_model(run: &Run, model: &mut Reconstruction, photos: &[Photo]) -
         }
     }
     Ok(())
-}
-
-/// No depth where `mask` ignores the photo: those pixels are neither written nor fused.
-fn mask_depth(depth: &mut sfm_core::DepthMap, mask: &sfm_core::Mask) {
-    let (w, h) = (depth.width, depth.height);
-    for y in 0..h {
-        for x in 0..w {
-            if !mask.keeps(f64::from(x) + 0.5, f64::from(y) + 0.5, w, h) {
-                depth.depth[(y * w + x) as usize] = 0.0;
-            }
-        }
-    }
 }
 
 /// Fuse stage: the fused point cloud (`points.ply`).
@@ -1258,26 +1248,4 @@ fn read_refined(
         })
         .collect();
     Some((frames, depths?))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn masked_pixels_lose_their_depth_at_any_resolution() {
-        // A 8x4 mask keeping its right half, applied to a 4x2 depth map.
-        let mask = sfm_core::Mask {
-            width: 8,
-            height: 4,
-            keep: (0..32).map(|i| i % 8 >= 4).collect(),
-        };
-        let mut depth = sfm_core::DepthMap {
-            width: 4,
-            height: 2,
-            depth: vec![1.0; 8],
-        };
-        mask_depth(&mut depth, &mask);
-        assert_eq!(depth.depth, vec![0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0]);
-    }
 }

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, HashMap};
 
 use nalgebra::{Point2, Vector2};
-use sfm_core::{Camera, ImageF32, PinholeCamera, Reconstruction, Rigid3, ViewId};
+use sfm_core::{Camera, ImageF32, Mask, PinholeCamera, Reconstruction, Rigid3, ViewId};
 
 use crate::error::{Error, Result};
 
@@ -86,6 +86,19 @@ pub fn undistort_resize(
         data,
     };
     (out, target)
+}
+
+/// The pixels of a `width` x `height` frame made by [`undistort_resize`] from a photo taken with `camera`
+/// that `mask` (the photo's, any size) keeps: the mask resampled the same way, kept where at least half.
+pub fn mask_at(mask: &Mask, camera: &Camera, width: u32, height: u32) -> Vec<bool> {
+    let image = ImageF32 {
+        width: mask.width,
+        height: mask.height,
+        channels: 1,
+        data: mask.keep.iter().map(|&k| f32::from(u8::from(k))).collect(),
+    };
+    let (resampled, _) = undistort_resize(&image, camera, width, height);
+    resampled.data.iter().map(|&v| v >= 0.5).collect()
 }
 
 /// Depth range of `view` from the depths of the sparse points it observes: the 2nd to 98th percentile,

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use sfm_core::{DepthMap, ImageF32, Reconstruction, ViewId};
+use sfm_core::{DepthMap, ImageF32, Mask, Reconstruction, ViewId};
 
 use crate::classical::consistency::{consistent_depths, ConsistencyOptions};
 use crate::classical::depth_volume::{LocalSearchOptions, ReadoutOptions, SweepOptions};
@@ -18,7 +18,7 @@ use crate::classical::pose_search::PoseSearchOptions;
 use crate::classical::pose_step::update_poses;
 use crate::classical::sweep::sweep_all;
 use crate::error::Result;
-use crate::frame::{frames_from_reconstruction, select_sources, Frame};
+use crate::frame::{frames_from_reconstruction, mask_at, select_sources, Frame};
 use crate::learned::{self, bounded, confident, learned_pose_step};
 use crate::nn::Networks;
 use crate::pose_graph::PoseAveragingOptions;
@@ -145,6 +145,7 @@ pub fn refine(
     refine_with(
         reconstruction,
         images,
+        &BTreeMap::new(),
         options,
         &Aggregator::Classical,
         &|| {},
@@ -167,8 +168,10 @@ pub enum Aggregator<'a> {
     },
 }
 
-/// [`refine`] with the given aggregator, calling `tick` once per frame and sweep (frames x (iterations +
-/// 1) times in all).
+/// [`refine`] with the given aggregator and `masks` (by view, each its photo's; views without one keep
+/// every pixel), calling `tick` once per frame and sweep (frames x (iterations + 1) times in all). A
+/// masked pixel loses its depth after every sweep, so it never feeds the next iteration's geometric term,
+/// the pose search or the output.
 ///
 /// # Errors
 /// As [`refine`]; [`crate::Error::Invalid`] when the learned networks cannot run on the frames, or when
@@ -176,6 +179,7 @@ pub enum Aggregator<'a> {
 pub fn refine_with(
     reconstruction: &Reconstruction,
     images: &BTreeMap<ViewId, ImageF32>,
+    masks: &BTreeMap<ViewId, Mask>,
     options: &RefineOptions,
     aggregator: &Aggregator,
     tick: &(dyn Fn() + Sync),
@@ -187,6 +191,7 @@ pub fn refine_with(
         )));
     }
     let mut frames = frames_from_reconstruction(reconstruction, images, options.max_size)?;
+    let keep = kept_pixels(reconstruction, &frames, masks)?;
     let index: BTreeMap<ViewId, usize> = frames
         .iter()
         .enumerate()
@@ -213,6 +218,7 @@ pub fn refine_with(
         tick,
     );
     let mut depths = consistent_depths(&frames, &depths, &sources, options.consistency.as_ref());
+    cut_masked(&keep, &mut depths);
     let mut history = Vec::new();
     if options.keep_history {
         history.push(depths.clone());
@@ -228,13 +234,13 @@ pub fn refine_with(
         let t = std::time::Instant::now();
         let step = match aggregator {
             Aggregator::Classical => {
-                classical_iteration(&mut frames, &sources, &depths, options, tick)
+                classical_iteration(&mut frames, &sources, &keep, &depths, options, tick)
             }
             Aggregator::Learned { nets, pose } => {
                 let previous = start.as_deref().unwrap_or(&depths);
                 let step = learned_iteration(
                     &mut frames,
-                    &sources,
+                    (&sources, &keep),
                     previous,
                     first.as_deref(),
                     (nets, *pose),
@@ -299,6 +305,7 @@ struct Iteration {
 fn classical_iteration(
     frames: &mut [Frame],
     sources: &[Vec<usize>],
+    keep: &[Option<Vec<bool>>],
     depths: &[DepthMap],
     options: &RefineOptions,
     tick: &(dyn Fn() + Sync),
@@ -312,7 +319,8 @@ fn classical_iteration(
         options.local_search.as_ref(),
         tick,
     );
-    let next = consistent_depths(frames, &next, sources, options.consistency.as_ref());
+    let mut next = consistent_depths(frames, &next, sources, options.consistency.as_ref());
+    cut_masked(keep, &mut next);
     let (rot, dec) = match &options.pose {
         Some(p) => update_poses(frames, &next, sources, p, options.pose_averaging.as_ref()),
         None => (0.0, 0.0),
@@ -331,7 +339,7 @@ fn classical_iteration(
 /// then the poses by the pose subnet (`nets.1`) or the classical search on the net's depths.
 fn learned_iteration(
     frames: &mut [Frame],
-    sources: &[Vec<usize>],
+    (sources, keep): (&[Vec<usize>], &[Option<Vec<bool>>]),
     previous: &[DepthMap],
     first: Option<&[DepthMap]>,
     (nets, pose_subnet): (&Networks, bool),
@@ -359,6 +367,7 @@ fn learned_iteration(
         scores.push(c);
         tick();
     }
+    cut_masked(keep, &mut raw);
     let all = consistent_depths(frames, &raw, sources, options.consistency.as_ref());
     let next: Vec<DepthMap> = all
         .iter()
@@ -394,6 +403,41 @@ fn learned_iteration(
         rotation_change_deg: rot,
         pose_cost_decrease: dec,
     })
+}
+
+/// Per frame, the pixels its view's mask keeps at the working resolution (`None`: no mask, all).
+fn kept_pixels(
+    reconstruction: &Reconstruction,
+    frames: &[Frame],
+    masks: &BTreeMap<ViewId, Mask>,
+) -> Result<Vec<Option<Vec<bool>>>> {
+    frames
+        .iter()
+        .map(|f| {
+            let Some(mask) = masks.get(&f.view_id) else {
+                return Ok(None);
+            };
+            let camera = reconstruction
+                .views
+                .get(&f.view_id)
+                .and_then(|v| reconstruction.cameras.get(&v.camera_id))
+                .ok_or_else(|| crate::Error::Invalid(format!("view {} has no camera", f.name)))?;
+            Ok(Some(mask_at(mask, camera, f.camera.width, f.camera.height)))
+        })
+        .collect()
+}
+
+/// No depth where a frame's mask ignores the pixel.
+fn cut_masked(keep: &[Option<Vec<bool>>], depths: &mut [DepthMap]) {
+    for (k, d) in keep.iter().zip(depths) {
+        if let Some(k) = k {
+            for (v, &kept) in d.depth.iter_mut().zip(k) {
+                if !kept {
+                    *v = 0.0;
+                }
+            }
+        }
+    }
 }
 
 fn report(
@@ -583,6 +627,82 @@ pub(crate) mod tests {
         );
     }
 
+    #[test]
+    fn a_mask_removes_depth_from_its_frame_after_every_iteration() {
+        let (rec, rendered) = scene_with_points(SceneKind::Orbit, 6, 40);
+        let images = images_by_view(&rendered);
+        // View 1's photo: its left half ignored.
+        let (w, h) = (images[&1].width, images[&1].height);
+        let mask = Mask {
+            width: w,
+            height: h,
+            keep: (0..w * h).map(|i| i % w >= w / 2).collect(),
+        };
+        let options = RefineOptions {
+            max_size: 160,
+            iterations: 1,
+            keep_history: true,
+            ..Default::default()
+        };
+        let masks = BTreeMap::from([(1, mask)]);
+        let out = refine_with(
+            &rec,
+            &images,
+            &masks,
+            &options,
+            &Aggregator::Classical,
+            &|| {},
+        )
+        .unwrap();
+        let plain = refine(&rec, &images, &options).unwrap();
+        let half = |d: &DepthMap, left: bool| {
+            let w = d.width as usize;
+            d.depth
+                .iter()
+                .enumerate()
+                .filter(|(i, v)| (i % w < w / 2) == left && **v > 0.0)
+                .count()
+        };
+        for (depths, unmasked) in out.history.iter().zip(&plain.history) {
+            assert_eq!(
+                half(&depths[0], true),
+                0,
+                "no depth where the mask ignores view 1"
+            );
+            // The kept half keeps (nearly) what the unmasked run finds there.
+            let (kept, before) = (half(&depths[0], false), half(&unmasked[0], false));
+            assert!(
+                before > 300 && kept as f64 > 0.9 * before as f64,
+                "{kept} of {before}"
+            );
+            let (other, before) = (half(&depths[1], true), half(&unmasked[1], true));
+            assert!(
+                before > 100 && other as f64 > 0.9 * before as f64,
+                "view 2: {other} of {before}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_mask_is_resampled_to_the_frame() {
+        // An 8x4 mask keeping its right half, at a 4x2 pinhole frame.
+        let mask = Mask {
+            width: 8,
+            height: 4,
+            keep: (0..32).map(|i| i % 8 >= 4).collect(),
+        };
+        let camera = sfm_core::Camera::Pinhole(sfm_core::PinholeCamera {
+            width: 8,
+            height: 4,
+            fx: 8.0,
+            fy: 8.0,
+            cx: 4.0,
+            cy: 2.0,
+        });
+        let keep = mask_at(&mask, &camera, 4, 2);
+        assert_eq!(keep, [false, false, true, true, false, false, true, true]);
+    }
+
     pub(crate) fn abs_rel(est: &DepthMap, truth: &DepthMap) -> (f64, f64) {
         let t = truth.resized_nearest(est.width, est.height);
         let mut rel = Vec::new();
@@ -638,7 +758,15 @@ pub(crate) mod tests {
             pose: false,
         };
         let error = |options: &RefineOptions| {
-            let out = refine_with(&rec, &images, options, &aggregator, &|| {}).unwrap();
+            let out = refine_with(
+                &rec,
+                &images,
+                &BTreeMap::new(),
+                options,
+                &aggregator,
+                &|| {},
+            )
+            .unwrap();
             out.reconstruction.views[&id]
                 .cam_from_world
                 .unwrap()
@@ -735,7 +863,15 @@ pub(crate) mod tests {
             pose_averaging,
             ..RefineOptions::default()
         };
-        let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
+        let out = refine_with(
+            &rec,
+            &images,
+            &BTreeMap::new(),
+            &options,
+            &aggregator,
+            &|| {},
+        )
+        .unwrap();
         let pair_rotation = |r: &Reconstruction| {
             sfm_core::alignment::median(
                 &sfm_core::alignment::pose_errors(r, &truth).pair_rotation_deg,
@@ -778,7 +914,15 @@ pub(crate) mod tests {
                 min_learned_confidence,
                 ..RefineOptions::default()
             };
-            let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
+            let out = refine_with(
+                &rec,
+                &images,
+                &BTreeMap::new(),
+                &options,
+                &aggregator,
+                &|| {},
+            )
+            .unwrap();
             let (mut sum, mut n, mut total) = (0.0, 0usize, 0usize);
             for (f, d) in out.frames.iter().zip(&out.depths) {
                 let t = rendered[f.view_id as usize - 1]
@@ -837,7 +981,15 @@ pub(crate) mod tests {
                 learned_max_log_change,
                 ..RefineOptions::default()
             };
-            let out = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
+            let out = refine_with(
+                &rec,
+                &images,
+                &BTreeMap::new(),
+                &options,
+                &aggregator,
+                &|| {},
+            )
+            .unwrap();
             let mut largest = 0.0f32;
             for (a, b) in out.history[1].iter().zip(&out.history[3]) {
                 for (x, y) in a.depth.iter().zip(&b.depth) {
@@ -905,8 +1057,24 @@ pub(crate) mod tests {
                 },
             ),
         ] {
-            let a = refine_with(&rec, &images, &options, &aggregator, &|| {}).unwrap();
-            let b = refine_with(&scaled, &images, &options, &aggregator, &|| {}).unwrap();
+            let a = refine_with(
+                &rec,
+                &images,
+                &BTreeMap::new(),
+                &options,
+                &aggregator,
+                &|| {},
+            )
+            .unwrap();
+            let b = refine_with(
+                &scaled,
+                &images,
+                &BTreeMap::new(),
+                &options,
+                &aggregator,
+                &|| {},
+            )
+            .unwrap();
             let mut rel = Vec::new();
             let mut only_one = 0usize;
             for (da, db) in a.depths.iter().zip(&b.depths) {
