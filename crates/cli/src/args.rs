@@ -196,6 +196,12 @@ pub struct PipelineArgs {
     /// 0 = ignore (no features, no depth, nothing fused there). Every photo needs one.
     #[arg(long, value_name = "DIR")]
     pub masks: Option<PathBuf>,
+    /// The photos' EXIF GPS: after georeferencing the model (ENU, metres), a bundle adjustment pulls each
+    /// camera centre to its GPS position with this standard deviation, metres (RTK: 0.05), or `off` to
+    /// georeference only (the default: at a phone's 0.5–5 m the adjustment did not help on our test
+    /// scenes). Not used where the positions lie along a line.
+    #[arg(long, value_name = "METRES|off", default_value = "off", value_parser = gps_prior)]
+    pub gps_prior: crate::reconstruct::GpsPrior,
     /// Hold the `--poses` as given (no bundle adjustment of them, no pose search); with a cameras.json
     /// without intrinsics, give the ones they were made with (`--intrinsics`) too, since held poses cannot
     /// correct a wrong focal length.
@@ -279,6 +285,16 @@ pub struct SynthArgs {
 }
 
 /// A confidence threshold in [0, 1].
+fn gps_prior(s: &str) -> std::result::Result<crate::reconstruct::GpsPrior, String> {
+    match s {
+        "off" => Ok(crate::reconstruct::GpsPrior::Off),
+        _ => match s.parse::<f64>() {
+            Ok(m) if m > 0.0 && m.is_finite() => Ok(crate::reconstruct::GpsPrior::StdM(m)),
+            _ => Err(format!("{s:?} is neither a positive number of metres nor 'off'")),
+        },
+    }
+}
+
 fn confidence(s: &str) -> std::result::Result<f32, String> {
     match s.parse::<f32>() {
         Ok(c) if (0.0..=1.0).contains(&c) => Ok(c),

@@ -175,6 +175,24 @@ impl Matching {
     }
 }
 
+/// How the photos' GPS positions weigh once the model is georeferenced.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum GpsPrior {
+    /// Georeference only (a similarity; the model's shape is SfM's).
+    Off,
+    /// Then a bundle adjustment with each camera centre pulled to its GPS position, this standard
+    /// deviation per axis, metres (Huber beyond 3 deviations).
+    StdM(f64),
+}
+
+impl Default for GpsPrior {
+    /// Off, as COLMAP's mapper: at a phone's 0.5–5 m, on the photoreal tuning scenes, the adjustment did
+    /// not move the cameras closer to the truth (`scripts/bench_gps_prior.py`, docs/benchmarks.md).
+    fn default() -> Self {
+        Self::Off
+    }
+}
+
 /// Options of [`reconstruct`]. `Default` is what `sfm reconstruct PHOTOS -o OUT` uses.
 #[derive(Clone, Debug, Default)]
 pub struct ReconstructOptions {
@@ -204,6 +222,9 @@ pub struct ReconstructOptions {
     /// for photo `NAME`, 0 = ignore. Masked pixels get no features, no depth and nothing fused. Every photo
     /// needs one, of its size.
     pub masks: Option<PathBuf>,
+    /// The photos' EXIF GPS positions as a prior in a bundle adjustment after georeferencing (default
+    /// off; [`crate::georeference`]).
+    pub gps_prior: GpsPrior,
     /// Largest image side for features and SfM (default: the quality preset's).
     pub max_image_size: Option<u32>,
     /// Quality preset.
@@ -789,8 +810,9 @@ fn init_stage(
     let key = stage_key(
         match_key,
         &format!(
-            "{:?} {refine_known} {:?} {:?}",
+            "{:?} {refine_known} {:?} {:?} {:?}",
             sparse_options.mapper,
+            options.gps_prior,
             (&loaded.uncalibrated, FocalEstimateOptions::default()),
             known.as_ref().map(|k| k
                 .iter()
@@ -845,7 +867,12 @@ fn init_stage(
                     );
                     record_rematch(run, loaded, rematch, &further)?;
                     let mut sr = sr;
-                    georeference_model(run, &mut sr.reconstruction, &loaded.photos)?;
+                    georeference_model(
+                        run,
+                        &mut sr.reconstruction,
+                        &loaded.photos,
+                        (options.gps_prior, &sparse_options.mapper),
+                    )?;
                     sr
                 }
             };
@@ -1039,11 +1066,20 @@ fn refine_stage(
 }
 
 /// Moves a model SfM made into the ENU frame of its photos' GPS, when they have enough
-/// ([`crate::georeference`]), and writes `georeference.json`; removes a stale one otherwise.
-fn georeference_model(run: &Run, model: &mut Reconstruction, photos: &[Photo]) -> Result<()> {
+/// ([`crate::georeference`]), adjusts it with the GPS as a prior unless `prior` is off, and writes
+/// `georeference.json`; removes a stale one otherwise.
+fn georeference_model(
+    run: &Run,
+    model: &mut Reconstruction,
+    photos: &[Photo],
+    (prior, mapper): (GpsPrior, &sfm_init::MapperOptions),
+) -> Result<()> {
     let path = run.ws.dir.join(crate::georeference::GEOREFERENCE_FILE);
     match crate::georeference::georeference(model, photos) {
-        Some(g) => {
+        Some((mut g, positions)) => {
+            if let GpsPrior::StdM(std_m) = prior {
+                g.adjust_with_prior(model, &positions, std_m, mapper);
+            }
             tracing::info!(
                 "georeferenced to the GPS of {} of {} photos (RMS {:.2} m)",
                 g.photos_fitted,

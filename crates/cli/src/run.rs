@@ -140,6 +140,7 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> Result<ReconstructOptions>
         poses: a.poses.clone(),
         fixed_poses: a.fixed_poses,
         masks: a.masks.clone(),
+        gps_prior: a.gps_prior,
         matching: a.matching,
         image_list: a.image_list.as_deref().map(read_image_list).transpose()?,
         max_image_size: a.max_image_size,

@@ -1114,11 +1114,14 @@ fn gps_in_exif_puts_the_model_in_a_local_east_north_up_frame() {
         photos.to_str().unwrap(),
         "--intrinsics",
         K,
+        "--gps-prior",
+        "5",
     ]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let geo: serde_json::Value =
         serde_json::from_slice(&std::fs::read(ws.join("georeference.json")).unwrap()).unwrap();
     assert_eq!(geo["photos_fitted"], 8, "{geo}");
+    assert_eq!(geo["roll_from"], "gps", "{geo}");
     assert!(geo["rms_m"].as_f64().unwrap() < 0.02, "{geo}");
     // The model's cameras sit at their GPS positions in the frame the file names.
     let frame = EnuFrame::new(Geodetic {
@@ -1134,4 +1137,25 @@ fn gps_in_exif_puts_the_model_in_a_local_east_north_up_frame() {
         worst = worst.max((centre - frame.enu(g)).norm());
     }
     assert!(worst < 0.03, "a camera {worst} m from its GPS position");
+    // `--gps-prior 5` adjusts with the GPS as a 5 m prior after the similarity; the default does not.
+    assert_eq!(geo["prior_std_m"], 5.0, "{geo}");
+    assert!(geo["similarity_rms_m"].as_f64().unwrap() < 0.02, "{geo}");
+    let off = tmp.path().join("off");
+    let o = sfm(&[
+        "-q",
+        "init",
+        off.to_str().unwrap(),
+        "--photos",
+        photos.to_str().unwrap(),
+        "--intrinsics",
+        K,
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let geo: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(off.join("georeference.json")).unwrap()).unwrap();
+    assert!(geo["prior_std_m"].is_null(), "{geo}");
+    assert_eq!(geo["rms_m"], geo["similarity_rms_m"], "{geo}");
+    let o = sfm(&["init", off.to_str().unwrap(), "--gps-prior", "0"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("neither a positive number of metres nor 'off'"));
 }

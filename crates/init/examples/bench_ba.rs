@@ -61,6 +61,7 @@ fn main() {
                 })
                 .collect(),
             observations,
+            position_priors: Vec::new(),
         };
         for p in problem.poses.iter_mut().skip(1) {
             *p = Rigid3::exp(&Vector6::from_fn(|_, _| 0.002 * rng.normal())) * *p;

@@ -22,6 +22,8 @@ use nalgebra::{
 use rayon::prelude::*;
 use sfm_core::{Camera, Rigid3};
 
+use crate::position_prior::PositionPrior;
+
 /// One observation: view `view` sees point `point` at pixel `xy`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BaObservation {
@@ -177,6 +179,9 @@ pub struct BundleProblem {
     pub points: Vec<Vector3<f64>>,
     /// Observations.
     pub observations: Vec<BaObservation>,
+    /// Camera-centre priors (GPS); with any, and no constant view asked for, they fix the gauge (three
+    /// or more, not on one line, are needed for that).
+    pub position_priors: Vec<PositionPrior>,
 }
 
 /// Projection of a camera-frame point with its Jacobians with respect to the point (2x3) and to the
@@ -299,6 +304,7 @@ impl BundleProblem {
             poses,
             points,
             observations,
+            position_priors: Vec::new(),
         }
     }
 
@@ -345,7 +351,12 @@ impl BundleProblem {
                     .sum::<f64>()
             })
             .collect();
-        partial.iter().sum()
+        let priors: f64 = self
+            .position_priors
+            .iter()
+            .map(|p| p.cost(&self.poses[p.view]))
+            .sum();
+        partial.iter().sum::<f64>() + priors
     }
 
     fn is_consistent(&self) -> bool {
@@ -355,6 +366,10 @@ impl BundleProblem {
                 .observations
                 .iter()
                 .all(|o| o.view < self.poses.len() && o.point < self.points.len())
+            && self
+                .position_priors
+                .iter()
+                .all(|p| p.view < self.poses.len() && p.std_m > 0.0 && p.std_m.is_finite())
     }
 }
 
@@ -640,11 +655,15 @@ struct Parameters {
 }
 
 /// The free parameters of `problem`: every pose but the constant views' (view 0 by default, with the
-/// largest translation coordinate of view 1 held to fix the scale), and the intrinsics `config` refines.
+/// largest translation coordinate of view 1 held to fix the scale; none when position priors fix the
+/// gauge), and the intrinsics `config` refines.
 fn free_parameters(problem: &BundleProblem, config: &BundleConfig) -> Parameters {
     let nv = problem.poses.len();
     let mut free_pose = vec![[true; 6]; nv];
-    let constants: Vec<usize> = if config.constant_views.is_empty() {
+    let gauge_from_priors = config.constant_views.is_empty() && !problem.position_priors.is_empty();
+    let constants: Vec<usize> = if gauge_from_priors {
+        Vec::new()
+    } else if config.constant_views.is_empty() {
         vec![0]
     } else {
         config.constant_views.clone()
@@ -654,7 +673,7 @@ fn free_parameters(problem: &BundleProblem, config: &BundleConfig) -> Parameters
             free_pose[v] = [false; 6];
         }
     }
-    if config.constant_views.is_empty() && nv > 1 && !config.constant_points {
+    if config.constant_views.is_empty() && !gauge_from_priors && nv > 1 && !config.constant_points {
         // Fix the scale: hold the largest translation coordinate of the second view.
         let t = problem.poses[1].translation;
         let k = (0..3)
@@ -773,6 +792,20 @@ fn normal_equations(
         }
         v[o.point] += l.weight * l.jx.transpose() * l.jx;
         gp[o.point] += l.weight * l.jx.transpose() * l.r;
+    }
+    for prior in &problem.position_priors {
+        let g = prior.view;
+        let (r, mut j, weight) = prior.linearize(&problem.poses[g]);
+        for (k, f) in params.free_pose[g].iter().enumerate() {
+            if !f {
+                j.column_mut(k).fill(0.0);
+            }
+        }
+        let jr = j.transpose() * r * weight;
+        for (ii, &i) in groups[g].free.iter().enumerate() {
+            grad[groups[g].first + ii] += jr[i];
+        }
+        system.add(g, g, &(j.transpose() * j * weight), 1.0);
     }
     NormalEquations { grad, v, gp }
 }
@@ -1272,5 +1305,64 @@ mod tests {
         assert!((p[0] - 525.0).abs() < 0.01 * 525.0, "fx {}", p[0]);
         assert!((p[1] / p[0] - 1.0).abs() < 1e-12, "aspect {}", p[1] / p[0]);
         assert!(r.final_rmse_px < 1.02 * truth.rmse_px(), "{r:?}");
+    }
+
+    /// `problem` moved by the similarity `x -> scale * R x + t` (points, and poses so that every
+    /// observation still fits).
+    fn moved(problem: &BundleProblem, scale: f64, new_from_old: &Rigid3) -> BundleProblem {
+        let mut out = problem.clone();
+        for x in &mut out.points {
+            *x = new_from_old.transform_vector_point(&(*x * scale));
+        }
+        let r_inv = new_from_old.rotation.inverse();
+        for p in &mut out.poses {
+            let rot = p.rotation * r_inv;
+            *p = Rigid3::new(rot, p.translation * scale - rot * new_from_old.translation);
+        }
+        out
+    }
+
+    fn centre_errors(a: &BundleProblem, b: &BundleProblem) -> f64 {
+        a.poses
+            .iter()
+            .zip(&b.poses)
+            .map(|(p, q)| (p.inverse().translation - q.inverse().translation).norm())
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn position_priors_fix_the_gauge_and_pull_the_model_onto_them() {
+        let (truth, noisy) = problem_from_scene(0.5, 11);
+        // Where a fit to GPS leaves the model: 2 % too large, turned by ~1.5°, shifted.
+        let off = Rigid3::new(
+            UnitQuaternion::from_euler_angles(0.01, -0.015, 0.02),
+            Vector3::new(0.05, -0.03, 0.04),
+        );
+        let start = moved(&noisy, 1.02, &off);
+        let mut rng = Rng::new(5);
+        let priors: Vec<PositionPrior> = truth
+            .poses
+            .iter()
+            .enumerate()
+            .map(|(view, p)| PositionPrior {
+                view,
+                position: p.inverse().translation
+                    + Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01,
+                std_m: 0.01,
+            })
+            .collect();
+        let mut without = start.clone();
+        bundle_adjust(&mut without, &BundleConfig::default(), &BundleOptions::default());
+        let mut with = BundleProblem {
+            position_priors: priors,
+            ..start.clone()
+        };
+        let r = bundle_adjust(&mut with, &BundleConfig::default(), &BundleOptions::default());
+        let (e_with, e_without) = (centre_errors(&with, &truth), centre_errors(&without, &truth));
+        eprintln!("largest centre error: {e_with:.4} with priors, {e_without:.4} without; {r:?}");
+        // The priors (1 cm) move the model onto the truth; without them the gauge stays where it was.
+        assert!(e_with < 0.02, "{e_with}");
+        assert!(e_without > 5.0 * e_with, "{e_without} vs {e_with}");
+        assert!(r.final_rmse_px < 1.05 * truth.rmse_px(), "{r:?}");
     }
 }

@@ -11,7 +11,9 @@ pub mod focal;
 pub mod homography;
 mod lm;
 pub mod mapper;
+pub mod model_adjustment;
 pub mod pnp;
+pub mod position_prior;
 pub mod ransac;
 pub mod relative_pose;
 pub mod tracks;
@@ -33,7 +35,9 @@ pub use mapper::{
     reconstruct_sparse, triangulate_known_poses, MapperInput, MapperOptions, MapperView,
     SparseReport,
 };
+pub use model_adjustment::adjust_with_position_priors;
 pub use pnp::{p3p, refine_pose, AbsolutePoseEstimator};
+pub use position_prior::PositionPrior;
 pub use ransac::{ransac, Estimator, RansacOptions, RansacReport};
 pub use relative_pose::{decompose_essential_matrix, pose_from_essential};
 pub use tracks::build_tracks;

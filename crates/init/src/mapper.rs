@@ -781,6 +781,7 @@ impl<'a> Mapper<'a> {
                 .collect(),
             points: Vec::new(),
             observations: Vec::new(),
+            position_priors: Vec::new(),
         };
         if problem.cameras.len() != camera_ids.len() {
             return;
