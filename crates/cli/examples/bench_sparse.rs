@@ -9,7 +9,8 @@
 //! `--abs-pose-max-error PX` its PnP inlier threshold, `--initial-pair A-B` the mapper's initial pair,
 //! `--tilt T` a simulated horizontal tilt of every image's features from the start (0: none),
 //! `--no-tilt-fallback` no second round with the simulated tilt when views are left unregistered,
-//! `--progress-json` every stage's progress (with its elapsed time) as JSON lines on stderr.
+//! `--progress-json` every stage's progress (with its elapsed time) as JSON lines on stderr, `--eight-point`
+//! the eight-point essential matrix in verification and the initial pair (default five-point).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -173,6 +174,10 @@ fn sparse_options(
     {
         so.mapper.seed = seed;
         so.verify.ransac.seed = seed;
+    }
+    if args.iter().any(|a| a == "--eight-point") {
+        so.verify.essential_solver = sfm_init::EssentialSolver::EightPoint;
+        so.mapper.essential_solver = sfm_init::EssentialSolver::EightPoint;
     }
     if let Some(px) = args
         .iter()

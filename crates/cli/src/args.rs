@@ -290,7 +290,9 @@ fn gps_prior(s: &str) -> std::result::Result<crate::reconstruct::GpsPrior, Strin
         "off" => Ok(crate::reconstruct::GpsPrior::Off),
         _ => match s.parse::<f64>() {
             Ok(m) if m > 0.0 && m.is_finite() => Ok(crate::reconstruct::GpsPrior::StdM(m)),
-            _ => Err(format!("{s:?} is neither a positive number of metres nor 'off'")),
+            _ => Err(format!(
+                "{s:?} is neither a positive number of metres nor 'off'"
+            )),
         },
     }
 }

@@ -323,7 +323,8 @@ mod tests {
         let mut rng = Rng::new(3);
         for i in 0..8u32 {
             // A slight, varying heading and pitch, as a handheld walk has.
-            let wobble = Rotation3::from_euler_angles(0.02 * rng.normal(), 0.02 * rng.normal(), 0.0);
+            let wobble =
+                Rotation3::from_euler_angles(0.02 * rng.normal(), 0.02 * rng.normal(), 0.0);
             let r_enu = world_from_cam * wobble;
             let c_enu = Vector3::new(2.0 * f64::from(i), 0.0, 1.6);
             truth.push(r_enu);
@@ -384,7 +385,12 @@ mod tests {
                 .values()
                 .zip(&truth)
                 .map(|(v, r)| {
-                    let ours = v.cam_from_world.unwrap().rotation.to_rotation_matrix().inverse();
+                    let ours = v
+                        .cam_from_world
+                        .unwrap()
+                        .rotation
+                        .to_rotation_matrix()
+                        .inverse();
                     (ours.inverse() * r).angle().to_degrees()
                 })
                 .fold(0.0, f64::max);

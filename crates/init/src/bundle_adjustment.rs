@@ -1352,13 +1352,24 @@ mod tests {
             })
             .collect();
         let mut without = start.clone();
-        bundle_adjust(&mut without, &BundleConfig::default(), &BundleOptions::default());
+        bundle_adjust(
+            &mut without,
+            &BundleConfig::default(),
+            &BundleOptions::default(),
+        );
         let mut with = BundleProblem {
             position_priors: priors,
             ..start.clone()
         };
-        let r = bundle_adjust(&mut with, &BundleConfig::default(), &BundleOptions::default());
-        let (e_with, e_without) = (centre_errors(&with, &truth), centre_errors(&without, &truth));
+        let r = bundle_adjust(
+            &mut with,
+            &BundleConfig::default(),
+            &BundleOptions::default(),
+        );
+        let (e_with, e_without) = (
+            centre_errors(&with, &truth),
+            centre_errors(&without, &truth),
+        );
         eprintln!("largest centre error: {e_with:.4} with priors, {e_without:.4} without; {r:?}");
         // The priors (1 cm) move the model onto the truth; without them the gauge stays where it was.
         assert!(e_with < 0.02, "{e_with}");

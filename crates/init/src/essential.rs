@@ -6,7 +6,7 @@
 use nalgebra::{Matrix3, Point2, Vector3};
 
 use crate::dlt::{normalization, null_vector_9};
-use crate::ransac::Estimator;
+use crate::ransac::{ransac, Estimator, RansacOptions, RansacReport};
 
 /// Fits a matrix M with x2^T M x1 = 0 to >= 8 correspondences, after Hartley normalisation; with
 /// `rank2`, the normalised estimate's smallest singular value is set to zero (F; E gets its constraint
@@ -199,6 +199,57 @@ impl Estimator for EssentialEstimator<'_> {
         vec![crate::relative_pose::refine_essential_matrix(
             model, &a, &b, 20,
         )]
+    }
+}
+
+/// The minimal solver that samples the essential matrix in RANSAC.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum EssentialSolver {
+    /// Five correspondences, up to ten solutions ([`crate::five_point`]).
+    #[default]
+    FivePoint,
+    /// Eight correspondences, one linear solution.
+    EightPoint,
+}
+
+/// [`EssentialEstimator`] with the five-point solver on minimal samples (and, as that one, the
+/// eight-point estimate refined by Levenberg-Marquardt on larger ones).
+pub struct FivePointEstimator<'a>(pub EssentialEstimator<'a>);
+
+impl Estimator for FivePointEstimator<'_> {
+    type Model = Matrix3<f64>;
+    const MIN_SAMPLE_SIZE: usize = 5;
+    fn len(&self) -> usize {
+        self.0.len()
+    }
+    fn fit(&self, sample: &[usize]) -> Vec<Matrix3<f64>> {
+        if sample.len() == Self::MIN_SAMPLE_SIZE {
+            let a: Vec<_> = sample.iter().map(|&i| self.0.x1[i]).collect();
+            let b: Vec<_> = sample.iter().map(|&i| self.0.x2[i]).collect();
+            crate::five_point::essential_five_point(&a, &b)
+        } else if sample.len() >= EssentialEstimator::MIN_SAMPLE_SIZE {
+            self.0.fit(sample)
+        } else {
+            Vec::new()
+        }
+    }
+    fn residual_sq(&self, m: &Matrix3<f64>, i: usize) -> f64 {
+        self.0.residual_sq(m, i)
+    }
+    fn refine(&self, model: &Matrix3<f64>, inliers: &[usize]) -> Vec<Matrix3<f64>> {
+        self.0.refine(model, inliers)
+    }
+}
+
+/// RANSAC of the essential matrix on normalised correspondences with `solver`'s minimal samples.
+pub fn ransac_essential(
+    estimator: EssentialEstimator<'_>,
+    solver: EssentialSolver,
+    options: &RansacOptions,
+) -> RansacReport<Matrix3<f64>> {
+    match solver {
+        EssentialSolver::FivePoint => ransac(&FivePointEstimator(estimator), options),
+        EssentialSolver::EightPoint => ransac(&estimator, options),
     }
 }
 

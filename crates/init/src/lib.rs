@@ -7,6 +7,7 @@ pub mod bundle_adjustment;
 mod dlt;
 pub mod error;
 pub mod essential;
+pub mod five_point;
 pub mod focal;
 pub mod homography;
 mod lm;
@@ -26,8 +27,8 @@ pub use bundle_adjustment::{
 };
 pub use error::{Error, Result};
 pub use essential::{
-    estimate_essential_matrix, estimate_fundamental_matrix, sampson_error_sq, EssentialEstimator,
-    FundamentalEstimator,
+    estimate_essential_matrix, estimate_fundamental_matrix, ransac_essential, sampson_error_sq,
+    EssentialEstimator, EssentialSolver, FivePointEstimator, FundamentalEstimator,
 };
 pub use focal::{estimate_focal_length, FocalEstimate, FocalEstimateOptions, PairFundamental};
 pub use homography::{estimate_homography, HomographyEstimator, HomographyModel};

@@ -20,7 +20,7 @@ use sfm_core::{
 use crate::bundle_adjustment::{
     bundle_adjust, BaObservation, BundleConfig, BundleOptions, BundleProblem, IntrinsicsRefinement,
 };
-use crate::essential::EssentialEstimator;
+use crate::essential::{ransac_essential, EssentialEstimator, EssentialSolver};
 use crate::pnp::AbsolutePoseEstimator;
 use crate::ransac::{ransac, RansacOptions};
 use crate::relative_pose::pose_from_essential;
@@ -90,6 +90,8 @@ pub struct MapperOptions {
     pub seed: u64,
     /// Start from this pair instead of the best-scoring one (COLMAP's `init_image_id1/2`; default none).
     pub initial_pair: Option<(ViewId, ViewId)>,
+    /// Minimal solver of the initial pair's essential matrix (default five-point).
+    pub essential_solver: EssentialSolver,
 }
 
 impl Default for MapperOptions {
@@ -113,6 +115,7 @@ impl Default for MapperOptions {
             refine_intrinsics: IntrinsicsRefinement::default(),
             seed: 0,
             initial_pair: None,
+            essential_solver: EssentialSolver::default(),
         }
     }
 }
@@ -440,12 +443,13 @@ impl<'a> Mapper<'a> {
             .unzip();
         let (c1, c2) = (self.camera(p.view1)?, self.camera(p.view2)?);
         let focal = 0.5 * (c1.focal_lengths().0 + c2.focal_lengths().0);
-        let report = ransac(
-            &EssentialEstimator {
+        let report = ransac_essential(
+            EssentialEstimator {
                 x1: &x1,
                 x2: &x2,
                 pixel_scale: focal,
             },
+            self.options.essential_solver,
             &RansacOptions {
                 max_error: self.options.max_reproj_error_px,
                 seed: self.options.seed ^ (u64::from(p.view1) << 32 | u64::from(p.view2)),

@@ -113,6 +113,7 @@ mod tests {
             std_m: 2.0,
         };
         assert!((at(4.0).cost(&pose) - 4.0).abs() < 1e-12); // 2σ: 2²
-        assert!((at(20.0).cost(&pose) - (2.0 * 3.0 * 10.0 - 9.0)).abs() < 1e-12); // 10σ
+        assert!((at(20.0).cost(&pose) - (2.0 * 3.0 * 10.0 - 9.0)).abs() < 1e-12);
+        // 10σ
     }
 }

@@ -8,7 +8,9 @@
 use nalgebra::{Matrix3, Point2};
 use sfm_core::{Camera, Match, Rigid3};
 
-use crate::essential::{EssentialEstimator, FundamentalEstimator};
+use crate::essential::{
+    ransac_essential, EssentialEstimator, EssentialSolver, FundamentalEstimator,
+};
 use crate::homography::HomographyEstimator;
 use crate::ransac::{ransac, required_iterations, RansacOptions};
 use crate::relative_pose::pose_from_essential;
@@ -26,6 +28,8 @@ pub struct VerifyOptions {
     /// A homography with at least this fraction of the epipolar model's inliers marks the pair planar or
     /// panoramic (default 0.8).
     pub max_h_inlier_ratio: f64,
+    /// Minimal solver of the essential matrix (default five-point).
+    pub essential_solver: EssentialSolver,
 }
 
 impl Default for VerifyOptions {
@@ -35,6 +39,7 @@ impl Default for VerifyOptions {
             min_num_inliers: 15,
             min_inlier_ratio: 0.25,
             max_h_inlier_ratio: 0.8,
+            essential_solver: EssentialSolver::default(),
         }
     }
 }
@@ -109,12 +114,13 @@ pub fn verify_pair(
         .map(|p| Point2::from(cam2.cam_from_img(*p)))
         .collect();
     let focal = 0.5 * (cam1.focal_lengths().0 + cam2.focal_lengths().0);
-    let e = ransac(
-        &EssentialEstimator {
+    let e = ransac_essential(
+        EssentialEstimator {
             x1: &n1,
             x2: &n2,
             pixel_scale: focal,
         },
+        options.essential_solver,
         &options.ransac,
     );
     let f = ransac(&FundamentalEstimator { x1: &p1, x2: &p2 }, &options.ransac);
