@@ -10,7 +10,8 @@
 //! `--tilt T` a simulated horizontal tilt of every image's features from the start (0: none),
 //! `--no-tilt-fallback` no second round with the simulated tilt when views are left unregistered,
 //! `--progress-json` every stage's progress (with its elapsed time) as JSON lines on stderr, `--eight-point`
-//! the eight-point essential matrix in verification and the initial pair (default five-point).
+//! the eight-point essential matrix in verification (default five-point), `--five-point-init` the
+//! five-point one for the initial pair (default eight-point).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -177,7 +178,9 @@ fn sparse_options(
     }
     if args.iter().any(|a| a == "--eight-point") {
         so.verify.essential_solver = sfm_init::EssentialSolver::EightPoint;
-        so.mapper.essential_solver = sfm_init::EssentialSolver::EightPoint;
+    }
+    if args.iter().any(|a| a == "--five-point-init") {
+        so.mapper.essential_solver = sfm_init::EssentialSolver::FivePoint;
     }
     if let Some(px) = args
         .iter()

@@ -36,8 +36,31 @@ const MONOMIALS: [(u8, u8, u8); 20] = [
     (0, 0, 0),
 ];
 
-fn monomial_index(e: (u8, u8, u8)) -> Option<usize> {
-    MONOMIALS.iter().position(|&m| m == e)
+/// `PRODUCT[i][j]`: the index of monomial i times monomial j, or [`NONE`] above degree 3.
+const PRODUCT: [[u8; 20]; 20] = product_table();
+const NONE: u8 = u8::MAX;
+
+const fn product_table() -> [[u8; 20]; 20] {
+    let mut table = [[NONE; 20]; 20];
+    let mut i = 0;
+    while i < 20 {
+        let mut j = 0;
+        while j < 20 {
+            let (a, b) = (MONOMIALS[i], MONOMIALS[j]);
+            let e = (a.0 + b.0, a.1 + b.1, a.2 + b.2);
+            let mut k = 0;
+            while k < 20 {
+                let m = MONOMIALS[k];
+                if m.0 == e.0 && m.1 == e.1 && m.2 == e.2 {
+                    table[i][j] = k as u8;
+                }
+                k += 1;
+            }
+            j += 1;
+        }
+        i += 1;
+    }
+    table
 }
 
 /// A polynomial of degree ≤ 3 in (x, y, z), by [`MONOMIALS`].
@@ -70,9 +93,9 @@ impl Poly {
                 if b == 0.0 {
                     continue;
                 }
-                let (p, q) = (MONOMIALS[i], MONOMIALS[j]);
-                if let Some(k) = monomial_index((p.0 + q.0, p.1 + q.1, p.2 + q.2)) {
-                    out.0[k] += a * b;
+                let k = PRODUCT[i][j];
+                if k != NONE {
+                    out.0[usize::from(k)] += a * b;
                 }
             }
         }
@@ -119,10 +142,10 @@ pub fn essential_five_point(x1: &[Point2<f64>], x2: &[Point2<f64>]) -> Vec<Matri
         .collect()
 }
 
-/// X, Y, Z, W: a basis of the vectors (E row-major) that the five epipolar constraints leave.
+/// X, Y, Z, W: a basis of the vectors (E row-major) that the five epipolar constraints leave, by
+/// Gauss-Jordan elimination with full pivoting; `None` when the constraints are not independent.
 fn null_space(x1: &[Point2<f64>], x2: &[Point2<f64>]) -> Option<[SVector<f64, 9>; 4]> {
-    // Padded to 9x9 so that the SVD gives the whole right null space.
-    let mut q = SMatrix::<f64, 9, 9>::zeros();
+    let mut q = SMatrix::<f64, 5, 9>::zeros();
     for (r, (a, b)) in x1.iter().zip(x2).enumerate() {
         let (p, s) = ([a.x, a.y, 1.0], [b.x, b.y, 1.0]);
         for i in 0..3 {
@@ -131,15 +154,47 @@ fn null_space(x1: &[Point2<f64>], x2: &[Point2<f64>]) -> Option<[SVector<f64, 9>
             }
         }
     }
-    let svd = q.svd(false, true);
-    let v_t = svd.v_t?;
-    let mut order: Vec<usize> = (0..9).collect();
-    order.sort_by(|&a, &b| svd.singular_values[a].total_cmp(&svd.singular_values[b]));
-    // A sample with fewer than five independent constraints has no isolated solutions.
-    if svd.singular_values[order[4]] < 1e-9 * svd.singular_values[order[8]].max(1e-300) {
-        return None;
+    let scale = q.amax();
+    let mut cols: [usize; 9] = [0, 1, 2, 3, 4, 5, 6, 7, 8];
+    for k in 0..5 {
+        let (mut pr, mut pc, mut best) = (k, k, 0.0);
+        for r in k..5 {
+            for c in k..9 {
+                if q[(r, c)].abs() > best {
+                    (pr, pc, best) = (r, c, q[(r, c)].abs());
+                }
+            }
+        }
+        if !(best > 1e-9 * scale) {
+            return None;
+        }
+        q.swap_rows(k, pr);
+        q.swap_columns(k, pc);
+        cols.swap(k, pc);
+        let pivot = q[(k, k)];
+        for c in 0..9 {
+            q[(k, c)] /= pivot;
+        }
+        for r in 0..5 {
+            if r != k {
+                let f = q[(r, k)];
+                if f != 0.0 {
+                    for c in 0..9 {
+                        q[(r, c)] -= f * q[(k, c)];
+                    }
+                }
+            }
+        }
     }
-    Some([0, 1, 2, 3].map(|k| v_t.row(order[k]).transpose()))
+    // [I | A] in the permuted columns: the free column f gives the vector −A[:, f] on the pivots, 1 at f.
+    Some([0, 1, 2, 3].map(|f| {
+        let mut v = SVector::<f64, 9>::zeros();
+        for r in 0..5 {
+            v[cols[r]] = -q[(r, 5 + f)];
+        }
+        v[cols[5 + f]] = 1.0;
+        v
+    }))
 }
 
 /// The ten cubic constraints: det E, then the nine entries of 2EEᵀE − tr(EEᵀ)E.
@@ -226,15 +281,29 @@ fn action_matrix(constraints: &[Poly; 10]) -> Option<SMatrix<f64, 10, 10>> {
 /// (x, y, z) of every real eigenvector of the action matrix, read from its x, y, z and 1 entries.
 fn solutions(action: &SMatrix<f64, 10, 10>) -> Vec<(f64, f64, f64)> {
     let mut out = Vec::new();
-    for lambda in action.complex_eigenvalues().iter() {
+    if !action.iter().all(|v| v.is_finite()) {
+        return out;
+    }
+    // Bounded: an ill-conditioned action matrix can keep the QR iteration from converging.
+    let Some(schur) = nalgebra::Schur::try_new(*action, 1e-12, 500) else {
+        return out;
+    };
+    for lambda in schur.complex_eigenvalues().iter() {
         if lambda.im.abs() > 1e-8 * (1.0 + lambda.re.abs()) {
             continue;
         }
-        let shifted = action - SMatrix::<f64, 10, 10>::identity() * lambda.re;
-        let svd = shifted.svd(false, true);
-        let Some(v_t) = svd.v_t else { continue };
-        let k = svd.singular_values.imin();
-        let v = v_t.row(k);
+        // Inverse iteration from a shift just off the eigenvalue: two solves give the eigenvector.
+        let shift = lambda.re + 1e-9 * (1.0 + lambda.re.abs());
+        let lu = (action - SMatrix::<f64, 10, 10>::identity() * shift).lu();
+        let mut v = SVector::<f64, 10>::repeat(1.0);
+        for _ in 0..2 {
+            let Some(w) = lu.solve(&v) else { break };
+            let norm = w.norm();
+            if !(norm.is_finite() && norm > 0.0) {
+                break;
+            }
+            v = w / norm;
+        }
         if v[9].abs() < 1e-12 {
             continue;
         }
@@ -289,6 +358,48 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn ransac_with_five_points_needs_far_fewer_samples_than_with_eight() {
+        use crate::essential::{ransac_essential, EssentialEstimator, EssentialSolver};
+        use crate::ransac::RansacOptions;
+        // 300 matches, 55 % of them random (f = 500 px, 0.5 px noise).
+        let f = 500.0;
+        let (x1, mut x2, pose) = two_view(300, 0.5 / f, 7);
+        let mut rng = sfm_core::rng::Rng::new(8);
+        for i in 0..165 {
+            x2[i] = Point2::new(rng.range(-0.6, 0.6), rng.range(-0.5, 0.5));
+        }
+        let truth = essential_of(&pose);
+        let run = |solver| {
+            ransac_essential(
+                EssentialEstimator {
+                    x1: &x1,
+                    x2: &x2,
+                    pixel_scale: f,
+                },
+                solver,
+                &RansacOptions::default(),
+            )
+        };
+        let (five, eight) = (
+            run(EssentialSolver::FivePoint),
+            run(EssentialSolver::EightPoint),
+        );
+        for r in [&five, &eight] {
+            let e = r.model.unwrap();
+            let e = e / e.norm();
+            assert!((e - truth).norm().min((e + truth).norm()) < 0.02);
+            assert!(r.num_inliers >= 130, "{}", r.num_inliers);
+        }
+        // At 45 % inliers: ~370 samples of five, ~7,500 of eight, for 99.9 % confidence.
+        assert!(
+            5 * five.iterations < eight.iterations,
+            "{} vs {} iterations",
+            five.iterations,
+            eight.iterations
+        );
     }
 
     #[test]

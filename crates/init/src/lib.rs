@@ -1,6 +1,7 @@
 //! sfm-init: the initializer of the refinement stage — robust estimation (RANSAC), two-view geometry
-//! (normalized 8-point fundamental and essential matrices, relative pose with the cheirality test) and
-//! triangulation. Registration, bundle adjustment and the incremental mapper build on these.
+//! (normalized 8-point fundamental and essential matrices, the five-point essential matrix, relative pose
+//! with the cheirality test) and triangulation. Registration, bundle adjustment (with position priors)
+//! and the incremental mapper build on these.
 #![deny(missing_docs)]
 
 pub mod bundle_adjustment;

@@ -90,7 +90,9 @@ pub struct MapperOptions {
     pub seed: u64,
     /// Start from this pair instead of the best-scoring one (COLMAP's `init_image_id1/2`; default none).
     pub initial_pair: Option<(ViewId, ViewId)>,
-    /// Minimal solver of the initial pair's essential matrix (default five-point).
+    /// Minimal solver of the initial pair's essential matrix (default eight-point: with the five-point
+    /// one the little-textured forward-motion scene of the photoreal tuning half started from a wrong
+    /// solution of a near-planar pair and ended 7.8° off, against 0.17°).
     pub essential_solver: EssentialSolver,
 }
 
@@ -115,7 +117,7 @@ impl Default for MapperOptions {
             refine_intrinsics: IntrinsicsRefinement::default(),
             seed: 0,
             initial_pair: None,
-            essential_solver: EssentialSolver::default(),
+            essential_solver: EssentialSolver::EightPoint,
         }
     }
 }

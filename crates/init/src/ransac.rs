@@ -90,19 +90,34 @@ pub fn required_iterations(inlier_ratio: f64, s: usize, confidence: f64) -> usiz
 }
 
 fn score<E: Estimator>(e: &E, model: &E::Model, max_sq: f64) -> (usize, f64) {
-    // Inlier count and truncated squared error (MSAC cost, lower is better).
+    score_bounded(e, model, max_sq, (f64::INFINITY, 0)).unwrap_or((0, f64::INFINITY))
+}
+
+/// Inlier count and truncated squared error (MSAC cost, lower is better); `None` as soon as the cost
+/// reaches `bound.0` while the points left could not bring the count to `bound.1` (the model can then
+/// neither win nor be worth polishing, so the rest of the points need not be scored).
+fn score_bounded<E: Estimator>(
+    e: &E,
+    model: &E::Model,
+    max_sq: f64,
+    (max_cost, min_count): (f64, usize),
+) -> Option<(usize, f64)> {
+    let len = e.len();
     let mut n = 0;
     let mut cost = 0.0;
-    for i in 0..e.len() {
+    for i in 0..len {
         let r = e.residual_sq(model, i);
         if r <= max_sq {
             n += 1;
             cost += r;
         } else {
             cost += max_sq;
+            if cost >= max_cost && n + (len - i - 1) < min_count {
+                return None;
+            }
         }
     }
-    (n, cost)
+    Some((n, cost))
 }
 
 /// Runs RANSAC.
@@ -134,7 +149,17 @@ pub fn ransac<E: Estimator>(estimator: &E, options: &RansacOptions) -> RansacRep
         it += 1;
         let sample = rng.sample_indices(n, s);
         for model in estimator.fit(&sample) {
-            let (count, cost) = score(estimator, &model, max_sq);
+            // What a model must reach to matter: a lower cost, or the support that gets it polished.
+            let bound = match &best {
+                Some(b) if options.local_optimization => {
+                    (b.2, b.1.div_ceil(2).max(polished_raw_count + 1).max(3 * s))
+                }
+                Some(b) => (b.2, usize::MAX),
+                None => (f64::INFINITY, 0),
+            };
+            let Some((count, cost)) = score_bounded(estimator, &model, max_sq, bound) else {
+                continue;
+            };
             let mut cand = (model, count, cost);
             // Minimal samples of noisy points give rough models; one with at least half the best support (and
             // more raw support than any polished before) is polished before the comparison, so a rough
