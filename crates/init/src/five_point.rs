@@ -165,7 +165,8 @@ fn null_space(x1: &[Point2<f64>], x2: &[Point2<f64>]) -> Option<[SVector<f64, 9>
                 }
             }
         }
-        if !(best > 1e-9 * scale) {
+        // (NaN entries fail this too.)
+        if best.is_nan() || best <= 1e-9 * scale {
             return None;
         }
         q.swap_rows(k, pr);
@@ -224,9 +225,7 @@ fn constraints(e: &[[Poly; 3]; 3]) -> [Poly; 10] {
     let mut eet = [[Poly::zero(); 3]; 3];
     for i in 0..3 {
         for j in 0..3 {
-            for k in 0..3 {
-                eet[i][j] = eet[i][j].add(&e[i][k].mul(&e[j][k]));
-            }
+            eet[i][j] = (0..3).fold(Poly::zero(), |acc, k| acc.add(&e[i][k].mul(&e[j][k])));
         }
     }
     let trace = eet[0][0].add(&eet[1][1]).add(&eet[2][2]);
@@ -368,8 +367,8 @@ mod tests {
         let f = 500.0;
         let (x1, mut x2, pose) = two_view(300, 0.5 / f, 7);
         let mut rng = sfm_core::rng::Rng::new(8);
-        for i in 0..165 {
-            x2[i] = Point2::new(rng.range(-0.6, 0.6), rng.range(-0.5, 0.5));
+        for x in x2.iter_mut().take(165) {
+            *x = Point2::new(rng.range(-0.6, 0.6), rng.range(-0.5, 0.5));
         }
         let truth = essential_of(&pose);
         let run = |solver| {
