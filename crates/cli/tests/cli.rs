@@ -315,6 +315,24 @@ fn bad_input_gets_one_clear_line_and_the_documented_exit_code() {
         2,
         "ghost.png",
     );
+    // A camera model COLMAP has and we do not.
+    std::fs::write(
+        poses.join("cameras.txt"),
+        "1 THIN_PRISM_FISHEYE 320 240 262.5 262.5 160 120 0 0 0 0 0 0 0 0\n",
+    )
+    .unwrap();
+    check(
+        &[
+            "reconstruct",
+            good_s,
+            "-o",
+            out_s,
+            "--poses",
+            poses.to_str().unwrap(),
+        ],
+        2,
+        "cameras.txt: line 1: invalid camera model: THIN_PRISM_FISHEYE",
+    );
     // Wrong, corrupt and truncated weights: refused before any work, naming the file.
     let junk = t.join("junk.safetensors");
     std::fs::write(&junk, b"not weights").unwrap();
