@@ -185,7 +185,8 @@ pub struct PipelineArgs {
     #[arg(long)]
     pub poses: Option<PathBuf>,
     /// Which pairs are matched: auto (exhaustive up to 40 photos, retrieval beyond), exhaustive,
-    /// sequential (video frames, in name order) or retrieval.
+    /// sequential (video frames, in name order), retrieval, or spatial (each photo with its 20 nearest by
+    /// EXIF GPS; every photo needs GPS).
     #[arg(long, value_enum, default_value_t = crate::reconstruct::Matching::Auto)]
     pub matching: crate::reconstruct::Matching,
     /// A text file naming the photos to use, one per line (relative to the photo folder; blank lines and

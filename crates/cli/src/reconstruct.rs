@@ -31,8 +31,9 @@ use crate::photos::{
 use crate::progress::{Progress, ProgressMode};
 use crate::runner::Run;
 use crate::sparse::{
-    extract_features, map_views, mapper_input, match_features, matches_of, self_calibrate,
-    verify_matches, working_images, FocalLengthEstimate, FurtherRounds, Rematch, SparseOptions,
+    extract_features, map_views, mapper_input, match_features, match_pairs, matches_of,
+    self_calibrate, verify_matches, working_images, FocalLengthEstimate, FurtherRounds, Rematch,
+    SparseOptions,
 };
 use crate::workspace::{check_writable, stage_key, InputRecord, Workspace};
 
@@ -161,6 +162,9 @@ pub enum Matching {
     Sequential,
     /// Each photo with its 20 most similar by a VLAD global descriptor, whatever the number.
     Retrieval,
+    /// Each photo with its 20 nearest by EXIF GPS position, altitude ignored (COLMAP's spatial matcher);
+    /// every photo needs GPS.
+    Spatial,
 }
 
 impl Matching {
@@ -171,6 +175,9 @@ impl Matching {
             Matching::Exhaustive => sfm_features::PairSelection::Exhaustive,
             Matching::Sequential => sfm_features::PairSelection::Sequential,
             Matching::Retrieval => sfm_features::PairSelection::Retrieval,
+            // The pairs come from positions (the match stage); fallbacks re-matching tilted features
+            // select as automatic.
+            Matching::Spatial => sfm_features::PairSelection::Automatic,
         }
     }
 }
@@ -514,8 +521,13 @@ pub fn reconstruct(photos: &Path, options: &ReconstructOptions) -> Result<Output
     if run.stops_after(Stage::Features) {
         return run.finish(Reconstruction::default(), Vec::new());
     }
-    let (verified, match_key) =
-        match_stage(&mut run, &loaded, &features, &sparse_options, &features_key)?;
+    let (verified, match_key) = match_stage(
+        &mut run,
+        &loaded,
+        &features,
+        (&sparse_options, options.matching),
+        &features_key,
+    )?;
     if run.stops_after(Stage::Match) {
         return run.finish(Reconstruction::default(), Vec::new());
     }
@@ -578,6 +590,10 @@ fn load(
         .iter()
         .map(|(p, w)| (p.display().to_string(), w.clone()))
         .collect();
+    if options.matching == Matching::Spatial {
+        // Before any stage runs: the pairs need every photo's position.
+        spatial_pairs_of(&photos_loaded, 0)?;
+    }
     if photos_loaded.len() < 2 {
         return Err(Error::Input {
             path: photos.to_path_buf(),
@@ -724,14 +740,14 @@ fn match_stage(
     run: &mut Run,
     loaded: &Loaded,
     features: &[Features],
-    sparse_options: &SparseOptions,
+    (sparse_options, matching): (&SparseOptions, Matching),
     features_key: &str,
 ) -> Result<(Vec<VerifiedPair>, String)> {
     let key = stage_key(
         features_key,
         &format!(
-            "{:?} {:?} {:?}",
-            sparse_options.pairs, sparse_options.matching, sparse_options.verify
+            "{:?} {:?} {:?} {:?}",
+            sparse_options.pairs, sparse_options.matching, sparse_options.verify, matching
         ),
     );
     // A verified.bin of an older format does not read, so the pairs are verified again.
@@ -743,7 +759,13 @@ fn match_stage(
             read_verified(&run.ws.dir.join("matches/verified.bin")).ok()
         },
         |run| {
-            let putative = match_features(features, sparse_options, &run.progress);
+            let putative = match matching {
+                Matching::Spatial => {
+                    let pairs = spatial_pairs_of(&loaded.photos, sparse_options.pairs.top_k)?;
+                    match_pairs(features, &pairs, sparse_options, &run.progress)
+                }
+                _ => match_features(features, sparse_options, &run.progress),
+            };
             run.report.putative_pairs = putative.len();
             let v = verify_matches(
                 &loaded.cameras,
@@ -1063,6 +1085,44 @@ fn refine_stage(
         })).collect::<Vec<_>>(),
     });
     Ok((frames, depths, key))
+}
+
+/// `--matching spatial`: each photo with its `k` nearest by GPS (east and north in the ENU frame of their
+/// mean; view ids are photo indices + 1, as the features'). A photo without GPS is an input error.
+fn spatial_pairs_of(photos: &[Photo], k: usize) -> Result<Vec<(ViewId, ViewId)>> {
+    let gps: Vec<sfm_core::io::exif::GpsPosition> = photos
+        .iter()
+        .map(|p| {
+            p.exif
+                .as_ref()
+                .and_then(|e| e.gps)
+                .ok_or_else(|| Error::Input {
+                    path: p.path.clone(),
+                    reason:
+                        "no GPS position in its EXIF (--matching spatial needs one in every photo)"
+                            .into(),
+                })
+        })
+        .collect::<Result<_>>()?;
+    let n = gps.len().max(1) as f64;
+    let frame = sfm_core::geo::EnuFrame::new(sfm_core::geo::Geodetic {
+        latitude_deg: gps.iter().map(|g| g.latitude_deg).sum::<f64>() / n,
+        longitude_deg: gps.iter().map(|g| g.longitude_deg).sum::<f64>() / n,
+        height_m: 0.0,
+    });
+    let positions: Vec<[f64; 3]> = gps
+        .iter()
+        .map(|g| {
+            let p = frame.enu(&sfm_core::geo::Geodetic {
+                latitude_deg: g.latitude_deg,
+                longitude_deg: g.longitude_deg,
+                height_m: 0.0,
+            });
+            [p.x, p.y, 0.0]
+        })
+        .collect();
+    let ids: Vec<ViewId> = (1..=photos.len() as ViewId).collect();
+    Ok(sfm_features::spatial_pairs(&ids, &positions, k))
 }
 
 /// Moves a model SfM made into the ENU frame of its photos' GPS, when they have enough

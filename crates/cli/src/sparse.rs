@@ -162,6 +162,16 @@ pub fn match_features(
     let ids: Vec<ViewId> = (1..=features.len() as ViewId).collect();
     let descriptors: Vec<_> = features.iter().map(|f| &f.descriptors).collect();
     let pairs = automatic_pairs(&ids, &descriptors, &options.pairs);
+    match_pairs(features, &pairs, options, progress)
+}
+
+/// Putative matches of the given `pairs` (view ids are indices + 1 into `features`).
+pub fn match_pairs(
+    features: &[Features],
+    pairs: &[(ViewId, ViewId)],
+    options: &SparseOptions,
+    progress: &Progress,
+) -> Vec<PairMatches> {
     let same = same_points_of(features, options);
     let task = progress.stage("match", pairs.len());
     pairs

@@ -1173,6 +1173,41 @@ fn gps_in_exif_puts_the_model_in_a_local_east_north_up_frame() {
         serde_json::from_slice(&std::fs::read(off.join("georeference.json")).unwrap()).unwrap();
     assert!(geo["prior_std_m"].is_null(), "{geo}");
     assert_eq!(geo["rms_m"], geo["similarity_rms_m"], "{geo}");
+    // Spatial matching: the photos' nearest by GPS (all 28 pairs of 8 photos with 20 neighbours each);
+    // photos without GPS are refused before any stage.
+    let spatial = tmp.path().join("spatial");
+    let o = sfm(&[
+        "-q",
+        "init",
+        spatial.to_str().unwrap(),
+        "--photos",
+        photos.to_str().unwrap(),
+        "--intrinsics",
+        K,
+        "--matching",
+        "spatial",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(spatial.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["putative_pairs"], 28, "{report}");
+    let no_gps = tmp.path().join("no-gps");
+    let o = sfm(&[
+        "-q",
+        "init",
+        no_gps.to_str().unwrap(),
+        "--photos",
+        room().join("images").to_str().unwrap(),
+        "--matching",
+        "spatial",
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("frame_0000.png: no GPS position in its EXIF") && err.lines().count() == 1,
+        "{err}"
+    );
+    assert!(!no_gps.join("features").exists());
     let o = sfm(&["init", off.to_str().unwrap(), "--gps-prior", "0"]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("neither a positive number of metres nor 'off'"));

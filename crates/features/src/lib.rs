@@ -37,6 +37,7 @@ pub use detect::detect_and_describe;
 pub use error::{Error, Result};
 pub use matcher::{match_descriptors, match_guided, MatchOptions, SamePoints};
 pub use pairs::{
-    automatic_pairs, exhaustive_pairs, sequential_pairs, AutomaticPairsOptions, PairSelection,
+    automatic_pairs, exhaustive_pairs, sequential_pairs, spatial_pairs, AutomaticPairsOptions,
+    PairSelection,
 };
 pub use sift::{sift, SiftOptions, DESCRIPTOR_DIM};

@@ -1,5 +1,6 @@
 //! Which image pairs to match: exhaustive; sequential (a window of neighbours plus quadratically spaced
-//! long-range pairs, as COLMAP's sequential matcher's "quadratic overlap"); and automatic — exhaustive for
+//! long-range pairs, as COLMAP's sequential matcher's "quadratic overlap"); spatial (the nearest by GPS
+//! position, as COLMAP's spatial matcher); and automatic — exhaustive for
 //! small sets, otherwise the top-k most similar images by a VLAD global descriptor (Jégou et al., CVPR 2010)
 //! over a small k-means vocabulary of the set's own descriptors.
 
@@ -33,6 +34,28 @@ pub fn sequential_pairs(ids: &[ViewId], window: usize) -> Vec<(ViewId, ViewId)> 
         while i + step < ids.len() {
             set.insert((i, i + step));
             step *= 2;
+        }
+    }
+    set.into_iter().map(|(i, j)| (ids[i], ids[j])).collect()
+}
+
+/// Pairs by position (COLMAP's spatial matcher, for photos with GPS): each image with its `k` nearest by
+/// distance between `positions` (metres; give z = 0 to ignore altitude, as COLMAP does by default).
+pub fn spatial_pairs(ids: &[ViewId], positions: &[[f64; 3]], k: usize) -> Vec<(ViewId, ViewId)> {
+    if ids.len() != positions.len() {
+        return Vec::new();
+    }
+    let mut set = BTreeSet::new();
+    for (i, p) in positions.iter().enumerate() {
+        let mut by_distance: Vec<(f64, usize)> = positions
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != i)
+            .map(|(j, q)| ((0..3).map(|c| (p[c] - q[c]).powi(2)).sum::<f64>(), j))
+            .collect();
+        by_distance.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for &(_, j) in by_distance.iter().take(k) {
+            set.insert((i.min(j), i.max(j)));
         }
     }
     set.into_iter().map(|(i, j)| (ids[i], ids[j])).collect()
@@ -223,6 +246,19 @@ pub fn vlad_descriptors(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn spatial_pairs_join_each_image_to_its_nearest() {
+        // Ten cameras 10 m apart on a line: with k = 2, each with the two closest (its neighbours; the
+        // ends their neighbour and the next): the 9 neighbouring pairs and 2 more.
+        let ids: Vec<ViewId> = (1..=10).collect();
+        let positions: Vec<[f64; 3]> = (0..10).map(|i| [10.0 * f64::from(i), 0.0, 0.0]).collect();
+        let pairs = spatial_pairs(&ids, &positions, 2);
+        assert_eq!(pairs.len(), 11);
+        assert!(pairs.iter().all(|&(a, b)| a < b && b - a <= 2), "{pairs:?}");
+        assert!(pairs.contains(&(1, 3)) && pairs.contains(&(8, 10)) && !pairs.contains(&(4, 6)));
+        assert!(spatial_pairs(&ids, &positions[..3], 2).is_empty());
+    }
 
     #[test]
     fn exhaustive_and_sequential_counts() {
