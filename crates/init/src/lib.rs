@@ -18,6 +18,7 @@ pub mod pnp;
 pub mod position_prior;
 pub mod ransac;
 pub mod relative_pose;
+pub mod rotation_averaging;
 pub mod tracks;
 pub mod triangulation;
 pub mod verify;
