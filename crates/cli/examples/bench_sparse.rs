@@ -11,7 +11,7 @@
 //! `--no-tilt-fallback` no second round with the simulated tilt when views are left unregistered,
 //! `--progress-json` every stage's progress (with its elapsed time) as JSON lines on stderr, `--eight-point`
 //! the eight-point essential matrix in verification (default five-point), `--five-point-init` the
-//! five-point one for the initial pair (default eight-point).
+//! five-point one for the initial pair (default eight-point), `--global` the global mapper.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -178,6 +178,9 @@ fn sparse_options(
     }
     if args.iter().any(|a| a == "--eight-point") {
         so.verify.essential_solver = sfm_init::EssentialSolver::EightPoint;
+    }
+    if args.iter().any(|a| a == "--global") {
+        so.mapper_kind = sfm_init::MapperKind::Global;
     }
     if args.iter().any(|a| a == "--five-point-init") {
         so.mapper.essential_solver = sfm_init::EssentialSolver::FivePoint;

@@ -832,8 +832,9 @@ fn init_stage(
     let key = stage_key(
         match_key,
         &format!(
-            "{:?} {refine_known} {:?} {:?} {:?}",
+            "{:?} {:?} {refine_known} {:?} {:?} {:?}",
             sparse_options.mapper,
+            sparse_options.mapper_kind,
             options.gps_prior,
             (&loaded.uncalibrated, FocalEstimateOptions::default()),
             known.as_ref().map(|k| k

@@ -84,6 +84,9 @@ pub struct SparseOptions {
     pub verify: VerifyOptions,
     /// The mapper.
     pub mapper: MapperOptions,
+    /// Which mapper (default incremental; the global one is not yet good enough for the command, see
+    /// [`sfm_init::reconstruct_global`]).
+    pub mapper_kind: sfm_init::MapperKind,
     /// When verified pairs are re-matched along their epipolar geometry (default
     /// [`GuidedMatching::WhenUnregistered`]).
     pub guided_matching: GuidedMatching,
@@ -101,6 +104,7 @@ impl Default for SparseOptions {
             matching: MatchOptions::default(),
             verify: VerifyOptions::default(),
             mapper: MapperOptions::default(),
+            mapper_kind: sfm_init::MapperKind::default(),
             guided_matching: GuidedMatching::default(),
             tilt_when_unregistered: Some(std::f32::consts::SQRT_2),
         }
@@ -553,7 +557,10 @@ pub fn map_views(
                label: &'static str| {
         let task = progress.stage(label, images.len());
         let input = mapper_input(images, cameras, features, pairs);
-        let report = reconstruct_sparse(&input, &options.mapper);
+        let report = match options.mapper_kind {
+            sfm_init::MapperKind::Incremental => reconstruct_sparse(&input, &options.mapper),
+            sfm_init::MapperKind::Global => sfm_init::reconstruct_global(&input, &options.mapper),
+        };
         task.set(report.reconstruction.num_registered());
         (report, input.pairs)
     };

@@ -10,6 +10,7 @@ pub mod error;
 pub mod essential;
 pub mod five_point;
 pub mod focal;
+pub mod global_mapper;
 pub mod homography;
 mod lm;
 pub mod mapper;
@@ -20,6 +21,7 @@ pub mod ransac;
 pub mod relative_pose;
 pub mod rotation_averaging;
 pub mod tracks;
+pub mod translation_averaging;
 pub mod triangulation;
 pub mod verify;
 
@@ -33,6 +35,7 @@ pub use essential::{
     EssentialEstimator, EssentialSolver, FivePointEstimator, FundamentalEstimator,
 };
 pub use focal::{estimate_focal_length, FocalEstimate, FocalEstimateOptions, PairFundamental};
+pub use global_mapper::{reconstruct_global, MapperKind};
 pub use homography::{estimate_homography, HomographyEstimator, HomographyModel};
 pub use mapper::{
     reconstruct_sparse, triangulate_known_poses, MapperInput, MapperOptions, MapperView,

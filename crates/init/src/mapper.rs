@@ -933,7 +933,7 @@ impl<'a> Mapper<'a> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::verify::{verify_pair, TwoViewModel, VerifyOptions};
     use sfm_core::alignment::{max, median, pose_errors};
