@@ -16,10 +16,10 @@ use std::collections::BTreeMap;
 use nalgebra::{Point2, Rotation3};
 use sfm_core::{Rigid3, ViewId};
 
-use crate::essential::{ransac_essential, EssentialEstimator, EssentialSolver};
+use crate::essential::EssentialSolver;
 use crate::mapper::{triangulate_known_poses, MapperInput, MapperOptions, SparseReport};
 use crate::ransac::RansacOptions;
-use crate::relative_pose::pose_from_essential;
+use crate::relative_pose::estimate_relative_pose;
 use crate::rotation_averaging::{average_rotations, RelativeRotation, RotationAveragingOptions};
 use crate::translation_averaging::{average_translations, PairDirection};
 
@@ -126,32 +126,18 @@ fn relative_poses(
             if x1.len() < MIN_PAIR_INLIERS {
                 return None;
             }
-            let report = ransac_essential(
-                EssentialEstimator {
-                    x1: &x1,
-                    x2: &x2,
-                    pixel_scale: 0.5 * (focal(p.view1) + focal(p.view2)),
-                },
+            let (pose, inliers, _) = estimate_relative_pose(
+                &x1,
+                &x2,
+                0.5 * (focal(p.view1) + focal(p.view2)),
                 EssentialSolver::FivePoint,
                 &RansacOptions {
                     max_error: options.max_reproj_error_px,
                     seed: options.seed ^ (u64::from(p.view1) << 32 | u64::from(p.view2)),
                     ..Default::default()
                 },
-            );
-            if report.num_inliers < MIN_PAIR_INLIERS {
-                return None;
-            }
-            let e = report.model?;
-            let (a, b): (Vec<_>, Vec<_>) = x1
-                .iter()
-                .zip(&x2)
-                .zip(&report.inliers)
-                .filter(|(_, &k)| k)
-                .map(|((a, b), _)| (*a, *b))
-                .unzip();
-            let (pose, _) = pose_from_essential(&e, &a, &b)?;
-            Some((p.view1, p.view2, pose, report.num_inliers))
+            )?;
+            (inliers.len() >= MIN_PAIR_INLIERS).then_some((p.view1, p.view2, pose, inliers.len()))
         })
         .collect()
 }

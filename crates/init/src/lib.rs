@@ -45,7 +45,7 @@ pub use model_adjustment::adjust_with_position_priors;
 pub use pnp::{p3p, refine_pose, AbsolutePoseEstimator};
 pub use position_prior::PositionPrior;
 pub use ransac::{ransac, Estimator, RansacOptions, RansacReport};
-pub use relative_pose::{decompose_essential_matrix, pose_from_essential};
+pub use relative_pose::{decompose_essential_matrix, estimate_relative_pose, pose_from_essential};
 pub use tracks::build_tracks;
 pub use triangulation::{triangulate_dlt, triangulate_midpoint, triangulation_angle_deg};
 pub use verify::{verify_pair, TwoViewGeometry, TwoViewModel, VerifyOptions};

@@ -20,10 +20,10 @@ use sfm_core::{
 use crate::bundle_adjustment::{
     bundle_adjust, BaObservation, BundleConfig, BundleOptions, BundleProblem, IntrinsicsRefinement,
 };
-use crate::essential::{ransac_essential, EssentialEstimator, EssentialSolver};
+use crate::essential::EssentialSolver;
 use crate::pnp::AbsolutePoseEstimator;
 use crate::ransac::{ransac, RansacOptions};
-use crate::relative_pose::pose_from_essential;
+use crate::relative_pose::estimate_relative_pose;
 use crate::tracks::build_tracks;
 use crate::triangulation::{is_in_front, triangulate_dlt, triangulation_angle_deg};
 
@@ -445,28 +445,17 @@ impl<'a> Mapper<'a> {
             .unzip();
         let (c1, c2) = (self.camera(p.view1)?, self.camera(p.view2)?);
         let focal = 0.5 * (c1.focal_lengths().0 + c2.focal_lengths().0);
-        let report = ransac_essential(
-            EssentialEstimator {
-                x1: &x1,
-                x2: &x2,
-                pixel_scale: focal,
-            },
+        let (pose, in1, in2) = estimate_relative_pose(
+            &x1,
+            &x2,
+            focal,
             self.options.essential_solver,
             &RansacOptions {
                 max_error: self.options.max_reproj_error_px,
                 seed: self.options.seed ^ (u64::from(p.view1) << 32 | u64::from(p.view2)),
                 ..Default::default()
             },
-        );
-        let e = report.model?;
-        let (in1, in2): (Vec<Point2<f64>>, Vec<Point2<f64>>) = x1
-            .iter()
-            .zip(&x2)
-            .zip(&report.inliers)
-            .filter(|(_, &k)| k)
-            .map(|((a, b), _)| (*a, *b))
-            .unzip();
-        let (pose, _) = pose_from_essential(&e, &in1, &in2)?;
+        )?;
         let identity = Rigid3::identity();
         let mut angles = Vec::new();
         for (a, b) in in1.iter().zip(&in2) {

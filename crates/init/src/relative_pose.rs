@@ -110,6 +110,40 @@ pub fn pose_from_essential(
         .filter(|(_, f)| f.iter().any(|&b| b))
 }
 
+/// `cam2_from_cam1` and the inlier correspondences `(x1, x2)` it was decomposed with.
+pub type RelativePoseFit = (Rigid3, Vec<Point2<f64>>, Vec<Point2<f64>>);
+
+/// A pair's relative pose from normalised correspondences: the essential matrix by RANSAC (residuals in
+/// pixels through `pixel_scale`, `solver`'s minimal samples), then its decomposition with the most inliers
+/// in front. `cam2_from_cam1` (unit translation) and the inliers `(x1, x2)`; `None` without a model.
+pub fn estimate_relative_pose(
+    x1: &[Point2<f64>],
+    x2: &[Point2<f64>],
+    pixel_scale: f64,
+    solver: crate::essential::EssentialSolver,
+    options: &crate::ransac::RansacOptions,
+) -> Option<RelativePoseFit> {
+    let report = crate::essential::ransac_essential(
+        crate::essential::EssentialEstimator {
+            x1,
+            x2,
+            pixel_scale,
+        },
+        solver,
+        options,
+    );
+    let e = report.model?;
+    let (in1, in2): (Vec<Point2<f64>>, Vec<Point2<f64>>) = x1
+        .iter()
+        .zip(x2)
+        .zip(&report.inliers)
+        .filter(|(_, &k)| k)
+        .map(|((a, b), _)| (*a, *b))
+        .unzip();
+    let (pose, _) = pose_from_essential(&e, &in1, &in2)?;
+    Some((pose, in1, in2))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
