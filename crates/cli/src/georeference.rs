@@ -43,12 +43,22 @@ pub struct Georeference {
     pub rms_m: f64,
     /// The same after the similarity alone.
     pub similarity_rms_m: f64,
-    /// What fixed the rotation about the positions' main direction: `"gps"`, or `"upright cameras"`
-    /// where the positions lie too close to a line for GPS to.
-    pub roll_from: &'static str,
+    /// What fixed the rotation about the positions' main direction.
+    pub roll_from: RollFrom,
     /// The standard deviation the GPS prior was given in the bundle adjustment after the similarity,
     /// metres (`null`: no such adjustment).
     pub prior_std_m: Option<f64>,
+}
+
+/// What fixed the georeference's rotation about the GPS positions' main direction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum RollFrom {
+    /// The positions themselves (`"gps"`).
+    #[serde(rename = "gps")]
+    Gps,
+    /// The cameras, taken as upright, where the positions lie too close to a line (`"upright cameras"`).
+    #[serde(rename = "upright cameras")]
+    UprightCameras,
 }
 
 impl Georeference {
@@ -63,7 +73,7 @@ impl Georeference {
         std_m: f64,
         mapper: &sfm_init::MapperOptions,
     ) {
-        if self.roll_from != "gps" {
+        if self.roll_from != RollFrom::Gps {
             tracing::warn!("the GPS positions lie along a line: not used as a prior");
             return;
         }
@@ -96,7 +106,8 @@ fn rms_from(model: &Reconstruction, positions: &BTreeMap<ViewId, Vector3<f64>>) 
 
 /// Moves `model` into the ENU frame of its photos' GPS positions; with the georeference, the ENU
 /// position of each view the similarity was fitted to. `None` (the model untouched) with fewer than
-/// three usable positions or positions on a line.
+/// three usable positions, positions spread within the fit's errors, or a line of them that the upright
+/// cameras cannot orient either.
 pub fn georeference(
     model: &mut Reconstruction,
     photos: &[Photo],
@@ -149,12 +160,13 @@ pub fn georeference(
     };
     let kept_dst: Vec<Vector3<f64>> = kept.iter().map(|&i| dst[i]).collect();
     let spread = Spread::of(&kept_dst);
+    let fit_rms = rms(&fit);
     // Positions within their own errors of each other say nothing of the scale or the rotation.
-    if spread.sigma[0] <= 3.0 * rms(&fit) {
+    if spread.sigma[0] <= 3.0 * fit_rms {
         return None;
     }
-    let mut roll_from = "gps";
-    if spread.sigma[1] < (3.0 * rms(&fit)).max(0.01 * spread.sigma[0]) {
+    let mut roll_from = RollFrom::Gps;
+    if spread.sigma[1] < (3.0 * fit_rms).max(0.01 * spread.sigma[0]) {
         // The cameras' summed x (right) and −y (up) axes in the model, then in ENU.
         let axes = model.registered_views().fold(
             (Vector3::zeros(), Vector3::zeros()),
@@ -169,7 +181,7 @@ pub fn georeference(
             scale: fit.scale,
             rigid: roll * fit.rigid,
         };
-        roll_from = "upright cameras";
+        roll_from = RollFrom::UprightCameras;
     }
     let rms_m = rms(&fit);
     model.transform_world(fit.scale, &fit.rigid);
@@ -236,8 +248,8 @@ fn upright_roll((x, up): (Vector3<f64>, Vector3<f64>), spread: &Spread) -> Optio
     // A basis of the plane across the line: e1 towards up, e2 = d x e1 (a turn by θ takes e1 towards e2).
     let e1 = z_across.normalize();
     let e2 = d.cross(&e1);
-    let turn = |v: Vector3<f64>, angle: f64| {
-        nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(d), angle) * v
+    let about_d = |angle: f64| {
+        nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(d), angle)
     };
     let (x, up) = (x.normalize(), up.normalize());
     let x_across = across(x);
@@ -246,7 +258,7 @@ fn upright_roll((x, up): (Vector3<f64>, Vector3<f64>), spread: &Spread) -> Optio
         let c = (-(x.dot(&d) * d.dot(&z)) / (x_across.norm() * z_across.norm())).clamp(-1.0, 1.0);
         let alpha = x_across.dot(&e2).atan2(x_across.dot(&e1));
         let (a, b) = (c.acos() - alpha, -c.acos() - alpha);
-        if turn(up, a).z >= turn(up, b).z {
+        if (about_d(a) * up).z >= (about_d(b) * up).z {
             a
         } else {
             b
@@ -258,7 +270,7 @@ fn upright_roll((x, up): (Vector3<f64>, Vector3<f64>), spread: &Spread) -> Optio
         }
         d.dot(&a.cross(&z_across)).atan2(a.dot(&z_across))
     };
-    let q = nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(d), angle);
+    let q = about_d(angle);
     let c = spread.centroid;
     Some(Rigid3::new(q, c - q * c))
 }
@@ -376,7 +388,7 @@ mod tests {
         for forward in [true, false] {
             let (mut model, photos, truth) = walk(forward);
             let (g, positions) = georeference(&mut model, &photos).unwrap();
-            assert_eq!(g.roll_from, "upright cameras");
+            assert_eq!(g.roll_from, RollFrom::UprightCameras);
             assert_eq!(positions.len(), 8);
             // The GPS frame's origin is the photos' mean position, so compare rotations only. The
             // line's direction is known to ~0.3 m over 14 m (1-2°), the roll to the cameras' wobble.

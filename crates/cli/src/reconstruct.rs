@@ -592,7 +592,7 @@ fn load(
         .collect();
     if options.matching == Matching::Spatial {
         // Before any stage runs: the pairs need every photo's position.
-        spatial_pairs_of(&photos_loaded, 0)?;
+        gps_positions(&photos_loaded)?;
     }
     if photos_loaded.len() < 2 {
         return Err(Error::Input {
@@ -761,7 +761,10 @@ fn match_stage(
         |run| {
             let putative = match matching {
                 Matching::Spatial => {
-                    let pairs = spatial_pairs_of(&loaded.photos, sparse_options.pairs.top_k)?;
+                    let ids: Vec<ViewId> = (1..=loaded.photos.len() as ViewId).collect();
+                    let positions = gps_positions(&loaded.photos)?;
+                    let pairs =
+                        sfm_features::spatial_pairs(&ids, &positions, sparse_options.pairs.top_k);
                     match_pairs(features, &pairs, sparse_options, &run.progress)
                 }
                 _ => match_features(features, sparse_options, &run.progress),
@@ -1088,9 +1091,9 @@ fn refine_stage(
     Ok((frames, depths, key))
 }
 
-/// `--matching spatial`: each photo with its `k` nearest by GPS (east and north in the ENU frame of their
-/// mean; view ids are photo indices + 1, as the features'). A photo without GPS is an input error.
-fn spatial_pairs_of(photos: &[Photo], k: usize) -> Result<Vec<(ViewId, ViewId)>> {
+/// `--matching spatial`: each photo's GPS position, east and north in the ENU frame of their mean
+/// (altitude ignored, as COLMAP's spatial matcher does by default). A photo without GPS is an input error.
+fn gps_positions(photos: &[Photo]) -> Result<Vec<[f64; 3]>> {
     let gps: Vec<sfm_core::io::exif::GpsPosition> = photos
         .iter()
         .map(|p| {
@@ -1111,7 +1114,7 @@ fn spatial_pairs_of(photos: &[Photo], k: usize) -> Result<Vec<(ViewId, ViewId)>>
         longitude_deg: gps.iter().map(|g| g.longitude_deg).sum::<f64>() / n,
         height_m: 0.0,
     });
-    let positions: Vec<[f64; 3]> = gps
+    let positions = gps
         .iter()
         .map(|g| {
             let p = frame.enu(&sfm_core::geo::Geodetic {
@@ -1122,8 +1125,7 @@ fn spatial_pairs_of(photos: &[Photo], k: usize) -> Result<Vec<(ViewId, ViewId)>>
             [p.x, p.y, 0.0]
         })
         .collect();
-    let ids: Vec<ViewId> = (1..=photos.len() as ViewId).collect();
-    Ok(sfm_features::spatial_pairs(&ids, &positions, k))
+    Ok(positions)
 }
 
 /// Moves a model SfM made into the ENU frame of its photos' GPS, when they have enough

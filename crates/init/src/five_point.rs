@@ -320,9 +320,7 @@ mod tests {
     use crate::essential::tests::two_view;
 
     fn essential_of(pose: &sfm_core::Rigid3) -> Matrix3<f64> {
-        let t = pose.translation;
-        let tx = Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0);
-        let e = tx * pose.rotation_matrix();
+        let e = pose.translation.cross_matrix() * pose.rotation_matrix();
         e / e.norm()
     }
 

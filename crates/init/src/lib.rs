@@ -24,6 +24,7 @@ pub mod tracks;
 pub mod translation_averaging;
 pub mod triangulation;
 pub mod verify;
+mod view_system;
 
 pub use bundle_adjustment::{
     bundle_adjust, BaObservation, BundleConfig, BundleOptions, BundleProblem, BundleReport,

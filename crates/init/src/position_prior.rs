@@ -5,7 +5,7 @@
 //! a 1-pixel measurement would; a Huber loss at [`PRIOR_HUBER`] deviations keeps a bad fix from pulling
 //! the model.
 
-use nalgebra::{Matrix3, Matrix3x6, Vector3};
+use nalgebra::{Matrix3x6, Vector3};
 use sfm_core::Rigid3;
 
 /// Huber threshold of a prior's residual, in standard deviations (3: a fix more than 3σ off counts
@@ -38,7 +38,7 @@ impl PositionPrior {
         let t = cam_from_world.translation;
         let mut j = Matrix3x6::zeros();
         j.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&(-rt * skew(&t) / self.std_m));
+            .copy_from(&(-rt * t.cross_matrix() / self.std_m));
         j.fixed_view_mut::<3, 3>(0, 3)
             .copy_from(&(-rt / self.std_m));
         (r, j, huber_weight(r.norm()))
@@ -61,10 +61,6 @@ fn huber_weight(e: f64) -> f64 {
     } else {
         PRIOR_HUBER / e
     }
-}
-
-fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
-    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
 }
 
 #[cfg(test)]

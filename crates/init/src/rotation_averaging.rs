@@ -13,9 +13,10 @@
 
 use std::collections::{BTreeMap, BinaryHeap};
 
-use faer::sparse::{SparseColMat, Triplet};
-use faer::{Mat, Side};
+use faer::Mat;
 use nalgebra::{Rotation3, Vector3};
+
+use crate::view_system;
 
 /// The relative rotation of one pair.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -179,7 +180,7 @@ fn irls_step(
     }
     // Unknowns: views 1..n, three each.
     let unknowns = 3 * (n - 1);
-    let column = |v: usize| (v > 0).then(|| 3 * (v - 1));
+    let column = view_system::column;
     let mut entries: BTreeMap<(usize, usize), f64> = BTreeMap::new();
     let mut rhs = Mat::<f64>::zeros(unknowns, 1);
     let threshold = options.robust_threshold_rad;
@@ -209,22 +210,7 @@ fn irls_step(
     for c in 0..unknowns {
         *entries.entry((c, c)).or_insert(0.0) += 1e-9;
     }
-    let triplets: Vec<Triplet<usize, usize, f64>> = entries
-        .into_iter()
-        .map(|((row, col), val)| Triplet { row, col, val })
-        .collect();
-    let matrix = SparseColMat::<usize, f64>::try_new_from_triplets(unknowns, unknowns, &triplets);
-    let matrix = matrix.ok()?;
-    let llt = matrix.as_ref().sp_cholesky(Side::Lower).ok()?;
-    let solution = faer::linalg::solvers::Solve::solve(&llt, rhs.as_ref());
-    let mut out = vec![Vector3::zeros(); n];
-    for (v, w) in out.iter_mut().enumerate().skip(1) {
-        let c = 3 * (v - 1);
-        *w = Vector3::new(solution[(c, 0)], solution[(c + 1, 0)], solution[(c + 2, 0)]);
-    }
-    out.iter()
-        .all(|w| w.iter().all(|x| x.is_finite()))
-        .then_some(out)
+    view_system::solve(n, entries, &rhs)
 }
 
 #[cfg(test)]

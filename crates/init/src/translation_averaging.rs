@@ -11,9 +11,10 @@
 
 use std::collections::BTreeMap;
 
-use faer::sparse::{SparseColMat, Triplet};
-use faer::{Mat, Side};
+use faer::Mat;
 use nalgebra::{Matrix3, Vector3};
+
+use crate::view_system;
 
 /// The direction between the centres of one pair.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -99,7 +100,7 @@ fn solve(
     weights: &[f64],
 ) -> Option<Vec<Vector3<f64>>> {
     let unknowns = 3 * (n - 1);
-    let column = |v: usize| (v > 0).then(|| 3 * (v - 1));
+    let column = view_system::column;
     let mut entries: BTreeMap<(usize, usize), f64> = BTreeMap::new();
     let mut rhs = Mat::<f64>::zeros(unknowns, 1);
     for ((p, &floor), &w) in pairs.iter().zip(at_floor).zip(weights) {
@@ -126,24 +127,7 @@ fn solve(
             }
         }
     }
-    let triplets: Vec<Triplet<usize, usize, f64>> = entries
-        .into_iter()
-        .filter(|(_, v)| *v != 0.0)
-        .map(|((row, col), val)| Triplet { row, col, val })
-        .collect();
-    let matrix =
-        SparseColMat::<usize, f64>::try_new_from_triplets(unknowns, unknowns, &triplets).ok()?;
-    let llt = matrix.as_ref().sp_cholesky(Side::Lower).ok()?;
-    let x = faer::linalg::solvers::Solve::solve(&llt, rhs.as_ref());
-    let mut centres = vec![Vector3::zeros(); n];
-    for (v, c) in centres.iter_mut().enumerate().skip(1) {
-        let k = 3 * (v - 1);
-        *c = Vector3::new(x[(k, 0)], x[(k + 1, 0)], x[(k + 2, 0)]);
-    }
-    centres
-        .iter()
-        .all(|c| c.iter().all(|v| v.is_finite()))
-        .then_some(centres)
+    view_system::solve(n, entries, &rhs)
 }
 
 #[cfg(test)]
