@@ -8,8 +8,7 @@
 //! Conventions: `R_i` is view i's `cam_from_world` rotation, a pair's `rotation` is `cam_j_from_cam_i =
 //! R_j R_iᵀ`. The gauge is the first view's rotation, held at its start (the identity).
 //!
-//! Not yet wired into a mapper (translation averaging and global positioning are still to come).
-//! Measured once (2026-12-25, release, 2 cores): 1,000 views and 42,646 pairs in 4.6 s.
+//! Used by the global mapper ([`crate::global_mapper`]), which is not yet in the `sfm` command.
 
 use std::collections::{BTreeMap, BinaryHeap};
 
