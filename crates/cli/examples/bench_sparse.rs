@@ -3,7 +3,7 @@
 //! `--guided` re-matches every pair along its epipolar geometry before mapping, `--no-guided-fallback` never
 //! (default: only when the first mapping leaves views unregistered; "map" then includes the second round);
 //! `--pairs` prints, per verified pair, its true correspondences (by the true depth), the inliers' distance to
-//! the true epipolar lines, the two-view model and its rotation error, then the registration order;
+//! the true epipolar lines, the two-view model and its rotation and translation-direction errors (degrees), then the registration order;
 //! `--verify-max-error PX` sets the verification threshold, `--only-pair A-B` maps that pair's matches alone,
 //! `--init-only` stops after the initial pair, `--min-inlier-ratio R` sets the mapper's PnP inlier ratio,
 //! `--abs-pose-max-error PX` its PnP inlier threshold, `--initial-pair A-B` the mapper's initial pair,
@@ -340,16 +340,20 @@ fn print_pairs(
             &p.matches,
             &so.verify,
         );
-        let rot_err = g
+        let (rot_err, trans_err) = g
             .cam2_from_cam1
             .zip(truth_pose(i).zip(truth_pose(j)))
             .map(|(e, (a, b))| {
                 let rel = b * a.inverse();
-                e.rotation.angle_to(&rel.rotation).to_degrees()
-            });
+                (
+                    e.rotation.angle_to(&rel.rotation).to_degrees(),
+                    e.translation_direction_angle_deg_to(&rel),
+                )
+            })
+            .unzip();
         println!(
             "pair {} {} putative {} verified {} true {} (epipolar distance median: true {:.2} px, \
-             false {:.2} px) model {:?} rotation error {:?}",
+             false {:.2} px) model {:?} rotation error {:?} translation-direction error {:?}",
             p.view1,
             p.view2,
             p.matches.len(),
@@ -359,6 +363,7 @@ fn print_pairs(
             epipolar_median(false),
             g.model,
             rot_err,
+            trans_err,
         );
     }
     Ok(())

@@ -189,6 +189,11 @@ pub struct PipelineArgs {
     /// EXIF GPS; every photo needs GPS).
     #[arg(long, value_enum, default_value_t = crate::reconstruct::Matching::Auto)]
     pub matching: crate::reconstruct::Matching,
+    /// Which mapper builds the sparse model: incremental (one view after another, as COLMAP's mapper) or
+    /// global (all rotations at once, then all camera centres, then bundle adjustment, as GLOMAP;
+    /// docs/benchmarks.md compares them).
+    #[arg(long, value_enum, default_value_t = crate::reconstruct::Mapper::Incremental)]
+    pub mapper: crate::reconstruct::Mapper,
     /// A text file naming the photos to use, one per line (relative to the photo folder; blank lines and
     /// lines starting with # skipped).
     #[arg(long, value_name = "FILE")]

@@ -149,6 +149,28 @@ impl Stage {
     }
 }
 
+/// Which mapper builds the sparse model (`--mapper`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+pub enum Mapper {
+    /// Registers one view after another from an initial pair (COLMAP's incremental mapper).
+    #[default]
+    Incremental,
+    /// All rotations at once, then all camera centres, then bundle adjustment
+    /// ([`sfm_init::reconstruct_global`]).
+    Global,
+}
+
+impl Mapper {
+    /// The mapper of the init crate.
+    pub fn kind(self) -> sfm_init::MapperKind {
+        match self {
+            Mapper::Incremental => sfm_init::MapperKind::Incremental,
+            Mapper::Global => sfm_init::MapperKind::Global,
+        }
+    }
+}
+
 /// Which image pairs are matched (`--matching`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
@@ -223,6 +245,8 @@ pub struct ReconstructOptions {
     pub fixed_poses: bool,
     /// Which pairs are matched (default: exhaustive up to 40 photos, retrieval beyond).
     pub matching: Matching,
+    /// Which mapper builds the sparse model (default incremental).
+    pub mapper: Mapper,
     /// Only these photos of the folder (names relative to it), as `--image-list` gives them.
     pub image_list: Option<Vec<String>>,
     /// Masks in COLMAP's convention ([`crate::photos::read_masks`]): `DIR/NAME.png` (or `DIR/STEM.png`)
@@ -689,6 +713,7 @@ fn sparse_options(loaded: &Loaded, options: &ReconstructOptions) -> SparseOption
             selection: options.matching.selection(),
             ..Default::default()
         },
+        mapper_kind: options.mapper.kind(),
         ..Default::default()
     }
 }

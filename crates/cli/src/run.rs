@@ -142,6 +142,7 @@ fn pipeline_options(a: &PipelineArgs, quiet: bool) -> Result<ReconstructOptions>
         masks: a.masks.clone(),
         gps_prior: a.gps_prior,
         matching: a.matching,
+        mapper: a.mapper,
         image_list: a.image_list.as_deref().map(read_image_list).transpose()?,
         max_image_size: a.max_image_size,
         quality: a.quality,

@@ -972,6 +972,48 @@ fn an_image_list_and_sequential_matching_choose_the_photos_and_pairs() {
 }
 
 #[test]
+fn the_global_mapper_registers_the_room_as_the_incremental_one_does() {
+    let tmp = tempfile::tempdir().unwrap();
+    let photos = room().join("images");
+    let mut errors = Vec::new();
+    for mapper in ["incremental", "global"] {
+        let ws = tmp.path().join(mapper);
+        let o = sfm(&[
+            "-q",
+            "init",
+            ws.to_str().unwrap(),
+            "--photos",
+            photos.to_str().unwrap(),
+            "--intrinsics",
+            K,
+            "--mapper",
+            mapper,
+        ]);
+        assert_eq!(o.status.code(), Some(0), "{mapper}: {}", stderr(&o));
+        errors.push(pose_errors(&ws, room()));
+    }
+    eprintln!(
+        "rotation median, registered: incremental {:?}, global {:?}",
+        errors[0], errors[1]
+    );
+    assert_eq!(errors[1].1, 8);
+    // Measured 2026-12-25: 0.225° global, 0.298° incremental (the synthetic room is small and coarse).
+    assert!(
+        errors[1].0 < 0.35 && errors[1].0 < 1.5 * errors[0].0,
+        "{errors:?}"
+    );
+    let o = sfm(&[
+        "init",
+        tmp.path().join("bad").to_str().unwrap(),
+        "--photos",
+        photos.to_str().unwrap(),
+        "--mapper",
+        "glomap",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}
+
+#[test]
 fn export_writes_the_model_at_the_photos_resolution_and_an_undistorted_workspace() {
     let tmp = tempfile::tempdir().unwrap();
     let ws = tmp.path().join("ws");

@@ -5,21 +5,24 @@
 //! GLOMAP (Pan et al., ECCV 2024) places points and cameras jointly instead of averaging translations;
 //! this is the simpler classical pipeline (as 1DSfM and OpenMVG's global SfM).
 //!
-//! Not yet in the `sfm` command: measured on four photoreal scenes (2026-12-25, `bench_sparse --global`,
-//! known focal length) it matched the incremental mapper on a street walk (0.066° median rotation error
-//! against 0.064°) but not on the table-top orbit (0.68° against 0.092°), the room (0.40° against 0.049°)
-//! or the two-ring orbit (41°: the relative rotations disagree with the spanning tree by 45° at the
-//! median there, so the pairs' relative poses, not the averaging, are the first suspect).
+//! Where a pair's matches lie on one plane (a floor, a façade, the ground under a drone) its essential
+//! matrix is one of two poses that explain them equally; the homography's other pose goes in as the
+//! alternative and the loops of three pairs choose ([`crate::rotation_averaging::resolve_by_loops`]).
+//!
+//! `sfm --mapper global`; not the default: docs/benchmarks.md ("The global mapper") compares it with the
+//! incremental mapper on the photoreal scenes.
 
 use std::collections::BTreeMap;
 
-use nalgebra::{Point2, Rotation3};
+use nalgebra::{Matrix3, Point2, Rotation3, Vector3};
 use sfm_core::{Rigid3, ViewId};
 
 use crate::essential::EssentialSolver;
+use crate::homography::HomographyEstimator;
+use crate::homography_pose::poses_from_homography;
 use crate::mapper::{triangulate_known_poses, MapperInput, MapperOptions, SparseReport};
-use crate::ransac::RansacOptions;
-use crate::relative_pose::estimate_relative_pose;
+use crate::ransac::{ransac, required_iterations, RansacOptions};
+use crate::relative_pose::{estimate_relative_pose, refine_relative_pose};
 use crate::rotation_averaging::{average_rotations, RelativeRotation, RotationAveragingOptions};
 use crate::translation_averaging::{average_translations, PairDirection};
 
@@ -36,46 +39,98 @@ pub enum MapperKind {
 /// Pairs with fewer essential-matrix inliers than this do not enter the averaging.
 const MIN_PAIR_INLIERS: usize = 30;
 
+/// A homography with at least this fraction of the essential matrix's inliers makes a pair planar (as
+/// verification's default, [`crate::VerifyOptions::max_h_inlier_ratio`]).
+const PLANAR_INLIER_RATIO: f64 = 0.8;
+
+/// Pairs whose relative rotation is further than this from the averaged rotations do not enter the
+/// translation averaging, degrees (GLOMAP's `max_rotation_error`).
+const MAX_ROTATION_RESIDUAL_DEG: f64 = 10.0;
+
+/// Two candidates closer than this are one, degrees.
+const DISTINCT_CANDIDATES_DEG: f64 = 1.0;
+
+/// Levenberg-Marquardt iterations that refine a plane's alternative pose.
+const REFINE_ITERATIONS: usize = 20;
+
+/// A verified pair's relative pose candidates, `cam2_from_cam1` with unit translation (zero for a pure
+/// rotation): the essential matrix's decomposition, then, for a plane, the other of its two (see
+/// [`crate::homography_pose`]).
+#[derive(Clone, Debug)]
+struct PairPoses {
+    view1: ViewId,
+    view2: ViewId,
+    poses: Vec<Rigid3>,
+    inliers: usize,
+}
+
 /// Runs global SfM on `input`: the views that the pairs connect (the largest connected set) are
 /// registered, the others reported unregistered. Geometric failure (no usable pair) is a report with no
 /// registered view.
 pub fn reconstruct_global(input: &MapperInput, options: &MapperOptions) -> SparseReport {
-    let relative = relative_poses(input, options);
-    let views = largest_component(&relative);
+    let poses = global_poses(&relative_poses(input, options)).unwrap_or_default();
+    triangulate_known_poses(input, &poses, true, options)
+}
+
+/// Every view's `cam_from_world` from the pairs' relative poses: rotations averaged over the largest
+/// connected set, then the centres from the pairs whose rotation agrees with the average.
+fn global_poses(relative: &[PairPoses]) -> Option<BTreeMap<ViewId, Rigid3>> {
+    let edges: Vec<(ViewId, ViewId)> = relative.iter().map(|p| (p.view1, p.view2)).collect();
+    let views = largest_component(&edges);
     let index: BTreeMap<ViewId, usize> = views.iter().enumerate().map(|(i, &v)| (v, i)).collect();
-    let usable: Vec<&(ViewId, ViewId, Rigid3, usize)> = relative
+    let usable: Vec<&PairPoses> = relative
         .iter()
-        .filter(|(a, b, _, _)| index.contains_key(a) && index.contains_key(b))
+        .filter(|p| index.contains_key(&p.view1) && index.contains_key(&p.view2))
         .collect();
-    let rotations: Vec<RelativeRotation> = usable
+    let pairs: Vec<RelativeRotation> = usable
         .iter()
-        .map(|(a, b, pose, inliers)| RelativeRotation {
-            i: index[a],
-            j: index[b],
-            rotation: pose.rotation.to_rotation_matrix(),
-            weight: *inliers as f64,
+        .map(|p| RelativeRotation {
+            i: index[&p.view1],
+            j: index[&p.view2],
+            rotation: p.poses[0].rotation.to_rotation_matrix(),
+            alternative: p.poses.get(1).map(|q| q.rotation.to_rotation_matrix()),
+            weight: p.inliers as f64,
         })
         .collect();
-    let poses = average_rotations(
-        views.len(),
-        &rotations,
-        &RotationAveragingOptions::default(),
-    )
-    .and_then(|r| {
-        // c_j − c_i = −R_jᵀ t_ij, t_ij the pair's (unit) translation.
-        let directions: Vec<PairDirection> = usable
-            .iter()
-            .map(|(a, b, pose, _)| PairDirection {
-                i: index[a],
-                j: index[b],
-                direction: -(r[index[b]].inverse() * pose.translation).normalize(),
+    let rotations = average_rotations(views.len(), &pairs, &RotationAveragingOptions::default())?;
+    // c_j − c_i = −R_jᵀ t_ij, t_ij the translation of the candidate whose rotation the average chose.
+    let directions: Vec<PairDirection> = usable
+        .iter()
+        .zip(&pairs)
+        .filter_map(|(p, r)| {
+            let (chosen, residual) = r.nearest(&rotations);
+            let t = p.poses.get(chosen)?.translation;
+            (residual.to_degrees() <= MAX_ROTATION_RESIDUAL_DEG && t.norm() > 0.0).then(|| {
+                PairDirection {
+                    i: r.i,
+                    j: r.j,
+                    direction: -(rotations[r.j].inverse() * t).normalize(),
+                }
             })
-            .collect();
-        let centres = average_translations(views.len(), &directions)?;
-        Some(poses_from(&views, &r, &centres))
-    })
-    .unwrap_or_default();
-    triangulate_known_poses(input, &poses, true, options)
+        })
+        .collect();
+    // The filter can cut views off: place the largest set the remaining directions connect.
+    let placed = largest_component(
+        &directions
+            .iter()
+            .map(|d| (views[d.i], views[d.j]))
+            .collect::<Vec<_>>(),
+    );
+    let local: BTreeMap<ViewId, usize> = placed.iter().enumerate().map(|(i, &v)| (v, i)).collect();
+    let directions: Vec<PairDirection> = directions
+        .iter()
+        .filter_map(|d| {
+            Some(PairDirection {
+                i: *local.get(&views[d.i])?,
+                j: *local.get(&views[d.j])?,
+                direction: d.direction,
+            })
+        })
+        .collect();
+    let centres = average_translations(placed.len(), &directions)?;
+    let placed_rotations: Vec<Rotation3<f64>> =
+        placed.iter().map(|v| rotations[index[v]]).collect();
+    Some(poses_from(&placed, &placed_rotations, &centres))
 }
 
 /// `cam_from_world` of each view from its rotation and centre.
@@ -94,12 +149,10 @@ fn poses_from(
         .collect()
 }
 
-/// Each pair's `cam2_from_cam1` (unit translation) and essential-matrix inlier count, where it has at
-/// least [`MIN_PAIR_INLIERS`].
-fn relative_poses(
-    input: &MapperInput,
-    options: &MapperOptions,
-) -> Vec<(ViewId, ViewId, Rigid3, usize)> {
+/// Each pair's relative pose candidates, where the essential matrix has at least [`MIN_PAIR_INLIERS`]:
+/// its decomposition, and, where a homography explains [`PLANAR_INLIER_RATIO`] of as many matches, the
+/// homography's pose furthest from it (refined on the essential matrix's inliers).
+fn relative_poses(input: &MapperInput, options: &MapperOptions) -> Vec<PairPoses> {
     let normalized = |view: ViewId, idx: u32| -> Option<Point2<f64>> {
         let v = input.views.get(&view)?;
         let camera = input.cameras.get(&v.camera_id)?;
@@ -126,26 +179,92 @@ fn relative_poses(
             if x1.len() < MIN_PAIR_INLIERS {
                 return None;
             }
-            let (pose, inliers, _) = estimate_relative_pose(
+            let scale = 0.5 * (focal(p.view1) + focal(p.view2));
+            let ransac_options = RansacOptions {
+                max_error: options.max_reproj_error_px,
+                seed: options.seed ^ (u64::from(p.view1) << 32 | u64::from(p.view2)),
+                ..Default::default()
+            };
+            let (pose, in1, in2) = estimate_relative_pose(
                 &x1,
                 &x2,
-                0.5 * (focal(p.view1) + focal(p.view2)),
+                scale,
                 EssentialSolver::FivePoint,
-                &RansacOptions {
-                    max_error: options.max_reproj_error_px,
-                    seed: options.seed ^ (u64::from(p.view1) << 32 | u64::from(p.view2)),
-                    ..Default::default()
-                },
+                &ransac_options,
             )?;
-            (inliers.len() >= MIN_PAIR_INLIERS).then_some((p.view1, p.view2, pose, inliers.len()))
+            if in1.len() < MIN_PAIR_INLIERS {
+                return None;
+            }
+            // On a plane the essential matrix's pose is one of the homography's two: the other, refined
+            // on the same inliers, is the alternative.
+            let alternative = plane_poses(&x1, &x2, scale, in1.len(), &ransac_options)
+                .into_iter()
+                .map(|q| (q.rotation_angle_deg_to(&pose), q))
+                .filter(|(angle, _)| *angle > DISTINCT_CANDIDATES_DEG)
+                .max_by(|a, b| a.0.total_cmp(&b.0))
+                .map(|(_, q)| refine_relative_pose(&q, &in1, &in2, REFINE_ITERATIONS));
+            Some(PairPoses {
+                view1: p.view1,
+                view2: p.view2,
+                poses: std::iter::once(pose).chain(alternative).collect(),
+                inliers: in1.len(),
+            })
+        })
+        .collect()
+}
+
+/// The poses of the plane's homography (unit translation; at most two), when one explains at least
+/// [`PLANAR_INLIER_RATIO`] of `essential_inliers` among the normalised correspondences; empty otherwise.
+/// The homography is fitted on the points scaled by `pixel_scale`, so that its threshold is in pixels.
+fn plane_poses(
+    x1: &[Point2<f64>],
+    x2: &[Point2<f64>],
+    pixel_scale: f64,
+    essential_inliers: usize,
+    ransac_options: &RansacOptions,
+) -> Vec<Rigid3> {
+    let scaled =
+        |x: &[Point2<f64>]| -> Vec<Point2<f64>> { x.iter().map(|p| p * pixel_scale).collect() };
+    let (s1, s2) = (scaled(x1), scaled(x2));
+    // Search only as long as a homography with the planar fraction of inliers takes to find (in a
+    // general scene none has it, and an uncapped search runs to `max_iterations`), as verification does.
+    let ratio = PLANAR_INLIER_RATIO * essential_inliers as f64 / x1.len().max(1) as f64;
+    let capped = RansacOptions {
+        max_iterations: required_iterations(ratio, 4, ransac_options.confidence)
+            .clamp(ransac_options.min_iterations, ransac_options.max_iterations),
+        ..*ransac_options
+    };
+    let report = ransac(&HomographyEstimator { x1: &s1, x2: &s2 }, &capped);
+    let Some(model) = report.model else {
+        return Vec::new();
+    };
+    if (report.num_inliers as f64) < PLANAR_INLIER_RATIO * essential_inliers as f64 {
+        return Vec::new();
+    }
+    let unscale = Matrix3::from_diagonal(&Vector3::new(pixel_scale, pixel_scale, 1.0));
+    let h = unscale.try_inverse().unwrap_or_else(Matrix3::identity) * model.h * unscale;
+    let (in1, in2): (Vec<Point2<f64>>, Vec<Point2<f64>>) = x1
+        .iter()
+        .zip(x2)
+        .zip(&report.inliers)
+        .filter(|(_, &k)| k)
+        .map(|((a, b), _)| (*a, *b))
+        .unzip();
+    poses_from_homography(&h, &in1, &in2)
+        .into_iter()
+        .take(2)
+        .map(|p| {
+            let t = p.cam2_from_cam1.translation;
+            let unit = if t.norm() > 1e-12 { t.normalize() } else { t };
+            Rigid3::new(p.cam2_from_cam1.rotation, unit)
         })
         .collect()
 }
 
 /// The views of the largest set the pairs connect, in id order.
-fn largest_component(pairs: &[(ViewId, ViewId, Rigid3, usize)]) -> Vec<ViewId> {
+fn largest_component(pairs: &[(ViewId, ViewId)]) -> Vec<ViewId> {
     let mut adjacent: BTreeMap<ViewId, Vec<ViewId>> = BTreeMap::new();
-    for (a, b, _, _) in pairs {
+    for (a, b) in pairs {
         adjacent.entry(*a).or_default().push(*b);
         adjacent.entry(*b).or_default().push(*a);
     }
@@ -195,6 +314,38 @@ mod tests {
         let e = pose_errors(&report.reconstruction, &scene.ground_truth);
         let (rot, trans) = (median(&e.rotation_deg), max(&e.pair_translation_deg));
         eprintln!("rotation median {rot:.4}°, pair translation direction max {trans:.4}°");
+        assert!(rot < 0.1 && trans < 1.0, "{rot} {trans}");
+    }
+
+    #[test]
+    fn a_planar_scene_is_reconstructed_globally() {
+        // Every point on one plane: each pair's essential matrix is one of two poses that explain its
+        // matches equally; the homography's other pose and the loops through the pairs choose.
+        let scene = generate_point_scene(&PointSceneOptions {
+            num_views: 12,
+            depth_extent: 0.0,
+            arc_deg: 70.0,
+            outlier_ratio: 0.1,
+            seed: 7,
+            ..Default::default()
+        });
+        let input = input_from(&scene);
+        let relative = relative_poses(&input, &MapperOptions::default());
+        let ambiguous = relative.iter().filter(|p| p.poses.len() == 2).count();
+        let report = reconstruct_global(&input, &MapperOptions::default());
+        assert_eq!(report.reconstruction.num_registered(), 12);
+        let e = pose_errors(&report.reconstruction, &scene.ground_truth);
+        let (rot, trans) = (median(&e.rotation_deg), median(&e.pair_translation_deg));
+        eprintln!(
+            "{ambiguous} of {} pairs ambiguous; rotation median {rot:.4}°, pair translation direction \
+             median {trans:.4}°",
+            relative.len()
+        );
+        assert!(
+            ambiguous * 2 > relative.len(),
+            "{ambiguous} of {}",
+            relative.len()
+        );
         assert!(rot < 0.1 && trans < 1.0, "{rot} {trans}");
     }
 }

@@ -12,6 +12,7 @@ pub mod five_point;
 pub mod focal;
 pub mod global_mapper;
 pub mod homography;
+pub mod homography_pose;
 mod lm;
 pub mod mapper;
 pub mod model_adjustment;
@@ -38,6 +39,7 @@ pub use essential::{
 pub use focal::{estimate_focal_length, FocalEstimate, FocalEstimateOptions, PairFundamental};
 pub use global_mapper::{reconstruct_global, MapperKind};
 pub use homography::{estimate_homography, HomographyEstimator, HomographyModel};
+pub use homography_pose::{decompose_homography, poses_from_homography, PlanePose};
 pub use mapper::{
     reconstruct_sparse, triangulate_known_poses, MapperInput, MapperOptions, MapperView,
     SparseReport,

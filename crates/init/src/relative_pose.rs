@@ -44,7 +44,7 @@ pub fn essential_from_pose(pose: &Rigid3) -> Matrix3<f64> {
 }
 
 /// Refines an essential matrix by Levenberg-Marquardt on the Sampson errors of the correspondences, over
-/// the five degrees of freedom of a relative pose (rotation, and the translation direction on the sphere).
+/// the five degrees of freedom of a relative pose ([`refine_relative_pose`] from its decomposition).
 /// Returns the input when it cannot be decomposed.
 pub fn refine_essential_matrix(
     e: &Matrix3<f64>,
@@ -55,6 +55,18 @@ pub fn refine_essential_matrix(
     let Some((pose, _)) = pose_from_essential(e, x1, x2) else {
         return *e;
     };
+    essential_from_pose(&refine_relative_pose(&pose, x1, x2, iterations))
+}
+
+/// Refines `cam2_from_cam1` (unit translation) by Levenberg-Marquardt on the Sampson errors of the
+/// normalised correspondences, over its five degrees of freedom (rotation, and the translation direction
+/// on the sphere); the local minimum near `pose`, so it keeps the side of an ambiguity it starts on.
+pub fn refine_relative_pose(
+    pose: &Rigid3,
+    x1: &[Point2<f64>],
+    x2: &[Point2<f64>],
+    iterations: usize,
+) -> Rigid3 {
     let residuals = |p: &Rigid3| -> Vec<f64> {
         let m = essential_from_pose(p);
         x1.iter()
@@ -81,8 +93,7 @@ pub fn refine_essential_matrix(
         let r = UnitQuaternion::from_scaled_axis(Vector3::new(d[0], d[1], d[2])) * p.rotation;
         Rigid3::new(r, (t + b1 * d[3] + b2 * d[4]).normalize())
     };
-    let pose = crate::lm::minimize(pose, 5, iterations, residuals, step);
-    essential_from_pose(&pose)
+    crate::lm::minimize(*pose, 5, iterations, residuals, step)
 }
 
 /// The decomposition of E that puts the most correspondences in front of both cameras, with those

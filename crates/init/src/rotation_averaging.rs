@@ -8,7 +8,7 @@
 //! Conventions: `R_i` is view i's `cam_from_world` rotation, a pair's `rotation` is `cam_j_from_cam_i =
 //! R_j R_iᵀ`. The gauge is the first view's rotation, held at its start (the identity).
 //!
-//! Used by the global mapper ([`crate::global_mapper`]), which is not yet in the `sfm` command.
+//! Used by the global mapper ([`crate::global_mapper`]).
 
 use std::collections::{BTreeMap, BinaryHeap};
 
@@ -26,8 +26,101 @@ pub struct RelativeRotation {
     pub j: usize,
     /// `cam_j_from_cam_i`.
     pub rotation: Rotation3<f64>,
+    /// A second candidate where the pair alone cannot tell (a plane's twofold ambiguity, see
+    /// [`crate::homography_pose`]): the loops of three pairs through it choose where they agree
+    /// ([`resolve_by_loops`]); otherwise each step of the averaging takes the candidate nearer the current
+    /// rotations.
+    pub alternative: Option<Rotation3<f64>>,
     /// Confidence (e.g. the pair's inlier count) for the spanning tree (> 0).
     pub weight: f64,
+}
+
+impl RelativeRotation {
+    /// Which candidate is nearer `R_j R_iᵀ` of `rotations` (0: `rotation`, 1: `alternative`) and the
+    /// angle of its residual, radians.
+    pub fn nearest(&self, rotations: &[Rotation3<f64>]) -> (usize, f64) {
+        let residual =
+            |r: &Rotation3<f64>| log(&(rotations[self.j].inverse() * r * rotations[self.i])).norm();
+        let first = residual(&self.rotation);
+        match self.alternative.map(|alt| residual(&alt)) {
+            Some(second) if second < first => (1, second),
+            _ => (0, first),
+        }
+    }
+
+    fn candidate(&self, k: usize) -> Rotation3<f64> {
+        match (k, self.alternative) {
+            (1, Some(alt)) => alt,
+            _ => self.rotation,
+        }
+    }
+
+    /// The candidates as `cam_to_from_cam_from` for the pair's view `from`.
+    fn seen_from(&self, from: usize) -> impl Iterator<Item = Rotation3<f64>> + '_ {
+        std::iter::once(self.rotation)
+            .chain(self.alternative)
+            .map(move |r| if from == self.i { r } else { r.inverse() })
+    }
+}
+
+/// Two pairs' rotations close a loop with a third when they compose to it within this angle, radians.
+const LOOP_TOLERANCE_RAD: f64 = 0.05;
+
+/// `pairs` with each ambiguous pair's candidate chosen where the triangles through it vote: a triangle
+/// votes for a candidate when some candidates of its other two pairs compose to it (within
+/// [`LOOP_TOLERANCE_RAD`]) and to no other. The winner becomes `rotation` with no `alternative`; a tie
+/// (no triangle, or as many votes each) keeps both.
+pub fn resolve_by_loops(num_views: usize, pairs: &[RelativeRotation]) -> Vec<RelativeRotation> {
+    let mut edge: BTreeMap<(usize, usize), usize> = BTreeMap::new();
+    let mut neighbours: Vec<Vec<usize>> = vec![Vec::new(); num_views];
+    for (k, p) in pairs.iter().enumerate() {
+        if p.i < num_views && p.j < num_views {
+            edge.insert((p.i.min(p.j), p.i.max(p.j)), k);
+            neighbours[p.i].push(p.j);
+            neighbours[p.j].push(p.i);
+        }
+    }
+    let between = |a: usize, b: usize| edge.get(&(a.min(b), a.max(b))).map(|&k| &pairs[k]);
+    pairs
+        .iter()
+        .map(|p| {
+            let Some(alt) = p.alternative else { return *p };
+            let candidates = [p.rotation, alt];
+            let mut votes = [0usize; 2];
+            for &m in neighbours.get(p.i).into_iter().flatten() {
+                let (Some(im), Some(mj)) = (between(p.i, m), between(m, p.j)) else {
+                    continue;
+                };
+                // cam_j_from_cam_i through m, every combination of the two pairs' candidates.
+                let loops: Vec<Rotation3<f64>> = mj
+                    .seen_from(m)
+                    .flat_map(|r_jm| im.seen_from(p.i).map(move |r_mi| r_jm * r_mi))
+                    .collect();
+                let closes = |c: &Rotation3<f64>| {
+                    loops
+                        .iter()
+                        .any(|l| log(&(l.inverse() * c)).norm() < LOOP_TOLERANCE_RAD)
+                };
+                match (closes(&candidates[0]), closes(&candidates[1])) {
+                    (true, false) => votes[0] += 1,
+                    (false, true) => votes[1] += 1,
+                    _ => {}
+                }
+            }
+            match votes[0].cmp(&votes[1]) {
+                std::cmp::Ordering::Greater => RelativeRotation {
+                    alternative: None,
+                    ..*p
+                },
+                std::cmp::Ordering::Less => RelativeRotation {
+                    rotation: alt,
+                    alternative: None,
+                    ..*p
+                },
+                std::cmp::Ordering::Equal => *p,
+            }
+        })
+        .collect()
 }
 
 /// Options of [`average_rotations`].
@@ -52,8 +145,9 @@ impl Default for RotationAveragingOptions {
     }
 }
 
-/// The rotations of `num_views` views from `pairs`; `None` when the view graph does not connect them
-/// all (the caller averages each connected part on its own) or an index is out of range.
+/// The rotations of `num_views` views from `pairs` (ambiguous pairs first resolved by their loops,
+/// [`resolve_by_loops`]); `None` when the view graph does not connect them all (the caller averages each
+/// connected part on its own) or an index is out of range.
 pub fn average_rotations(
     num_views: usize,
     pairs: &[RelativeRotation],
@@ -65,6 +159,7 @@ pub fn average_rotations(
     {
         return None;
     }
+    let pairs = &resolve_by_loops(num_views, pairs);
     let mut rotations = spanning_tree_start(num_views, pairs)?;
     // First the ℓ1 norm, convex in the linearised problem and so little hurt by a tree through a wrong
     // pair; then the ℓ½ norm from there, which discounts wrong pairs further.
@@ -90,7 +185,8 @@ pub fn average_rotations(
 }
 
 /// The rotations along a maximum spanning tree (Prim's algorithm from view 0), each view's from its
-/// tree parent's through the pair between them.
+/// tree parent's through the pair between them; a pair with two candidates counts a thousandth of its
+/// weight, so that the tree goes through it only where no unambiguous pair connects.
 fn spanning_tree_start(
     num_views: usize,
     pairs: &[RelativeRotation],
@@ -109,7 +205,13 @@ fn spanning_tree_start(
     let mut heap: BinaryHeap<(Weight, usize, usize)> = BinaryHeap::new();
     let push = |heap: &mut BinaryHeap<(Weight, usize, usize)>, v: usize| {
         for &k in &adjacent[v] {
-            heap.push((Weight(pairs[k].weight), k, v));
+            let p = &pairs[k];
+            let weight = if p.alternative.is_some() {
+                1e-3 * p.weight
+            } else {
+                p.weight
+            };
+            heap.push((Weight(weight), k, v));
         }
     };
     push(&mut heap, 0);
@@ -184,8 +286,8 @@ fn irls_step(
     let mut rhs = Mat::<f64>::zeros(unknowns, 1);
     let threshold = options.robust_threshold_rad;
     for p in pairs {
-        let residual = log(&(rotations[p.j].inverse() * p.rotation * rotations[p.i]));
-        let e = residual.norm();
+        let (k, e) = p.nearest(rotations);
+        let residual = log(&(rotations[p.j].inverse() * p.candidate(k) * rotations[p.i]));
         let weight = match norm {
             Norm::L1 => 1.0 / e.max(1e-4),
             Norm::LHalf if e <= threshold => 1.0,
@@ -250,6 +352,7 @@ mod tests {
                     i,
                     j,
                     rotation,
+                    alternative: None,
                     weight: 100.0 + 50.0 * rng.uniform(),
                 });
             }
@@ -312,5 +415,64 @@ mod tests {
             .collect();
         assert!(average_rotations(12, &only_first, &RotationAveragingOptions::default()).is_none());
         assert!(average_rotations(3, &pairs, &RotationAveragingOptions::default()).is_none());
+    }
+
+    #[test]
+    fn loops_choose_between_two_candidates() {
+        // Half of the pairs carry the truth only as their alternative, a wrong rotation first; a
+        // tenth are plain outliers.
+        let (truth, mut pairs) = graph(40, 0.5, 0.1, 9);
+        let mut rng = Rng::new(10);
+        let mut swapped = 0;
+        for p in pairs.iter_mut() {
+            if rng.uniform() < 0.5 {
+                p.alternative = Some(p.rotation);
+                p.rotation = random_rotation(&mut rng, 1.0) * p.rotation;
+                swapped += 1;
+            }
+        }
+        let resolved = resolve_by_loops(truth.len(), &pairs);
+        let right = |r: &Rotation3<f64>, p: &RelativeRotation| {
+            log(&(r.inverse() * truth[p.j] * truth[p.i].inverse())).norm() < 3f64.to_radians()
+        };
+        let decided: Vec<bool> = resolved
+            .iter()
+            .zip(&pairs)
+            .filter(|(r, p)| p.alternative.is_some() && r.alternative.is_none())
+            .map(|(r, _)| right(&r.rotation, r))
+            .collect();
+        let chosen_right = decided.iter().filter(|&&ok| ok).count();
+        let chosen_wrong = decided.len() - chosen_right;
+        let est =
+            average_rotations(truth.len(), &pairs, &RotationAveragingOptions::default()).unwrap();
+        let e = errors(&truth, &est);
+        let median = e[e.len() / 2];
+        eprintln!(
+            "of {swapped}: {chosen_right} resolved to the truth by loops, {chosen_wrong} wrongly; \
+             median {median:.3}°, max {:.3}°",
+            e[e.len() - 1]
+        );
+        assert!(
+            chosen_right * 10 >= swapped * 7 && chosen_wrong * 20 <= swapped,
+            "{chosen_right} and {chosen_wrong} of {swapped}"
+        );
+        assert!(median < 0.5 && e[e.len() - 1] < 2.0, "{e:?}");
+        // Without the alternatives the same wrong rotations are outliers, with the others at ~55 %.
+        let plain: Vec<RelativeRotation> = pairs
+            .iter()
+            .map(|p| RelativeRotation {
+                alternative: None,
+                ..*p
+            })
+            .collect();
+        let without = errors(
+            &truth,
+            &average_rotations(truth.len(), &plain, &RotationAveragingOptions::default()).unwrap(),
+        );
+        assert!(
+            without[without.len() / 2] > 2.0 * median,
+            "{} against {median}",
+            without[without.len() / 2]
+        );
     }
 }

@@ -16,6 +16,9 @@ use crate::rng::Rng;
 pub struct PointSceneOptions {
     /// Number of 3D points (default 500), uniform in a cube of side 2 around the origin.
     pub num_points: usize,
+    /// Extent of the points along y, the axis towards the middle of the arc, as a fraction of the cube's
+    /// (default 1; 0 puts every point on the plane y = 0, facing the cameras).
+    pub depth_extent: f64,
     /// Number of views (default 10) on an arc of radius 5 looking at the origin.
     pub num_views: usize,
     /// Arc spanned by the cameras, degrees (default 60).
@@ -34,6 +37,7 @@ impl Default for PointSceneOptions {
     fn default() -> Self {
         Self {
             num_points: 500,
+            depth_extent: 1.0,
             num_views: 10,
             arc_deg: 60.0,
             noise_px: 0.5,
@@ -67,7 +71,7 @@ pub fn generate_point_scene(options: &PointSceneOptions) -> PointScene {
         .map(|_| {
             Vector3::new(
                 rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0) * options.depth_extent,
                 rng.range(-1.0, 1.0),
             )
         })
