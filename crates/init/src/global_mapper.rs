@@ -1,9 +1,8 @@
-//! A global mapper: every verified pair's relative pose (the essential matrix of its matches under the
-//! current intrinsics), every view's rotation at once ([`crate::rotation_averaging`]), every camera centre
-//! at once ([`crate::translation_averaging`]), then the tracks triangulated at those poses and bundle
-//! adjustment with the poses free — the mapper's known-poses mode ([`crate::triangulate_known_poses`]).
-//! GLOMAP (Pan et al., ECCV 2024) places points and cameras jointly instead of averaging translations;
-//! this is the simpler classical pipeline (as 1DSfM and OpenMVG's global SfM).
+//! A global mapper after GLOMAP (Pan et al., ECCV 2024): every verified pair's relative pose (the
+//! essential matrix of its matches under the current intrinsics), every view's rotation at once
+//! ([`crate::rotation_averaging`]), then every camera centre and point at once from the tracks' rays
+//! ([`crate::global_positioning`]), then the tracks triangulated at those poses and bundle adjustment
+//! with the poses free — the mapper's known-poses mode ([`crate::triangulate_known_poses`]).
 //!
 //! Where a pair's matches lie on one plane (a floor, a façade, the ground under a drone) its essential
 //! matrix is one of two poses that explain them equally; the homography's other pose goes in as the
@@ -15,16 +14,17 @@
 use std::collections::BTreeMap;
 
 use nalgebra::{Matrix3, Point2, Rotation3, Vector3};
-use sfm_core::{Rigid3, ViewId};
+use sfm_core::{PairMatches, Rigid3, ViewId};
 
 use crate::essential::EssentialSolver;
+use crate::global_positioning::{position_globally, TrackRay};
 use crate::homography::HomographyEstimator;
 use crate::homography_pose::poses_from_homography;
 use crate::mapper::{triangulate_known_poses, MapperInput, MapperOptions, SparseReport};
 use crate::ransac::{ransac, required_iterations, RansacOptions};
 use crate::relative_pose::{estimate_relative_pose, refine_relative_pose};
 use crate::rotation_averaging::{average_rotations, RelativeRotation, RotationAveragingOptions};
-use crate::translation_averaging::{average_translations, PairDirection};
+use crate::tracks::build_tracks;
 
 /// Which mapper builds the sparse model.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -43,8 +43,8 @@ const MIN_PAIR_INLIERS: usize = 30;
 /// verification's default, [`crate::VerifyOptions::max_h_inlier_ratio`]).
 const PLANAR_INLIER_RATIO: f64 = 0.8;
 
-/// Pairs whose relative rotation is further than this from the averaged rotations do not enter the
-/// translation averaging, degrees (GLOMAP's `max_rotation_error`).
+/// Pairs whose relative rotation is further than this from the averaged rotations do not give tracks to
+/// global positioning, degrees (GLOMAP's `max_rotation_error`).
 const MAX_ROTATION_RESIDUAL_DEG: f64 = 10.0;
 
 /// Two candidates closer than this are one, degrees.
@@ -68,13 +68,14 @@ struct PairPoses {
 /// registered, the others reported unregistered. Geometric failure (no usable pair) is a report with no
 /// registered view.
 pub fn reconstruct_global(input: &MapperInput, options: &MapperOptions) -> SparseReport {
-    let poses = global_poses(&relative_poses(input, options)).unwrap_or_default();
+    let poses = global_poses(input, &relative_poses(input, options)).unwrap_or_default();
     triangulate_known_poses(input, &poses, true, options)
 }
 
 /// Every view's `cam_from_world` from the pairs' relative poses: rotations averaged over the largest
-/// connected set, then the centres from the pairs whose rotation agrees with the average.
-fn global_poses(relative: &[PairPoses]) -> Option<BTreeMap<ViewId, Rigid3>> {
+/// connected set, then the centres by global positioning from the tracks of the pairs whose rotation
+/// agrees with the average.
+fn global_poses(input: &MapperInput, relative: &[PairPoses]) -> Option<BTreeMap<ViewId, Rigid3>> {
     let edges: Vec<(ViewId, ViewId)> = relative.iter().map(|p| (p.view1, p.view2)).collect();
     let views = largest_component(&edges);
     let index: BTreeMap<ViewId, usize> = views.iter().enumerate().map(|(i, &v)| (v, i)).collect();
@@ -93,44 +94,87 @@ fn global_poses(relative: &[PairPoses]) -> Option<BTreeMap<ViewId, Rigid3>> {
         })
         .collect();
     let rotations = average_rotations(views.len(), &pairs, &RotationAveragingOptions::default())?;
-    // c_j − c_i = −R_jᵀ t_ij, t_ij the translation of the candidate whose rotation the average chose.
-    let directions: Vec<PairDirection> = usable
+    // The pairs whose chosen candidate agrees with the average; their matches make the tracks.
+    let kept: std::collections::BTreeSet<(ViewId, ViewId)> = usable
         .iter()
         .zip(&pairs)
-        .filter_map(|(p, r)| {
-            let (chosen, residual) = r.nearest(&rotations);
-            let t = p.poses.get(chosen)?.translation;
-            (residual.to_degrees() <= MAX_ROTATION_RESIDUAL_DEG && t.norm() > 0.0).then(|| {
-                PairDirection {
-                    i: r.i,
-                    j: r.j,
-                    direction: -(rotations[r.j].inverse() * t).normalize(),
-                }
-            })
-        })
+        .filter(|(_, r)| r.nearest(&rotations).1.to_degrees() <= MAX_ROTATION_RESIDUAL_DEG)
+        .map(|(p, _)| (p.view1, p.view2))
         .collect();
-    // The filter can cut views off: place the largest set the remaining directions connect.
-    let placed = largest_component(
-        &directions
-            .iter()
-            .map(|d| (views[d.i], views[d.j]))
-            .collect::<Vec<_>>(),
-    );
-    let local: BTreeMap<ViewId, usize> = placed.iter().enumerate().map(|(i, &v)| (v, i)).collect();
-    let directions: Vec<PairDirection> = directions
-        .iter()
-        .filter_map(|d| {
-            Some(PairDirection {
-                i: *local.get(&views[d.i])?,
-                j: *local.get(&views[d.j])?,
-                direction: d.direction,
-            })
-        })
-        .collect();
-    let centres = average_translations(placed.len(), &directions)?;
-    let placed_rotations: Vec<Rotation3<f64>> =
-        placed.iter().map(|v| rotations[index[v]]).collect();
+    let rotation_of = |v: &ViewId| rotations[index[v]];
+    let (placed, centres) = centres_from_tracks(input, &kept, &rotation_of)?;
+    let placed_rotations: Vec<Rotation3<f64>> = placed.iter().map(rotation_of).collect();
     Some(poses_from(&placed, &placed_rotations, &centres))
+}
+
+/// Tracks per view that global positioning uses at most, the longest first.
+const MAX_TRACKS_PER_VIEW: usize = 300;
+
+/// The centres of the largest set of views that the tracks of the `kept` pairs' matches connect, from
+/// global positioning ([`position_globally`]) with each view's rotation from `rotation_of`. A track
+/// enters while one of its views has fewer than [`MAX_TRACKS_PER_VIEW`].
+fn centres_from_tracks(
+    input: &MapperInput,
+    kept: &std::collections::BTreeSet<(ViewId, ViewId)>,
+    rotation_of: &dyn Fn(&ViewId) -> Rotation3<f64>,
+) -> Option<(Vec<ViewId>, Vec<Vector3<f64>>)> {
+    let ray = |view: ViewId, idx: u32| -> Option<Vector3<f64>> {
+        let v = input.views.get(&view)?;
+        let camera = input.cameras.get(&v.camera_id)?;
+        let x = camera.cam_from_img(*v.keypoints.get(idx as usize)?);
+        Some((rotation_of(&view).inverse() * Vector3::new(x.x, x.y, 1.0)).normalize())
+    };
+    let pairs: Vec<PairMatches> = input
+        .pairs
+        .iter()
+        .filter(|p| kept.contains(&(p.view1, p.view2)))
+        .cloned()
+        .collect();
+    let mut used: BTreeMap<ViewId, usize> = BTreeMap::new();
+    let mut tracks: Vec<Vec<(ViewId, Vector3<f64>)>> = Vec::new();
+    for track in build_tracks(&pairs, 2) {
+        let rays: Vec<(ViewId, Vector3<f64>)> = track
+            .iter()
+            .filter_map(|e| Some((e.view_id, ray(e.view_id, e.observation_idx)?)))
+            .collect();
+        if rays.len() < 2
+            || rays
+                .iter()
+                .all(|(v, _)| used.get(v).copied().unwrap_or(0) >= MAX_TRACKS_PER_VIEW)
+        {
+            continue;
+        }
+        for (v, _) in &rays {
+            *used.entry(*v).or_insert(0) += 1;
+        }
+        tracks.push(rays);
+    }
+    let links: Vec<(ViewId, ViewId)> = tracks
+        .iter()
+        .flat_map(|t| t.windows(2).map(|w| (w[0].0, w[1].0)))
+        .collect();
+    let placed = largest_component(&links);
+    let local: BTreeMap<ViewId, usize> = placed.iter().enumerate().map(|(i, &v)| (v, i)).collect();
+    let mut rays = Vec::new();
+    let mut num_points = 0;
+    for track in &tracks {
+        let inside: Vec<TrackRay> = track
+            .iter()
+            .filter_map(|(v, direction)| {
+                Some(TrackRay {
+                    view: *local.get(v)?,
+                    point: num_points,
+                    direction: *direction,
+                })
+            })
+            .collect();
+        if inside.len() >= 2 {
+            rays.extend(inside);
+            num_points += 1;
+        }
+    }
+    let positions = position_globally(placed.len(), num_points, &rays)?;
+    Some((placed, positions.centres))
 }
 
 /// `cam_from_world` of each view from its rotation and centre.

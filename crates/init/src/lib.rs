@@ -11,6 +11,7 @@ pub mod essential;
 pub mod five_point;
 pub mod focal;
 pub mod global_mapper;
+pub mod global_positioning;
 pub mod homography;
 pub mod homography_pose;
 mod lm;
