@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
-"""Sparse SfM side by side: sfm and the anchors (COLMAP 4.2 incremental and global, openmvg-rs 0.1.0
+"""Sparse SfM side by side: sfm (`sfm`: the incremental mapper, the default; `sfm-global`: `--mapper global`) and the anchors (COLMAP 4.2 incremental and global, openmvg-rs 0.1.0
 incremental and global; `../shared/anchors/sparse_anchors.py`) on the same images, one method at a time,
 every result scored by `sfm eval` against the scene's truth. Prints one markdown table.
 
-    python3 scripts/bench_anchors.py DATA [DATA ...] [--work DIR] [--known-k] [--methods sfm,colmap-global,...]
+    python3 scripts/bench_anchors.py DATA [DATA ...] [--work DIR] [--known-k] [--methods sfm,sfm-global,colmap-global,...]
                                        [--sfm target/release/sfm] [--anchors-python /tmp/anchors/bin/python]
 
 DATA is a folder in the `sfm synth` layout (`images/`, `sparse/` with the true model; the photoreal test bed of
@@ -33,6 +33,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
 ANCHORS = os.path.join(REPO, "..", "shared", "anchors", "sparse_anchors.py")
 ALL = "sfm,colmap-incremental,colmap-global,openmvg-incremental,openmvg-global"
+# sfm's own methods: the default (incremental mapper) and `--mapper global`.
+SFM_METHODS = {"sfm": [], "sfm-global": ["--mapper", "global"]}
 
 
 def cameras_txt(model_dir):
@@ -63,8 +65,8 @@ def pause_renders(sig):
     return len(out)
 
 
-def run_sfm(sfm, data, ws, k):
-    args = [sfm, "-q", "init", ws, "--photos", os.path.join(data, "images"), "--force"]
+def run_sfm(sfm, data, ws, k, extra=()):
+    args = [sfm, "-q", "init", ws, "--photos", os.path.join(data, "images"), "--force", *extra]
     if k:
         args += ["--intrinsics", k]
     t0 = time.time()
@@ -110,11 +112,12 @@ def main():
             # already in it are skipped), which would time a rerun at a fraction of a real run.
             shutil.rmtree(work, ignore_errors=True)
             os.makedirs(work, exist_ok=True)
-            anchors = [m for m in methods if m != "sfm"]
+            anchors = [m for m in methods if m not in SFM_METHODS]
             results = {}
-            if "sfm" in methods:
-                model, secs, err = run_sfm(a.sfm, data, os.path.join(work, "sfm.sfm"), k)
-                results["sfm"] = (model, secs)
+            for m in methods:
+                if m in SFM_METHODS:
+                    model, secs, err = run_sfm(a.sfm, data, os.path.join(work, f"{m}.sfm"), k, SFM_METHODS[m])
+                    results[m] = (model, secs)
             if anchors:
                 cmd = [a.anchors_python, ANCHORS, os.path.join(data, "images"), work, "--methods", ",".join(anchors)]
                 if k:

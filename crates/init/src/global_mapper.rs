@@ -14,6 +14,7 @@
 use std::collections::BTreeMap;
 
 use nalgebra::{Matrix3, Point2, Rotation3, Vector3};
+use rayon::prelude::*;
 use sfm_core::{PairMatches, Rigid3, ViewId};
 
 use crate::essential::EssentialSolver;
@@ -213,7 +214,7 @@ fn relative_poses(input: &MapperInput, options: &MapperOptions) -> Vec<PairPoses
     };
     input
         .pairs
-        .iter()
+        .par_iter()
         .filter_map(|p| {
             let (x1, x2): (Vec<Point2<f64>>, Vec<Point2<f64>>) = p
                 .matches

@@ -43,6 +43,9 @@ pub fn essential_from_pose(pose: &Rigid3) -> Matrix3<f64> {
     tx * pose.rotation_matrix()
 }
 
+/// Correspondences (at most) that decide the decomposition before a refinement.
+const CHEIRALITY_SUBSET: usize = 200;
+
 /// Refines an essential matrix by Levenberg-Marquardt on the Sampson errors of the correspondences, over
 /// the five degrees of freedom of a relative pose ([`refine_relative_pose`] from its decomposition).
 /// Returns the input when it cannot be decomposed.
@@ -52,7 +55,16 @@ pub fn refine_essential_matrix(
     x2: &[Point2<f64>],
     iterations: usize,
 ) -> Matrix3<f64> {
-    let Some((pose, _)) = pose_from_essential(e, x1, x2) else {
+    // The decomposition is decided on an even subset: which candidate has the points in front does not
+    // need all of them.
+    let stride = x1.len().div_ceil(CHEIRALITY_SUBSET).max(1);
+    let (s1, s2): (Vec<Point2<f64>>, Vec<Point2<f64>>) = x1
+        .iter()
+        .zip(x2)
+        .step_by(stride)
+        .map(|(a, b)| (*a, *b))
+        .unzip();
+    let Some((pose, _)) = pose_from_essential(e, &s1, &s2) else {
         return *e;
     };
     essential_from_pose(&refine_relative_pose(&pose, x1, x2, iterations))

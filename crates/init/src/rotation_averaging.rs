@@ -282,7 +282,7 @@ fn irls_step(
     // Unknowns: views 1..n, three each.
     let unknowns = 3 * (n - 1);
     let column = view_system::column;
-    let mut entries: BTreeMap<(usize, usize), f64> = BTreeMap::new();
+    let mut entries = view_system::Entries::default();
     let mut rhs = Mat::<f64>::zeros(unknowns, 1);
     let threshold = options.robust_threshold_rad;
     for p in pairs {
@@ -302,14 +302,14 @@ fn irls_step(
             for (b, sb) in [(p.j, 1.0), (p.i, -1.0)] {
                 let Some(cb) = column(b) else { continue };
                 for k in 0..3 {
-                    *entries.entry((ca + k, cb + k)).or_insert(0.0) += weight * sa * sb;
+                    entries.add(ca + k, cb + k, weight * sa * sb);
                 }
             }
         }
     }
     // A small damping keeps views that only weak pairs hold from a singular system.
     for c in 0..unknowns {
-        *entries.entry((c, c)).or_insert(0.0) += 1e-9;
+        entries.add(c, c, 1e-9);
     }
     view_system::solve(n, entries, &rhs)
 }

@@ -9,8 +9,6 @@
 //! Directions alone cannot place cameras that all lie on one line (a sideways walk): there the spacing is
 //! unobservable and the result arbitrary along it.
 
-use std::collections::BTreeMap;
-
 use faer::Mat;
 use nalgebra::{Matrix3, Vector3};
 
@@ -101,7 +99,7 @@ fn solve(
 ) -> Option<Vec<Vector3<f64>>> {
     let unknowns = 3 * (n - 1);
     let column = view_system::column;
-    let mut entries: BTreeMap<(usize, usize), f64> = BTreeMap::new();
+    let mut entries = view_system::Entries::default();
     let mut rhs = Mat::<f64>::zeros(unknowns, 1);
     for ((p, &floor), &w) in pairs.iter().zip(at_floor).zip(weights) {
         let u = p.direction;
@@ -120,8 +118,7 @@ fn solve(
                 let Some(cb) = column(b) else { continue };
                 for r in 0..3 {
                     for c in 0..3 {
-                        *entries.entry((ca + r, cb + c)).or_insert(0.0) +=
-                            w * sa * sb * block[(r, c)];
+                        entries.add(ca + r, cb + c, w * sa * sb * block[(r, c)]);
                     }
                 }
             }
