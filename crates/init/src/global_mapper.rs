@@ -37,8 +37,10 @@ pub enum MapperKind {
     Global,
 }
 
-/// Pairs with fewer essential-matrix inliers than this do not enter the averaging.
-const MIN_PAIR_INLIERS: usize = 30;
+/// Pairs with fewer essential-matrix inliers than this do not enter the averaging. Chosen on the
+/// photoreal tuning half: at GLOMAP's 30 two views of the drone survey kept only planar pairs that no loop
+/// of three pairs checked, and took the wrong pose of one (median rotation error 1.04° against 0.15°).
+const MIN_PAIR_INLIERS: usize = 20;
 
 /// A homography with at least this fraction of the essential matrix's inliers makes a pair planar (as
 /// verification's default, [`crate::VerifyOptions::max_h_inlier_ratio`]).
