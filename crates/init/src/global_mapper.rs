@@ -23,7 +23,7 @@ use crate::homography::HomographyEstimator;
 use crate::homography_pose::poses_from_homography;
 use crate::mapper::{triangulate_known_poses, MapperInput, MapperOptions, SparseReport};
 use crate::ransac::{ransac, required_iterations, RansacOptions};
-use crate::relative_pose::{estimate_relative_pose, refine_relative_pose};
+use crate::relative_pose::{estimate_relative_pose, inlier_correspondences, refine_relative_pose};
 use crate::rotation_averaging::{average_rotations, RelativeRotation, RotationAveragingOptions};
 use crate::tracks::build_tracks;
 
@@ -290,13 +290,7 @@ fn plane_poses(
     }
     let unscale = Matrix3::from_diagonal(&Vector3::new(pixel_scale, pixel_scale, 1.0));
     let h = unscale.try_inverse().unwrap_or_else(Matrix3::identity) * model.h * unscale;
-    let (in1, in2): (Vec<Point2<f64>>, Vec<Point2<f64>>) = x1
-        .iter()
-        .zip(x2)
-        .zip(&report.inliers)
-        .filter(|(_, &k)| k)
-        .map(|((a, b), _)| (*a, *b))
-        .unzip();
+    let (in1, in2) = inlier_correspondences(x1, x2, &report.inliers);
     poses_from_homography(&h, &in1, &in2)
         .into_iter()
         .take(2)

@@ -156,15 +156,23 @@ pub fn estimate_relative_pose(
         options,
     );
     let e = report.model?;
-    let (in1, in2): (Vec<Point2<f64>>, Vec<Point2<f64>>) = x1
-        .iter()
-        .zip(x2)
-        .zip(&report.inliers)
-        .filter(|(_, &k)| k)
-        .map(|((a, b), _)| (*a, *b))
-        .unzip();
+    let (in1, in2) = inlier_correspondences(x1, x2, &report.inliers);
     let (pose, _) = pose_from_essential(&e, &in1, &in2)?;
     Some((pose, in1, in2))
+}
+
+/// The correspondences `(x1, x2)` whose flag in `inliers` is set.
+pub(crate) fn inlier_correspondences(
+    x1: &[Point2<f64>],
+    x2: &[Point2<f64>],
+    inliers: &[bool],
+) -> (Vec<Point2<f64>>, Vec<Point2<f64>>) {
+    x1.iter()
+        .zip(x2)
+        .zip(inliers)
+        .filter(|(_, &k)| k)
+        .map(|((a, b), _)| (*a, *b))
+        .unzip()
 }
 
 #[cfg(test)]

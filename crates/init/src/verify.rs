@@ -13,7 +13,7 @@ use crate::essential::{
 };
 use crate::homography::HomographyEstimator;
 use crate::ransac::{ransac, required_iterations, RansacOptions};
-use crate::relative_pose::pose_from_essential;
+use crate::relative_pose::{inlier_correspondences, pose_from_essential};
 
 /// Verification options (COLMAP's `TwoViewGeometryOptions` defaults).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -158,13 +158,7 @@ pub fn verify_pair(
     };
     let inliers = pick(mask);
     let cam2_from_cam1 = e.model.as_ref().and_then(|em| {
-        let (a, b): (Vec<_>, Vec<_>) = n1
-            .iter()
-            .zip(&n2)
-            .zip(&e.inliers)
-            .filter(|(_, &k)| k)
-            .map(|((a, b), _)| (*a, *b))
-            .unzip();
+        let (a, b) = inlier_correspondences(&n1, &n2, &e.inliers);
         pose_from_essential(em, &a, &b).map(|(p, _)| p)
     });
     TwoViewGeometry {
