@@ -161,6 +161,7 @@ pub fn average_rotations(
     }
     let pairs = &resolve_by_loops(num_views, pairs);
     let mut rotations = spanning_tree_start(num_views, pairs)?;
+    let mut solver = view_system::Solver::default();
     // First the ℓ1 norm, convex in the linearised problem and so little hurt by a tree through a wrong
     // pair; then the ℓ½ norm from there, which discounts wrong pairs further.
     for k in 0..options.max_iterations {
@@ -169,7 +170,7 @@ pub fn average_rotations(
         } else {
             Norm::LHalf
         };
-        let step = irls_step(&rotations, pairs, norm, options)?;
+        let step = irls_step(&mut solver, &rotations, pairs, norm, options)?;
         let mut largest: f64 = 0.0;
         for (r, w) in rotations.iter_mut().zip(&step) {
             // R_i ← R_i exp(ω_i): the correction in the world frame.
@@ -270,6 +271,7 @@ impl Ord for Weight {
 /// pair's residual rotation `log(R_jᵀ R_ij R_i)` as `ω_j − ω_i` (to first order), each pair weighted by
 /// the ℓ½ reweighting of its current residual.
 fn irls_step(
+    solver: &mut view_system::Solver,
     rotations: &[Rotation3<f64>],
     pairs: &[RelativeRotation],
     norm: Norm,
@@ -311,7 +313,7 @@ fn irls_step(
     for c in 0..unknowns {
         entries.add(c, c, 1e-9);
     }
-    view_system::solve(n, entries, &rhs)
+    solver.solve(n, entries, &rhs)
 }
 
 #[cfg(test)]

@@ -50,7 +50,8 @@ pub fn average_translations(
     // centres for the current split and weights, which are then updated.
     let mut at_floor = vec![true; pairs.len()];
     let mut weights = vec![1.0; pairs.len()];
-    let mut centres = solve(num_views, pairs, &at_floor, &weights)?;
+    let mut solver = view_system::Solver::default();
+    let mut centres = solve(&mut solver, num_views, pairs, &at_floor, &weights)?;
     for _ in 0..ITERATIONS {
         // The objective shrinks with the scale until a length reaches its floor: there is its optimum.
         let smallest = pairs
@@ -66,7 +67,7 @@ pub fn average_translations(
             *floor = d <= 1.0;
             *w = 1.0 / (delta - p.direction * d).norm().max(RESIDUAL_FLOOR);
         }
-        centres = solve(num_views, pairs, &at_floor, &weights)?;
+        centres = solve(&mut solver, num_views, pairs, &at_floor, &weights)?;
     }
     Some(centres)
 }
@@ -92,6 +93,7 @@ fn connected(n: usize, pairs: &[PairDirection]) -> bool {
 /// The weighted least-squares centres (c_0 = 0) of Σ w ‖P (c_j − c_i) − t‖², where a pair at its length
 /// floor has P = I, t = u and one above it P = I − u uᵀ, t = 0.
 fn solve(
+    solver: &mut view_system::Solver,
     n: usize,
     pairs: &[PairDirection],
     at_floor: &[bool],
@@ -124,7 +126,7 @@ fn solve(
             }
         }
     }
-    view_system::solve(n, entries, &rhs)
+    solver.solve(n, entries, &rhs)
 }
 
 #[cfg(test)]
