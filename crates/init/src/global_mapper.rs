@@ -110,6 +110,9 @@ fn global_poses(input: &MapperInput, relative: &[PairPoses]) -> Option<BTreeMap<
     Some(poses_from(&placed, &placed_rotations, &centres))
 }
 
+/// Rays of one track that global positioning uses at most.
+const MAX_RAYS_PER_TRACK: usize = 12;
+
 /// Tracks per view that global positioning uses at most, the longest first.
 const MAX_TRACKS_PER_VIEW: usize = 300;
 
@@ -136,9 +139,15 @@ fn centres_from_tracks(
     let mut used: BTreeMap<ViewId, usize> = BTreeMap::new();
     let mut tracks: Vec<Vec<(ViewId, Vector3<f64>)>> = Vec::new();
     for track in build_tracks(&pairs, 2) {
-        let rays: Vec<(ViewId, Vector3<f64>)> = track
+        let all: Vec<(ViewId, Vector3<f64>)> = track
             .iter()
             .filter_map(|e| Some((e.view_id, ray(e.view_id, e.observation_idx)?)))
+            .collect();
+        // A long track's point is fixed by a few of its rays: keep evenly spread ones.
+        let rays: Vec<(ViewId, Vector3<f64>)> = all
+            .iter()
+            .step_by(all.len().div_ceil(MAX_RAYS_PER_TRACK).max(1))
+            .copied()
             .collect();
         if rays.len() < 2
             || rays
