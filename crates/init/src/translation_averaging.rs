@@ -6,8 +6,9 @@
 //! solve of the centres (ℓ1 weights, so wrong pairs count little). The lengths' floor fixes the scale and
 //! keeps each pair's sign; the first centre is the origin.
 //!
-//! Directions alone cannot place cameras that all lie on one line (a sideways walk): there the spacing is
-//! unobservable and the result arbitrary along it.
+//! Directions alone cannot place cameras that all lie on one line (a sideways walk), nor scale the
+//! pairs of a chain: there the spacing is unobservable. The global mapper therefore solves this problem
+//! over cameras and points, with the tracks' rays as the directions ([`crate::global_positioning`]).
 
 use faer::Mat;
 use nalgebra::{Matrix3, Vector3};
