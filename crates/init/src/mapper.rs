@@ -182,7 +182,7 @@ pub fn reconstruct_sparse(input: &MapperInput, options: &MapperOptions) -> Spars
 const KNOWN_POSE_BA_ROUNDS: usize = 3;
 
 /// Known-poses mode: takes `cam_from_world` for some views, triangulates every track, and — when
-/// `refine_poses` — runs [`KNOWN_POSE_BA_ROUNDS`] global bundle adjustments that also move the poses
+/// `refine_poses` — runs three (`KNOWN_POSE_BA_ROUNDS`) global bundle adjustments that also move the poses
 /// (first view and scale fixed), each followed by retriangulation.
 pub fn triangulate_known_poses(
     input: &MapperInput,

@@ -68,7 +68,7 @@ const LOOP_TOLERANCE_RAD: f64 = 0.05;
 
 /// `pairs` with each ambiguous pair's candidate chosen where the triangles through it vote: a triangle
 /// votes for a candidate when some candidates of its other two pairs compose to it (within
-/// [`LOOP_TOLERANCE_RAD`]) and to no other. The winner becomes `rotation` with no `alternative`; a tie
+/// 0.05 rad, `LOOP_TOLERANCE_RAD`) and to no other. The winner becomes `rotation` with no `alternative`; a tie
 /// (no triangle, or as many votes each) keeps both.
 pub fn resolve_by_loops(num_views: usize, pairs: &[RelativeRotation]) -> Vec<RelativeRotation> {
     let mut edge: BTreeMap<(usize, usize), usize> = BTreeMap::new();
