@@ -12,7 +12,8 @@
 
 use std::collections::{BTreeMap, BinaryHeap};
 
-use nalgebra::{Matrix3, Rotation3, Vector3};
+use faer::Mat;
+use nalgebra::{Rotation3, Vector3};
 
 use crate::view_system;
 
@@ -280,7 +281,11 @@ fn irls_step(
     if n <= 1 {
         return Some(vec![Vector3::zeros(); n]);
     }
-    let mut system = view_system::NormalEquations::new(n);
+    // Unknowns: views 1..n, three each.
+    let unknowns = 3 * (n - 1);
+    let column = view_system::column;
+    let mut entries = view_system::Entries::default();
+    let mut rhs = Mat::<f64>::zeros(unknowns, 1);
     let threshold = options.robust_threshold_rad;
     for p in pairs {
         let (k, e) = p.nearest(rotations);
@@ -290,12 +295,25 @@ fn irls_step(
             Norm::LHalf if e <= threshold => 1.0,
             Norm::LHalf => (threshold / e).powf(1.5),
         };
-        // ω_j − ω_i = residual.
-        system.add_difference(p.i, p.j, weight, &Matrix3::identity(), &residual);
+        // Row block: ω_j − ω_i = residual.
+        for (a, sa) in [(p.j, 1.0), (p.i, -1.0)] {
+            let Some(ca) = column(a) else { continue };
+            for k in 0..3 {
+                rhs[(ca + k, 0)] += weight * sa * residual[k];
+            }
+            for (b, sb) in [(p.j, 1.0), (p.i, -1.0)] {
+                let Some(cb) = column(b) else { continue };
+                for k in 0..3 {
+                    entries.add(ca + k, cb + k, weight * sa * sb);
+                }
+            }
+        }
     }
     // A small damping keeps views that only weak pairs hold from a singular system.
-    system.add_damping(1e-9);
-    system.solve(solver)
+    for c in 0..unknowns {
+        entries.add(c, c, 1e-9);
+    }
+    solver.solve(n, entries, &rhs)
 }
 
 #[cfg(test)]

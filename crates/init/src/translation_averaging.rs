@@ -10,6 +10,7 @@
 //! pairs of a chain: there the spacing is unobservable. The global mapper therefore solves this problem
 //! over cameras and points, with the tracks' rays as the directions ([`crate::global_positioning`]).
 
+use faer::Mat;
 use nalgebra::{Matrix3, Vector3};
 
 use crate::view_system;
@@ -99,17 +100,34 @@ fn solve(
     at_floor: &[bool],
     weights: &[f64],
 ) -> Option<Vec<Vector3<f64>>> {
-    let mut system = view_system::NormalEquations::new(n);
+    let unknowns = 3 * (n - 1);
+    let column = view_system::column;
+    let mut entries = view_system::Entries::default();
+    let mut rhs = Mat::<f64>::zeros(unknowns, 1);
     for ((p, &floor), &w) in pairs.iter().zip(at_floor).zip(weights) {
         let u = p.direction;
+        // PᵀP = P for both projections.
         let (block, target) = if floor {
             (Matrix3::identity(), u)
         } else {
             (Matrix3::identity() - u * u.transpose(), Vector3::zeros())
         };
-        system.add_difference(p.i, p.j, w, &block, &target);
+        for (a, sa) in [(p.j, 1.0), (p.i, -1.0)] {
+            let Some(ca) = column(a) else { continue };
+            for k in 0..3 {
+                rhs[(ca + k, 0)] += w * sa * target[k];
+            }
+            for (b, sb) in [(p.j, 1.0), (p.i, -1.0)] {
+                let Some(cb) = column(b) else { continue };
+                for r in 0..3 {
+                    for c in 0..3 {
+                        entries.add(ca + r, cb + c, w * sa * sb * block[(r, c)]);
+                    }
+                }
+            }
+        }
     }
-    system.solve(solver)
+    solver.solve(n, entries, &rhs)
 }
 
 #[cfg(test)]

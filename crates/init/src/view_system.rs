@@ -1,91 +1,31 @@
 //! The linear systems of the averaging steps: symmetric positive definite normal equations in three
 //! unknowns per view, the first view held at zero (the gauge), solved by faer's sparse Cholesky. A
 //! reweighting loop solves one pattern many times with new values, so [`Solver`] keeps the pattern's
-//! ordering and symbolic factorisation from one solve to the next. [`NormalEquations`] builds a system
-//! from terms on the difference of two views' unknowns.
+//! ordering and symbolic factorisation from one solve to the next.
 
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{Argsort, Pair, SparseColMat, SymbolicSparseColMat};
 use faer::{Mat, Side};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 
 /// The column of view `v`'s first unknown (`None` for the held first view).
-fn column(v: usize) -> Option<usize> {
+pub(crate) fn column(v: usize) -> Option<usize> {
     (v > 0).then(|| 3 * (v - 1))
 }
 
 /// The entries of a sparse matrix, summed where they repeat; the pattern is the positions added, zeros
 /// included, so that it does not change with the values.
 #[derive(Default)]
-struct Entries {
+pub(crate) struct Entries {
     positions: Vec<Pair<usize, usize>>,
     values: Vec<f64>,
 }
 
 impl Entries {
     /// Adds `val` at (`row`, `col`).
-    fn add(&mut self, row: usize, col: usize, val: f64) {
+    pub(crate) fn add(&mut self, row: usize, col: usize, val: f64) {
         self.positions.push(Pair { row, col });
         self.values.push(val);
-    }
-}
-
-/// The normal equations of a weighted least-squares problem in three unknowns per view, built term by
-/// term.
-pub(crate) struct NormalEquations {
-    views: usize,
-    entries: Entries,
-    rhs: Mat<f64>,
-}
-
-impl NormalEquations {
-    /// No terms yet, for `views` views.
-    pub(crate) fn new(views: usize) -> Self {
-        Self {
-            views,
-            entries: Entries::default(),
-            rhs: Mat::zeros(3 * views.saturating_sub(1), 1),
-        }
-    }
-
-    /// Adds the term `weight ‖B (x_j − x_i) − t‖²`.
-    pub(crate) fn add_difference(
-        &mut self,
-        i: usize,
-        j: usize,
-        weight: f64,
-        b: &Matrix3<f64>,
-        t: &Vector3<f64>,
-    ) {
-        let (btb, btt) = (b.transpose() * b, b.transpose() * t);
-        for (a, sa) in [(j, 1.0), (i, -1.0)] {
-            let Some(ca) = column(a) else { continue };
-            for r in 0..3 {
-                self.rhs[(ca + r, 0)] += weight * sa * btt[r];
-            }
-            for (c, sc) in [(j, 1.0), (i, -1.0)] {
-                let Some(cc) = column(c) else { continue };
-                for r in 0..3 {
-                    for k in 0..3 {
-                        self.entries
-                            .add(ca + r, cc + k, weight * sa * sc * btb[(r, k)]);
-                    }
-                }
-            }
-        }
-    }
-
-    /// Adds `epsilon ‖x‖²` (every view but the held first).
-    pub(crate) fn add_damping(&mut self, epsilon: f64) {
-        for c in 0..3 * self.views.saturating_sub(1) {
-            self.entries.add(c, c, epsilon);
-        }
-    }
-
-    /// The minimiser: each view's three unknowns, zero for the first; `None` when the system is not
-    /// positive definite or the solution is not finite.
-    pub(crate) fn solve(self, solver: &mut Solver) -> Option<Vec<Vector3<f64>>> {
-        solver.solve(self.views, self.entries, &self.rhs)
     }
 }
 
@@ -107,7 +47,12 @@ impl Solver {
     /// Solves `A x = rhs` (`entries` the entries of A, both triangles; `rhs` one column of `3 (n − 1)`
     /// rows) and returns each of the `n` views' three unknowns, zero for the first; `None` when A is
     /// not positive definite or the solution is not finite.
-    fn solve(&mut self, n: usize, entries: Entries, rhs: &Mat<f64>) -> Option<Vec<Vector3<f64>>> {
+    pub(crate) fn solve(
+        &mut self,
+        n: usize,
+        entries: Entries,
+        rhs: &Mat<f64>,
+    ) -> Option<Vec<Vector3<f64>>> {
         let unknowns = 3 * n.saturating_sub(1);
         let Entries { positions, values } = entries;
         let reusable = self.pattern.as_ref().is_some_and(|p| {
